@@ -1,0 +1,116 @@
+//! The Bevy app: one plugin per file, composed here, with one ordered system-set
+//! pipeline. The same plugins run in a window or headless; only the window and render
+//! plugins differ.
+//!
+//! Per physics step (`FixedUpdate`, 1 kHz): [`SimSystems::ReadInput`] ->
+//! [`SimSystems::Plan`] -> [`SimSystems::Control`] -> rapier's step ->
+//! [`SimSystems::Record`]. Per rendered frame (`Update`): [`FrameSystems::Input`] ->
+//! [`FrameSystems::Camera`] -> [`FrameSystems::Ui`].
+
+pub mod camera;
+pub mod physics;
+pub mod scene;
+pub mod screenshot;
+
+use std::path::PathBuf;
+
+use bevy::prelude::*;
+use bevy::time::TimeUpdateStrategy;
+
+/// The time-critical pipeline, run once per physics step in `FixedUpdate`.
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SimSystems {
+    /// Human force sources (mouse, keyboard, script, replay) write the intent.
+    ReadInput,
+    /// The reference trajectory is planned or re-planned.
+    Plan,
+    /// Controllers compute torques and forces and apply them to the bodies.
+    Control,
+    /// After the physics step: recording and readouts of the new state.
+    Record,
+}
+
+/// The per-frame pipeline, run once per rendered frame in `Update`.
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum FrameSystems {
+    /// Mouse and keyboard are read.
+    Input,
+    /// The camera follows the input.
+    Camera,
+    /// Panels, readouts and gizmos are drawn.
+    Ui,
+}
+
+/// The composition root: every plugin of the simulator, in a window or headless.
+pub fn plugin(app: &mut App) {
+    app.configure_sets(
+        Update,
+        (FrameSystems::Input, FrameSystems::Camera, FrameSystems::Ui).chain(),
+    );
+    app.add_plugins((physics::plugin, scene::plugin));
+}
+
+/// A headless app that every app test and experiment uses: Bevy's minimal plugins,
+/// rapier at 1 kHz in `FixedUpdate`, and deterministic time, so that after
+/// [`prime_headless`] every `update()` runs exactly `steps_per_update` physics steps.
+pub fn headless_app(steps_per_update: u32) -> App {
+    let mut app = App::new();
+    app.add_plugins(MinimalPlugins)
+        .add_plugins(bevy::input::InputPlugin)
+        .insert_resource(TimeUpdateStrategy::FixedTimesteps(steps_per_update))
+        .add_plugins(plugin);
+    app
+}
+
+/// Finishes plugin setup and runs the first update (which never runs `FixedUpdate`), so
+/// that from here on each `update()` is a known number of physics steps. Call it after
+/// adding any extra plugins or systems to a [`headless_app`].
+pub fn prime_headless(app: &mut App) {
+    app.finish();
+    app.cleanup();
+    app.update();
+}
+
+/// A screenshot to take after rendering a number of frames.
+#[derive(Debug, Clone)]
+pub struct ScreenshotRequest {
+    pub path: PathBuf,
+    pub frames: u32,
+}
+
+/// Options of the windowed app.
+#[derive(Debug, Clone, Default)]
+pub struct WindowOptions {
+    /// Render N frames, save a PNG and exit.
+    pub screenshot: Option<ScreenshotRequest>,
+}
+
+/// Builds the windowed app: Bevy's default plugins (as far as our features enable them),
+/// the camera, and the simulator.
+pub fn windowed_app(options: WindowOptions) -> App {
+    let mut app = App::new();
+    app.add_plugins(DefaultPlugins.set(WindowPlugin {
+        primary_window: Some(Window {
+            title: "impedance-lfd".into(),
+            resolution: (1280u32, 800u32).into(),
+            ..default()
+        }),
+        ..default()
+    }))
+    .insert_resource(ClearColor(Color::srgb(0.80, 0.85, 0.90)))
+    .add_plugins((plugin, camera::plugin));
+    if let Some(request) = options.screenshot {
+        app.insert_resource(screenshot::PendingScreenshot::new(request))
+            .add_plugins(screenshot::plugin);
+    }
+    app
+}
+
+/// Runs the windowed app until the window is closed (or the screenshot is saved).
+pub fn run_windowed(options: WindowOptions) -> anyhow::Result<()> {
+    let exit = windowed_app(options).run();
+    match exit {
+        AppExit::Success => Ok(()),
+        AppExit::Error(code) => anyhow::bail!("the simulator exited with code {code}"),
+    }
+}

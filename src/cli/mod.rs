@@ -1,0 +1,67 @@
+//! Command-line interface: one file per subcommand group, dispatched from here.
+
+mod lasa;
+mod motion;
+mod output;
+mod robot;
+mod stiffness;
+mod window;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Teach a robot arm a co-manipulation skill by demonstration: learned motion and
+/// variable stiffness (Neural-network variable impedance skills learning from
+/// demonstrations). With no subcommand, opens the simulator.
+#[derive(Debug, Parser)]
+#[command(name = "impedance-lfd", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    window: WindowArgs,
+}
+
+/// Options of the simulator window (the default command).
+#[derive(Debug, Clone, clap::Args)]
+pub struct WindowArgs {
+    /// Render this many frames, save a screenshot to PATH and exit.
+    #[arg(long, value_name = "PATH")]
+    pub screenshot: Option<PathBuf>,
+    /// Frames to render before the screenshot.
+    #[arg(long, default_value_t = 30, requires = "screenshot")]
+    pub frames: u32,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The LASA handwriting dataset and the motion model trained on it.
+    #[command(subcommand)]
+    Lasa(lasa::LasaCommand),
+    /// Stiffness learning on the synthetic mass-spring-damper data (Table 2, Figure 9).
+    #[command(subcommand)]
+    Stiffness(stiffness::StiffnessCommand),
+    /// Robot models loaded from URDF.
+    #[command(subcommand)]
+    Robot(robot::RobotCommand),
+}
+
+/// Parses the command line, runs it, and turns an error into a message and exit code 1.
+pub fn run() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        None => window::open(&cli.window),
+        Some(Command::Lasa(command)) => lasa::run(command),
+        Some(Command::Stiffness(command)) => stiffness::run(command),
+        Some(Command::Robot(command)) => robot::run(command),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! Variable-impedance learning: stiffness labels, GMR baseline, encoder and encoder-decoder.

@@ -1,0 +1,1 @@
+//! Field-standard trajectory metrics: SEA, DTW, velocity RMSE, smoothness, convergence.

@@ -1,0 +1,1 @@
+//! Motion learning: the modified SDS-EF flow, modulation, and the baselines.

@@ -1,0 +1,75 @@
+//! Shared plumbing for PNG figures: the bundled font, and drawing with plotters into a
+//! buffer that is then written as PNG. Each figure module draws its own charts.
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+/// The font used in every figure (DejaVu Sans, licence in `assets/fonts/`).
+pub const FIGURE_FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+/// The font family name figures use with plotters' text styles.
+pub const FONT_FAMILY: &str = "sans-serif";
+
+/// An error while drawing or writing a figure.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("{path}: drawing the figure failed: {reason}")]
+    Draw { path: PathBuf, reason: String },
+    #[error("{path}: writing the PNG failed: {reason}")]
+    Write { path: PathBuf, reason: String },
+}
+
+/// Registers the bundled font with plotters once per process.
+pub fn ensure_font() {
+    static REGISTER: Once = Once::new();
+    REGISTER.call_once(|| {
+        for style in [FontStyle::Normal, FontStyle::Bold, FontStyle::Italic] {
+            // Registration only fails on a corrupt font, which the bundled one is not.
+            let _ = plotters::style::register_font(FONT_FAMILY, style, FIGURE_FONT);
+        }
+    });
+}
+
+/// Draws a figure of `width` x `height` pixels with `draw` and writes it to `path` as PNG.
+/// `draw` gets the whole white canvas; its error is reported with the path.
+pub fn render_png<F>(path: &Path, width: u32, height: u32, draw: F) -> Result<(), PlotError>
+where
+    F: FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<(), Box<dyn std::error::Error>>,
+{
+    ensure_font();
+    let mut buffer = vec![255u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buffer, (width, height)).into_drawing_area();
+        let draw_error = |reason: String| PlotError::Draw {
+            path: path.to_owned(),
+            reason,
+        };
+        root.fill(&WHITE).map_err(|e| draw_error(e.to_string()))?;
+        draw(&root).map_err(|e| draw_error(e.to_string()))?;
+        root.present().map_err(|e| draw_error(e.to_string()))?;
+    }
+    write_png_rgb(path, width, height, &buffer)
+}
+
+/// Writes an 8-bit RGB buffer as a PNG file (atomically).
+pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), PlotError> {
+    let write_error = |reason: String| PlotError::Write {
+        path: path.to_owned(),
+        reason,
+    };
+    let mut encoded = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut encoded, width, height);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder
+            .write_header()
+            .map_err(|e| write_error(e.to_string()))?;
+        writer
+            .write_image_data(rgb)
+            .map_err(|e| write_error(e.to_string()))?;
+    }
+    crate::fsutil::write_atomic(path, &encoded).map_err(|e| write_error(e.to_string()))
+}

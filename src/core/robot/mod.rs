@@ -1,0 +1,1 @@
+//! The robot: URDF model, kinematics, dynamics, controllers and the safety limiter.
