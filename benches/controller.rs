@@ -1,0 +1,3 @@
+//! Benchmark harness: controller figures of merit.
+
+fn main() {}

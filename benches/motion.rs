@@ -1,0 +1,3 @@
+//! Benchmark harness: motion figures of merit.
+
+fn main() {}

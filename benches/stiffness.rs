@@ -1,0 +1,3 @@
+//! Benchmark harness: stiffness figures of merit.
+
+fn main() {}

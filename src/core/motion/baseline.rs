@@ -1,0 +1,1 @@
+//! The original SDS-EF baseline: velocity matching through the Jacobian of G.

@@ -1,0 +1,1 @@
+//! Motion figures (paper Fig. 6-8) and Table 1.

@@ -1,0 +1,1 @@
+//! Training the flow on demonstrations with candle (AdamW), and the loss candidates.

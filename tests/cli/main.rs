@@ -1,0 +1,7 @@
+//! Command-line tests: they run the real binary and check its output and exit codes.
+
+mod common;
+mod lasa;
+mod motion;
+mod robot;
+mod stiffness;
