@@ -73,3 +73,29 @@ pub fn write_png_rgb(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result
     }
     crate::fsutil::write_atomic(path, &encoded).map_err(|e| write_error(e.to_string()))
 }
+
+/// Reads a PNG file as 8-bit RGB: `(width, height, pixels)`. Used by tests that look at
+/// figures and screenshots.
+pub fn read_png_rgb(path: &Path) -> Result<(u32, u32, Vec<u8>), PlotError> {
+    let read_error = |reason: String| PlotError::Write {
+        path: path.to_owned(),
+        reason,
+    };
+    let file = std::fs::File::open(path).map_err(|e| read_error(e.to_string()))?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = decoder.read_info().map_err(|e| read_error(e.to_string()))?;
+    let mut buffer = vec![0; reader.output_buffer_size().unwrap_or(0)];
+    let info = reader
+        .next_frame(&mut buffer)
+        .map_err(|e| read_error(e.to_string()))?;
+    let channels = info.color_type.samples();
+    let pixels = buffer[..info.buffer_size()]
+        .chunks_exact(channels)
+        .flat_map(|p| match channels {
+            1 | 2 => [p[0], p[0], p[0]],
+            _ => [p[0], p[1], p[2]],
+        })
+        .collect();
+    Ok((info.width, info.height, pixels))
+}

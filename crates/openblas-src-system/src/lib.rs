@@ -1,0 +1,2 @@
+//! A source of BLAS and LAPACK: the system OpenBLAS, linked by the build script.
+#![no_std]

@@ -1,0 +1,680 @@
+//! Demonstration recordings: a CSV file of samples plus a JSON sidecar (format described
+//! in `demos/README.md`).
+//!
+//! Writes are crash-safe: samples go to `NAME.csv.part`, flushed to the operating system
+//! at least every 100 ms of wall time; [`RecordingWriter::finish`] syncs the file, renames
+//! it to `NAME.csv` and writes the sidecar atomically. A recording killed mid-way keeps
+//! every sample up to its last flush in the `.part` file, which [`recover_partial`] turns
+//! into a normal recording.
+
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+/// Version of the recording format written by this build.
+pub const RECORDING_FORMAT_VERSION: u32 = 1;
+/// Longest wall time between two flushes of a recording in progress.
+pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
+
+/// An error while writing or reading a recording, naming the file (and line and field).
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: line {line}: {reason}")]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
+    #[error("{path}: line {line}, field '{field}': value '{value}' {reason}")]
+    BadField {
+        path: PathBuf,
+        line: usize,
+        field: String,
+        value: String,
+        reason: String,
+    },
+    #[error("{path}: sidecar: {reason}")]
+    Sidecar { path: PathBuf, reason: String },
+    #[error("recording sample {index}: {reason}")]
+    BadSample { index: usize, reason: String },
+}
+
+/// A spherical obstacle with its safety radius (m, in the robot base frame).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneObstacle {
+    pub center_m: [f64; 3],
+    /// Radius of the physical sphere, m.
+    pub radius_m: f64,
+    /// Radius of the safety boundary the motion keeps out of, m (>= `radius_m`).
+    pub safety_radius_m: f64,
+}
+
+/// The task scene saved with each recording: start, goal, obstacles and via points, in
+/// the robot base frame (m).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct TaskScene {
+    pub start_m: [f64; 3],
+    pub goal_m: [f64; 3],
+    #[serde(default)]
+    pub obstacles: Vec<SceneObstacle>,
+    #[serde(default)]
+    pub via_points_m: Vec<[f64; 3]>,
+}
+
+/// The JSON sidecar of a recording (`NAME.json` next to `NAME.csv`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingSidecar {
+    pub format_version: u32,
+    pub name: String,
+    /// Nominal sampling rate, Hz.
+    pub rate_hz: f64,
+    /// Number of robot joints (columns `q*`, `qd*`, `tau*`).
+    pub joints: usize,
+    /// Controller mode while recording (`zero-gravity`, `fixed`, `learned`, ...).
+    pub mode: String,
+    /// Where the human force came from (`mouse`, `keyboard`, `script`, `replay`).
+    pub source: String,
+    pub samples: usize,
+    pub duration_s: f64,
+    pub scene: TaskScene,
+    /// The CSV header, for readers that do not know this format version.
+    pub columns: Vec<String>,
+}
+
+/// One recorded sample. Cartesian quantities are the end effector's in the robot base
+/// frame (m, m/s, m/s^2, N); joint quantities in rad, rad/s, N m.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RecordingSample {
+    pub t_s: f64,
+    pub x: [f64; 3],
+    pub xd: [f64; 3],
+    pub xdd: [f64; 3],
+    /// Interaction force on the carried object, read by the wrist sensor, N.
+    pub f_e: [f64; 3],
+    /// Teacher's guiding force on the end effector, N.
+    pub f_teacher: [f64; 3],
+    pub q: Vec<f64>,
+    pub qd: Vec<f64>,
+    pub tau: Vec<f64>,
+    pub mode: String,
+}
+
+/// The CSV column names for a robot with `joints` joints.
+pub fn columns(joints: usize) -> Vec<String> {
+    let mut cols = vec!["t_s".to_owned()];
+    for group in ["x", "xd", "xdd", "f_e", "f_teacher"] {
+        for axis in ["x", "y", "z"] {
+            cols.push(format!("{group}_{axis}"));
+        }
+    }
+    for group in ["q", "qd", "tau"] {
+        for j in 0..joints {
+            cols.push(format!("{group}{j}"));
+        }
+    }
+    cols.push("mode".to_owned());
+    cols
+}
+
+/// A complete recording in memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recording {
+    pub sidecar: RecordingSidecar,
+    pub samples: Vec<RecordingSample>,
+}
+
+/// The CSV and sidecar paths of recording `name` in `dir`.
+pub fn recording_paths(dir: &Path, name: &str) -> (PathBuf, PathBuf) {
+    (
+        dir.join(format!("{name}.csv")),
+        dir.join(format!("{name}.json")),
+    )
+}
+
+fn partial_path(csv: &Path) -> PathBuf {
+    let mut s = csv.as_os_str().to_owned();
+    s.push(".part");
+    PathBuf::from(s)
+}
+
+/// Writes a recording sample by sample, crash-safely (see the module docs).
+pub struct RecordingWriter {
+    dir: PathBuf,
+    name: String,
+    part: PathBuf,
+    file: BufWriter<File>,
+    joints: usize,
+    rate_hz: f64,
+    mode: String,
+    source: String,
+    scene: TaskScene,
+    samples: usize,
+    last_t: f64,
+    last_flush: Instant,
+    line: String,
+}
+
+impl RecordingWriter {
+    /// Starts recording `name` into `dir` (created if needed).
+    pub fn create(
+        dir: &Path,
+        name: &str,
+        joints: usize,
+        rate_hz: f64,
+        mode: &str,
+        source: &str,
+        scene: TaskScene,
+    ) -> Result<Self, RecordingError> {
+        let io = |path: &Path| {
+            let path = path.to_owned();
+            move |source| RecordingError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let (csv, _) = recording_paths(dir, name);
+        let part = partial_path(&csv);
+        let mut file = BufWriter::new(File::create(&part).map_err(io(&part))?);
+        writeln!(file, "{}", columns(joints).join(",")).map_err(io(&part))?;
+        file.flush().map_err(io(&part))?;
+        Ok(Self {
+            dir: dir.to_owned(),
+            name: name.to_owned(),
+            part,
+            file,
+            joints,
+            rate_hz,
+            mode: mode.to_owned(),
+            source: source.to_owned(),
+            scene,
+            samples: 0,
+            last_t: f64::NEG_INFINITY,
+            last_flush: Instant::now(),
+            line: String::with_capacity(512),
+        })
+    }
+
+    /// The path of the file being written (`NAME.csv.part`).
+    pub fn partial_path(&self) -> &Path {
+        &self.part
+    }
+
+    /// Samples written so far.
+    pub fn samples(&self) -> usize {
+        self.samples
+    }
+
+    /// Appends one sample; flushes if the last flush is 100 ms old or more. A sample with
+    /// non-finite values, the wrong joint count or a time that does not increase is
+    /// refused (and nothing is written).
+    pub fn push(&mut self, sample: &RecordingSample) -> Result<(), RecordingError> {
+        let bad = |reason: String| RecordingError::BadSample {
+            index: self.samples,
+            reason,
+        };
+        if sample.q.len() != self.joints
+            || sample.qd.len() != self.joints
+            || sample.tau.len() != self.joints
+        {
+            return Err(bad(format!(
+                "expected {} joints, got q {}, qd {}, tau {}",
+                self.joints,
+                sample.q.len(),
+                sample.qd.len(),
+                sample.tau.len()
+            )));
+        }
+        let values = sample_values(sample);
+        if let Some((i, v)) = values.clone().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(bad(format!("column '{}' is {v}", columns(self.joints)[i])));
+        }
+        if sample.t_s <= self.last_t {
+            return Err(bad(format!(
+                "time {} s does not increase (previous {} s)",
+                sample.t_s, self.last_t
+            )));
+        }
+        if sample.mode.contains([',', '\n', '"']) {
+            return Err(bad(format!("mode '{}' contains a separator", sample.mode)));
+        }
+        self.line.clear();
+        format_sample_line(sample, &mut self.line);
+        let part = self.part.clone();
+        self.file
+            .write_all(self.line.as_bytes())
+            .map_err(|source| RecordingError::Io { path: part, source })?;
+        self.samples += 1;
+        self.last_t = sample.t_s;
+        if self.last_flush.elapsed() >= FLUSH_INTERVAL {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Hands everything written so far to the operating system.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        self.file.flush().map_err(|source| RecordingError::Io {
+            path: self.part.clone(),
+            source,
+        })?;
+        self.last_flush = Instant::now();
+        Ok(())
+    }
+
+    /// Finalises the recording: syncs the samples, renames `NAME.csv.part` to `NAME.csv`
+    /// and writes the sidecar atomically. Returns the CSV path.
+    pub fn finish(mut self) -> Result<PathBuf, RecordingError> {
+        self.flush()?;
+        let part = self.part.clone();
+        self.file
+            .get_ref()
+            .sync_all()
+            .map_err(|source| RecordingError::Io {
+                path: part.clone(),
+                source,
+            })?;
+        let (csv, json) = recording_paths(&self.dir, &self.name);
+        std::fs::rename(&part, &csv).map_err(|source| RecordingError::Io {
+            path: csv.clone(),
+            source,
+        })?;
+        let sidecar = RecordingSidecar {
+            format_version: RECORDING_FORMAT_VERSION,
+            name: self.name.clone(),
+            rate_hz: self.rate_hz,
+            joints: self.joints,
+            mode: self.mode.clone(),
+            source: self.source.clone(),
+            samples: self.samples,
+            duration_s: if self.samples > 0 { self.last_t } else { 0.0 },
+            scene: self.scene.clone(),
+            columns: columns(self.joints),
+        };
+        write_sidecar(&json, &sidecar)?;
+        Ok(csv)
+    }
+}
+
+fn sample_values(s: &RecordingSample) -> impl Iterator<Item = f64> + Clone + '_ {
+    std::iter::once(s.t_s)
+        .chain(s.x)
+        .chain(s.xd)
+        .chain(s.xdd)
+        .chain(s.f_e)
+        .chain(s.f_teacher)
+        .chain(s.q.iter().copied())
+        .chain(s.qd.iter().copied())
+        .chain(s.tau.iter().copied())
+}
+
+fn write_sidecar(path: &Path, sidecar: &RecordingSidecar) -> Result<(), RecordingError> {
+    let text = serde_json::to_string_pretty(sidecar).map_err(|e| RecordingError::Sidecar {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })?;
+    crate::fsutil::write_atomic(path, text.as_bytes()).map_err(|source| RecordingError::Io {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// Reads the sidecar at `path`, checking its format version.
+pub fn read_sidecar(path: &Path) -> Result<RecordingSidecar, RecordingError> {
+    let text = std::fs::read_to_string(path).map_err(|source| RecordingError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let sidecar: RecordingSidecar =
+        serde_json::from_str(&text).map_err(|e| RecordingError::Sidecar {
+            path: path.to_owned(),
+            reason: format!("line {}, column {}: {e}", e.line(), e.column()),
+        })?;
+    if sidecar.format_version != RECORDING_FORMAT_VERSION {
+        return Err(RecordingError::Sidecar {
+            path: path.to_owned(),
+            reason: format!(
+                "format version {} is not the version {} this build reads",
+                sidecar.format_version, RECORDING_FORMAT_VERSION
+            ),
+        });
+    }
+    Ok(sidecar)
+}
+
+/// Reads the samples of a recording CSV with `joints` joints. With `allow_partial_tail`
+/// (a `.part` file of a killed recording) a last line without its newline is dropped.
+pub fn read_samples(
+    path: &Path,
+    joints: usize,
+    allow_partial_tail: bool,
+) -> Result<Vec<RecordingSample>, RecordingError> {
+    let file = File::open(path).map_err(|source| RecordingError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut reader = BufReader::new(file);
+    let expected = columns(joints);
+    let mut samples = Vec::new();
+    let mut raw = String::new();
+    let mut line_no = 0;
+    loop {
+        raw.clear();
+        let n = reader
+            .read_line(&mut raw)
+            .map_err(|source| RecordingError::Io {
+                path: path.to_owned(),
+                source,
+            })?;
+        if n == 0 {
+            break;
+        }
+        line_no += 1;
+        if !raw.ends_with('\n') && allow_partial_tail {
+            break;
+        }
+        let line = raw.trim_end_matches(['\n', '\r']);
+        if line_no == 1 {
+            let header: Vec<&str> = line.split(',').collect();
+            if header != expected {
+                return Err(RecordingError::Parse {
+                    path: path.to_owned(),
+                    line: 1,
+                    reason: format!(
+                        "header does not match a {joints}-joint recording: expected {}",
+                        expected.join(",")
+                    ),
+                });
+            }
+            continue;
+        }
+        if line.is_empty() {
+            continue;
+        }
+        samples.push(parse_sample(path, line_no, line, &expected, joints)?);
+        if let [.., a, b] = samples.as_slice() {
+            if b.t_s <= a.t_s {
+                return Err(RecordingError::BadField {
+                    path: path.to_owned(),
+                    line: line_no,
+                    field: "t_s".into(),
+                    value: b.t_s.to_string(),
+                    reason: format!("does not increase (previous {})", a.t_s),
+                });
+            }
+        }
+    }
+    if line_no == 0 {
+        return Err(RecordingError::Parse {
+            path: path.to_owned(),
+            line: 1,
+            reason: "the file is empty (no header)".into(),
+        });
+    }
+    Ok(samples)
+}
+
+fn parse_sample(
+    path: &Path,
+    line_no: usize,
+    line: &str,
+    columns: &[String],
+    joints: usize,
+) -> Result<RecordingSample, RecordingError> {
+    let fields: Vec<&str> = line.split(',').collect();
+    if fields.len() != columns.len() {
+        return Err(RecordingError::Parse {
+            path: path.to_owned(),
+            line: line_no,
+            reason: format!("{} fields, expected {}", fields.len(), columns.len()),
+        });
+    }
+    let mut values = Vec::with_capacity(fields.len() - 1);
+    for (field, name) in fields[..fields.len() - 1].iter().zip(columns) {
+        let bad = |reason: &str| RecordingError::BadField {
+            path: path.to_owned(),
+            line: line_no,
+            field: name.clone(),
+            value: (*field).to_owned(),
+            reason: reason.to_owned(),
+        };
+        let v: f64 = field.trim().parse().map_err(|_| bad("is not a number"))?;
+        if !v.is_finite() {
+            return Err(bad("is not finite"));
+        }
+        values.push(v);
+    }
+    let v3 = |i: usize| [values[i], values[i + 1], values[i + 2]];
+    let joint = |group: usize| values[16 + group * joints..16 + (group + 1) * joints].to_vec();
+    Ok(RecordingSample {
+        t_s: values[0],
+        x: v3(1),
+        xd: v3(4),
+        xdd: v3(7),
+        f_e: v3(10),
+        f_teacher: v3(13),
+        q: joint(0),
+        qd: joint(1),
+        tau: joint(2),
+        mode: fields[fields.len() - 1].to_owned(),
+    })
+}
+
+/// Loads the recording whose CSV is at `csv` (its sidecar is the `.json` beside it).
+pub fn load_recording(csv: &Path) -> Result<Recording, RecordingError> {
+    let sidecar_path = csv.with_extension("json");
+    let sidecar = read_sidecar(&sidecar_path)?;
+    let samples = read_samples(csv, sidecar.joints, false)?;
+    if samples.len() != sidecar.samples {
+        return Err(RecordingError::Sidecar {
+            path: sidecar_path,
+            reason: format!(
+                "says {} samples, but {} holds {}",
+                sidecar.samples,
+                csv.display(),
+                samples.len()
+            ),
+        });
+    }
+    Ok(Recording { sidecar, samples })
+}
+
+/// Loads every recording (`*.csv` with a sidecar) in `dir`, sorted by name.
+pub fn load_recordings(dir: &Path) -> Result<Vec<Recording>, RecordingError> {
+    let entries = std::fs::read_dir(dir).map_err(|source| RecordingError::Io {
+        path: dir.to_owned(),
+        source,
+    })?;
+    let mut paths: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+        .collect();
+    paths.sort();
+    paths.iter().map(|p| load_recording(p)).collect()
+}
+
+/// Turns the `.part` file of a killed recording into a complete recording, keeping every
+/// whole line that reached the file. `sidecar` describes the recording (its sample count
+/// and duration are recomputed from the samples). Returns the recovered CSV path.
+pub fn recover_partial(
+    part: &Path,
+    mut sidecar: RecordingSidecar,
+) -> Result<PathBuf, RecordingError> {
+    let samples = read_samples(part, sidecar.joints, true)?;
+    let dir = part.parent().unwrap_or(Path::new("."));
+    let (csv, json) = recording_paths(dir, &sidecar.name);
+    let mut text = columns(sidecar.joints).join(",");
+    text.push('\n');
+    for sample in &samples {
+        format_sample_line(sample, &mut text);
+    }
+    crate::fsutil::write_atomic(&csv, text.as_bytes()).map_err(|source| RecordingError::Io {
+        path: csv.clone(),
+        source,
+    })?;
+    sidecar.format_version = RECORDING_FORMAT_VERSION;
+    sidecar.samples = samples.len();
+    sidecar.duration_s = samples.last().map_or(0.0, |s| s.t_s);
+    sidecar.columns = columns(sidecar.joints);
+    write_sidecar(&json, &sidecar)?;
+    std::fs::remove_file(part).map_err(|source| RecordingError::Io {
+        path: part.to_owned(),
+        source,
+    })?;
+    Ok(csv)
+}
+
+/// Appends one CSV line (with its newline) for `sample` to `line`.
+fn format_sample_line(sample: &RecordingSample, line: &mut String) {
+    use std::fmt::Write as _;
+    for (i, v) in sample_values(sample).enumerate() {
+        if i > 0 {
+            line.push(',');
+        }
+        // `{}` prints the shortest representation that reads back exactly.
+        let _ = write!(line, "{v}");
+    }
+    line.push(',');
+    line.push_str(&sample.mode);
+    line.push('\n');
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fsutil::scratch_dir;
+
+    fn sample(i: usize, joints: usize) -> RecordingSample {
+        let t = i as f64 * 0.01;
+        RecordingSample {
+            t_s: t,
+            x: [0.4 + t, -0.1 * t, 0.3 + 1e-17 * i as f64],
+            xd: [1.0, -0.1, 0.0],
+            xdd: [0.0, 0.0, -1.0 / 3.0],
+            f_e: [t.sin(), t.cos(), 0.0],
+            f_teacher: [0.0, 2.5, -7.25],
+            q: (0..joints).map(|j| j as f64 * 0.1 + t).collect(),
+            qd: vec![0.5; joints],
+            tau: (0..joints)
+                .map(|j| -(j as f64) * std::f64::consts::PI)
+                .collect(),
+            mode: "zero-gravity".into(),
+        }
+    }
+
+    fn scene() -> TaskScene {
+        TaskScene {
+            start_m: [0.5, -0.3, 0.2],
+            goal_m: [0.5, 0.3, 0.2],
+            obstacles: vec![SceneObstacle {
+                center_m: [0.5, 0.0, 0.2],
+                radius_m: 0.05,
+                safety_radius_m: 0.08,
+            }],
+            via_points_m: vec![[0.45, 0.1, 0.25]],
+        }
+    }
+
+    #[test]
+    fn a_recording_reads_back_exactly() {
+        let dir = scratch_dir("rec-roundtrip").unwrap();
+        let mut writer =
+            RecordingWriter::create(&dir, "demo_01", 7, 100.0, "zero-gravity", "script", scene())
+                .unwrap();
+        let written: Vec<_> = (0..250).map(|i| sample(i, 7)).collect();
+        for s in &written {
+            writer.push(s).unwrap();
+        }
+        let csv = writer.finish().unwrap();
+        assert!(!partial_path(&csv).exists());
+        let rec = load_recording(&csv).unwrap();
+        assert_eq!(rec.samples, written);
+        assert_eq!(rec.sidecar.samples, 250);
+        assert_eq!(rec.sidecar.scene, scene());
+        assert_eq!(rec.sidecar.duration_s, written[249].t_s);
+        assert_eq!(load_recordings(&dir).unwrap().len(), 1);
+    }
+
+    #[test]
+    fn a_killed_recording_keeps_every_sample_up_to_its_last_flush() {
+        let dir = scratch_dir("rec-killed").unwrap();
+        let mut writer =
+            RecordingWriter::create(&dir, "killed", 7, 100.0, "fixed", "mouse", scene()).unwrap();
+        for i in 0..120 {
+            writer.push(&sample(i, 7)).unwrap();
+        }
+        writer.flush().unwrap();
+        for i in 120..130 {
+            writer.push(&sample(i, 7)).unwrap();
+        }
+        let part = writer.partial_path().to_owned();
+        // A kill: the process dies without finishing or dropping the writer.
+        std::mem::forget(writer);
+        // Simulate a half-written last line as well.
+        {
+            let mut f = std::fs::OpenOptions::new()
+                .append(true)
+                .open(&part)
+                .unwrap();
+            f.write_all(b"1.3,0.4,0.").unwrap();
+        }
+        let sidecar = RecordingSidecar {
+            format_version: RECORDING_FORMAT_VERSION,
+            name: "killed".into(),
+            rate_hz: 100.0,
+            joints: 7,
+            mode: "fixed".into(),
+            source: "mouse".into(),
+            samples: 0,
+            duration_s: 0.0,
+            scene: scene(),
+            columns: vec![],
+        };
+        let csv = recover_partial(&part, sidecar).unwrap();
+        let rec = load_recording(&csv).unwrap();
+        assert!(rec.samples.len() >= 120, "kept {}", rec.samples.len());
+        for (i, s) in rec.samples.iter().enumerate() {
+            assert_eq!(*s, sample(i, 7));
+        }
+        assert!(!part.exists());
+    }
+
+    #[test]
+    fn bad_samples_are_refused_and_bad_files_name_line_and_field() {
+        let dir = scratch_dir("rec-bad").unwrap();
+        let mut writer =
+            RecordingWriter::create(&dir, "bad", 2, 100.0, "fixed", "script", scene()).unwrap();
+        let mut nan = sample(0, 2);
+        nan.f_e[1] = f64::NAN;
+        let err = writer.push(&nan).unwrap_err().to_string();
+        assert!(err.contains("f_e_y"), "{err}");
+        writer.push(&sample(1, 2)).unwrap();
+        assert!(writer.push(&sample(1, 2)).is_err(), "time must increase");
+        assert!(writer.push(&sample(2, 3)).is_err(), "joint count");
+        let csv = writer.finish().unwrap();
+
+        let text = std::fs::read_to_string(&csv).unwrap();
+        let corrupt = text.replacen("0.5,0.5", "0.5,NaN", 1);
+        std::fs::write(&csv, corrupt).unwrap();
+        let err = load_recording(&csv).unwrap_err().to_string();
+        assert!(
+            err.contains("bad.csv: line 2, field 'qd1': value 'NaN' is not finite"),
+            "{err}"
+        );
+
+        std::fs::write(&csv, text.replacen(",zero-gravity", ",1,zero-gravity", 1)).unwrap();
+        let err = load_recording(&csv).unwrap_err().to_string();
+        assert!(err.contains("line 2: 24 fields, expected 23"), "{err}");
+
+        std::fs::write(&csv, &text).unwrap();
+        std::fs::write(csv.with_extension("json"), "{\"format_version\": 1,").unwrap();
+        let err = load_recording(&csv).unwrap_err().to_string();
+        assert!(err.contains("bad.json: sidecar: line 1"), "{err}");
+    }
+}
