@@ -1,1 +1,42 @@
 //! The robot: URDF model, kinematics, dynamics, controllers and the safety limiter.
+//!
+//! - [`model`]: loading a URDF into a serial [`Chain`] (tip selection, lumped branches,
+//!   mesh resolution, typed errors).
+//! - [`dynamics`]: FK, geometric Jacobian, RNEA, CRBA, forward dynamics (allocation-free).
+//! - [`sim`]: the 1 kHz headless arm simulation.
+//! - [`control`]: the controllers (`zero-gravity`, `fixed`, `learned`, `learned-avoid`)
+//!   and the narrow interfaces to the learning parts.
+//! - [`safety`]: the limiter every controller is wrapped in.
+
+pub mod control;
+pub mod dynamics;
+pub mod model;
+pub mod safety;
+pub mod sim;
+
+#[cfg(test)]
+mod tests;
+
+pub use control::{
+    CartesianGains, ConstantImpedance, ControlError, ControlInput, ControlOutput, Controller, ControllerKind,
+    FixedImpedance, Impedance, ImpedancePolicy, LearnedImpedance, LearnedParts, ReferenceModulation, ReferenceSource,
+    SphereModulation, StraightLineReference, ZeroGravity, build_controller, damping_from_stiffness,
+};
+pub use dynamics::{DynamicsError, Workspace};
+pub use model::{Chain, ChainJoint, JointKind, Payload, RigidInertia, RobotError, Shape, ShapeInstance};
+pub use safety::{
+    ClipEvent, ClipKind, ClipStats, SafeController, SafetyError, SafetyLimits, force_limit_from_demonstrations,
+    torque_limits_from_demonstrations,
+};
+pub use sim::{ArmSim, ArmState, ExternalWrench, Integrator};
+
+/// The shipped Panda-like URDF (`assets/robots/panda.urdf`), for tests and defaults.
+pub const PANDA_URDF: &str = include_str!("../../../assets/robots/panda.urdf");
+
+/// A comfortable Panda posture (rad): the franka_ros "ready" pose.
+pub const PANDA_READY: [f64; 7] = [0.0, -std::f64::consts::FRAC_PI_4, 0.0, -3.0 * std::f64::consts::FRAC_PI_4, 0.0, std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_4];
+
+/// The shipped Panda as a [`Chain`] (tip: `panda_hand_tcp`).
+pub fn panda() -> Chain {
+    Chain::from_urdf_str(PANDA_URDF, "panda.urdf", None, None).expect("the shipped panda.urdf loads")
+}

@@ -1,0 +1,603 @@
+//! Torque controllers behind one trait, switchable live: `zero-gravity` (gravity
+//! compensation), `fixed` (constant Cartesian impedance, franka_ros convention),
+//! `learned` (reference from the motion model, impedance from the encoder-decoder) and
+//! `learned-avoid` (the same, with the reference modulated around obstacles).
+//!
+//! The learning parts enter through two narrow traits, [`ReferenceSource`] and
+//! [`ImpedancePolicy`] (plus the [`ReferenceModulation`] hook), so the controllers are
+//! built and tested with stand-ins ([`StraightLineReference`], [`ConstantImpedance`],
+//! [`SphereModulation`]). No controller reaches the motors directly: they produce a
+//! [`ControlOutput`] that only [`super::safety::SafeController`] turns into torques.
+
+use std::fmt;
+use std::str::FromStr;
+
+use nalgebra::{DMatrix, Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
+
+use super::dynamics::{Workspace, orientation_error};
+use super::model::Chain;
+
+/// What a controller sees each tick.
+#[derive(Debug, Clone, Copy)]
+pub struct ControlInput<'a> {
+    /// Time since the start (s).
+    pub time_s: f64,
+    /// Control period (s); 1e-3 at 1 kHz.
+    pub dt_s: f64,
+    /// Joint positions and velocities, root to tip.
+    pub q: &'a [f64],
+    pub qd: &'a [f64],
+    /// Interaction force measured at the end effector (N, root frame), `f_e` of eq. (2).
+    pub f_ext_n: Vector3<f64>,
+}
+
+/// A controller's command, split so the safety limiter can act on the Cartesian part.
+/// Total joint torque = `tau_task + tau_rest`.
+#[derive(Debug, Clone)]
+pub struct ControlOutput {
+    /// `J_v^T f_c`: the joint torques of the translational control force (N m).
+    pub tau_task: Vec<f64>,
+    /// Everything else: gravity and Coriolis compensation, orientation hold, null-space
+    /// posture (N m).
+    pub tau_rest: Vec<f64>,
+    /// The translational control force `f_c` at the tip (N, root frame).
+    pub force_n: Vector3<f64>,
+    /// The reference position `x_r` used this tick (m), if any.
+    pub reference_m: Option<Vector3<f64>>,
+    /// The stiffness `K_p` used this tick (N/m), if any.
+    pub stiffness_n_per_m: Option<Matrix3<f64>>,
+}
+
+impl ControlOutput {
+    /// A zero command for `n` joints.
+    pub fn zeros(n: usize) -> Self {
+        Self {
+            tau_task: vec![0.0; n],
+            tau_rest: vec![0.0; n],
+            force_n: Vector3::zeros(),
+            reference_m: None,
+            stiffness_n_per_m: None,
+        }
+    }
+
+    fn clear(&mut self) {
+        self.tau_task.fill(0.0);
+        self.tau_rest.fill(0.0);
+        self.force_n = Vector3::zeros();
+        self.reference_m = None;
+        self.stiffness_n_per_m = None;
+    }
+}
+
+/// Errors a controller reports.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum ControlError {
+    #[error("controller '{controller}' expects {expected} joints, the chain has {got}")]
+    WrongDof {
+        controller: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("unknown controller '{0}' (choose zero-gravity, fixed, learned or learned-avoid)")]
+    UnknownController(String),
+    #[error("{0}")]
+    Policy(String),
+}
+
+/// One torque controller. Implementations write a [`ControlOutput`]; the safety limiter
+/// wraps every one of them.
+pub trait Controller: Send {
+    /// The CLI name (`zero-gravity`, `fixed`, ...).
+    fn name(&self) -> &'static str;
+    /// Called when the controller is (re)started at joint positions `q`, e.g. on a live
+    /// switch: targets are taken from the current pose.
+    fn reset(&mut self, chain: &Chain, q: &[f64]);
+    /// Computes the command for this tick. Must not allocate.
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError>;
+}
+
+/// The CLI names of the controllers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ControllerKind {
+    ZeroGravity,
+    Fixed,
+    Learned,
+    LearnedAvoid,
+}
+
+impl ControllerKind {
+    pub const ALL: [Self; 4] = [Self::ZeroGravity, Self::Fixed, Self::Learned, Self::LearnedAvoid];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::ZeroGravity => "zero-gravity",
+            Self::Fixed => "fixed",
+            Self::Learned => "learned",
+            Self::LearnedAvoid => "learned-avoid",
+        }
+    }
+}
+
+impl fmt::Display for ControllerKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for ControllerKind {
+    type Err = ControlError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| ControlError::UnknownController(s.to_owned()))
+    }
+}
+
+/// The learned motion model seen by the controller: the next reference `x_r` (m, root
+/// frame, 3-D) given the end-effector position and time.
+pub trait ReferenceSource: Send {
+    /// Restarts the reference from the end-effector position `x0`.
+    fn reset(&mut self, x0: &Vector3<f64>);
+    /// The reference for this tick; `dt_s` is the control period.
+    fn next_reference(&mut self, x: &Vector3<f64>, time_s: f64, dt_s: f64) -> Vector3<f64>;
+}
+
+/// The impedance the policy asks for this tick, eq. (2): `f_c = K_p (x_r - x) - K_v xd`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Impedance {
+    /// `K_p`, SPD (N/m).
+    pub stiffness_n_per_m: Matrix3<f64>,
+    /// `K_v`, SPD (N s/m).
+    pub damping_n_s_per_m: Matrix3<f64>,
+}
+
+impl Impedance {
+    /// The control force of eq. (2).
+    pub fn force(&self, x_r: &Vector3<f64>, x: &Vector3<f64>, xd: &Vector3<f64>) -> Vector3<f64> {
+        self.stiffness_n_per_m * (x_r - x) - self.damping_n_s_per_m * xd
+    }
+}
+
+/// The learned impedance (the encoder-decoder) seen by the controller.
+pub trait ImpedancePolicy: Send {
+    /// `K_p`, `K_v` given the reference, position, velocity and interaction force.
+    fn impedance(
+        &mut self,
+        x_r: &Vector3<f64>,
+        x: &Vector3<f64>,
+        xd: &Vector3<f64>,
+        f_e: &Vector3<f64>,
+    ) -> Impedance;
+}
+
+/// The obstacle hook of `learned-avoid`: modulates the nominal reference.
+pub trait ReferenceModulation: Send {
+    fn modulate(&mut self, x_r: &Vector3<f64>, x: &Vector3<f64>) -> Vector3<f64>;
+}
+
+/// Damping from stiffness, `K_v = factor * sqrtm(K_p)` (METHOD.md sec. 1; factor 2 is
+/// the franka_ros `D = 2 sqrt(K)`, critical damping of a unit mass). Allocation-free.
+pub fn damping_from_stiffness(stiffness: &Matrix3<f64>, factor: f64) -> Matrix3<f64> {
+    let eig = nalgebra::SymmetricEigen::new(*stiffness);
+    let sqrt = eig.eigenvalues.map(|l| l.max(0.0).sqrt());
+    eig.eigenvectors * Matrix3::from_diagonal(&sqrt) * eig.eigenvectors.transpose() * factor
+}
+
+/// Stand-in motion model: the reference moves on a straight line from the start to
+/// `goal` at `speed_m_per_s`, then stays at the goal.
+#[derive(Debug, Clone)]
+pub struct StraightLineReference {
+    pub goal: Vector3<f64>,
+    pub speed_m_per_s: f64,
+    current: Vector3<f64>,
+}
+
+impl StraightLineReference {
+    pub fn new(goal: Vector3<f64>, speed_m_per_s: f64) -> Self {
+        Self {
+            goal,
+            speed_m_per_s,
+            current: goal,
+        }
+    }
+}
+
+impl ReferenceSource for StraightLineReference {
+    fn reset(&mut self, x0: &Vector3<f64>) {
+        self.current = *x0;
+    }
+    fn next_reference(&mut self, _x: &Vector3<f64>, _time_s: f64, dt_s: f64) -> Vector3<f64> {
+        let to_goal = self.goal - self.current;
+        let step = self.speed_m_per_s * dt_s;
+        let d = to_goal.norm();
+        self.current = if d <= step { self.goal } else { self.current + to_goal * (step / d) };
+        self.current
+    }
+}
+
+/// Stand-in impedance policy: a constant stiffness with `K_v = factor sqrtm(K_p)`.
+#[derive(Debug, Clone, Copy)]
+pub struct ConstantImpedance(pub Impedance);
+
+impl ConstantImpedance {
+    pub fn new(stiffness_n_per_m: Matrix3<f64>, damping_factor: f64) -> Self {
+        Self(Impedance {
+            stiffness_n_per_m,
+            damping_n_s_per_m: damping_from_stiffness(&stiffness_n_per_m, damping_factor),
+        })
+    }
+}
+
+impl ImpedancePolicy for ConstantImpedance {
+    fn impedance(&mut self, _: &Vector3<f64>, _: &Vector3<f64>, _: &Vector3<f64>, _: &Vector3<f64>) -> Impedance {
+        self.0
+    }
+}
+
+/// Stand-in modulation: a reference entering a sphere (a safety boundary of radius
+/// `radius_m` around `centre`) slides over its surface instead. The along-path
+/// coordinate is kept and the reference is lifted to the surface on one side (chosen
+/// where it enters, kept until it leaves), so the modulated reference is continuous.
+#[derive(Debug, Clone, Copy)]
+pub struct SphereModulation {
+    pub centre: Vector3<f64>,
+    pub radius_m: f64,
+    previous: Option<Vector3<f64>>,
+    side: Option<Vector3<f64>>,
+}
+
+impl SphereModulation {
+    pub fn new(centre: Vector3<f64>, radius_m: f64) -> Self {
+        Self {
+            centre,
+            radius_m,
+            previous: None,
+            side: None,
+        }
+    }
+}
+
+impl ReferenceModulation for SphereModulation {
+    fn modulate(&mut self, x_r: &Vector3<f64>, x: &Vector3<f64>) -> Vector3<f64> {
+        let previous = self.previous.replace(*x_r).unwrap_or(*x);
+        let d = x_r - self.centre;
+        if d.norm() >= self.radius_m {
+            self.side = None;
+            return *x_r;
+        }
+        // Direction of travel of the nominal reference (or towards it from x).
+        let travel = x_r - previous;
+        let travel = if travel.norm() > 1e-12 { travel } else { x_r - x };
+        let m = travel.try_normalize(1e-12).unwrap_or_else(Vector3::x);
+        let along = d.dot(&m);
+        let side = *self.side.get_or_insert_with(|| {
+            let perp = d - m * along;
+            perp.try_normalize(1e-9).unwrap_or_else(|| {
+                // Through the centre: any direction normal to the travel, preferring up.
+                let up = Vector3::z() - m * m.z;
+                up.try_normalize(1e-6).unwrap_or_else(|| m.cross(&Vector3::x()).normalize())
+            })
+        });
+        let lift = (self.radius_m * self.radius_m - along * along).max(0.0).sqrt();
+        self.centre + m * along + side * lift
+    }
+}
+
+/// Gains shared by the Cartesian controllers (franka_ros example defaults, FACTS.md).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CartesianGains {
+    /// Translational stiffness of `fixed` (N/m), per axis.
+    pub translational_n_per_m: f64,
+    /// Rotational stiffness (N m/rad), per axis; also the orientation hold of `learned`.
+    pub rotational_nm_per_rad: f64,
+    /// Null-space posture stiffness (N m/rad); damping `2 sqrt(k)`.
+    pub nullspace_nm_per_rad: f64,
+    /// Damped-least-squares regulariser of the null-space projector (`J J^T + l^2 I`).
+    pub pinv_damping: f64,
+}
+
+impl Default for CartesianGains {
+    fn default() -> Self {
+        Self {
+            translational_n_per_m: 200.0,
+            rotational_nm_per_rad: 10.0,
+            nullspace_nm_per_rad: 10.0,
+            pinv_damping: 1e-3,
+        }
+    }
+}
+
+/// Kinematic quantities every Cartesian controller needs, with preallocated buffers.
+#[derive(Debug, Clone)]
+struct CartesianState {
+    ws: Workspace,
+    jac: DMatrix<f64>,
+    bias: Vec<f64>,
+    posture_error: Vec<f64>,
+    zeros: Vec<f64>,
+    /// Tip position (m), orientation, linear and angular velocity.
+    x: Vector3<f64>,
+    rot: UnitQuaternion<f64>,
+    xd: Vector3<f64>,
+    omega: Vector3<f64>,
+}
+
+impl CartesianState {
+    fn new(chain: &Chain) -> Self {
+        let n = chain.dof();
+        Self {
+            ws: chain.workspace(),
+            jac: DMatrix::zeros(6, n),
+            bias: vec![0.0; n],
+            posture_error: vec![0.0; n],
+            zeros: vec![0.0; n],
+            x: Vector3::zeros(),
+            rot: UnitQuaternion::identity(),
+            xd: Vector3::zeros(),
+            omega: Vector3::zeros(),
+        }
+    }
+
+    /// Tip pose, Jacobian, tip twist and the bias torques `C qd + g` at the input state.
+    fn update(&mut self, chain: &Chain, input: &ControlInput, coriolis: bool) {
+        let tip = chain.jacobian(input.q, &mut self.ws, &mut self.jac);
+        self.x = tip.translation.vector;
+        self.rot = tip.rotation;
+        let mut twist = Vector6::zeros();
+        for (i, &v) in input.qd.iter().enumerate() {
+            for r in 0..6 {
+                twist[r] += self.jac[(r, i)] * v;
+            }
+        }
+        self.xd = twist.fixed_rows::<3>(0).into_owned();
+        self.omega = twist.fixed_rows::<3>(3).into_owned();
+        // Kinematics in `ws` are at q already.
+        let qd = if coriolis { input.qd } else { &self.zeros };
+        chain.rnea_after_kinematics(qd, &self.zeros, true, &mut self.ws, &mut self.bias);
+    }
+
+    /// Adds `J_v^T f` to `tau`.
+    fn add_jt_force(&self, f: &Vector3<f64>, tau: &mut [f64]) {
+        for (i, t) in tau.iter_mut().enumerate() {
+            *t += self.jac[(0, i)] * f.x + self.jac[(1, i)] * f.y + self.jac[(2, i)] * f.z;
+        }
+    }
+
+    /// Adds `J_w^T m` to `tau`.
+    fn add_jt_moment(&self, m: &Vector3<f64>, tau: &mut [f64]) {
+        for (i, t) in tau.iter_mut().enumerate() {
+            *t += self.jac[(3, i)] * m.x + self.jac[(4, i)] * m.y + self.jac[(5, i)] * m.z;
+        }
+    }
+
+    /// Adds the null-space posture torque
+    /// `(I - J^T (J J^T + l^2 I)^-1 J) (k (q_0 - q) - 2 sqrt(k) qd)` (franka_ros).
+    fn add_nullspace(&mut self, gains: &CartesianGains, q0: &[f64], input: &ControlInput, tau: &mut [f64]) {
+        let k = gains.nullspace_nm_per_rad;
+        let d = 2.0 * k.sqrt();
+        let n = tau.len();
+        let mut y = Vector6::zeros();
+        for i in 0..n {
+            let t0 = k * (q0[i] - input.q[i]) - d * input.qd[i];
+            self.posture_error[i] = t0;
+            for r in 0..6 {
+                y[r] += self.jac[(r, i)] * t0;
+            }
+        }
+        let mut jjt = Matrix6::identity() * (gains.pinv_damping * gains.pinv_damping);
+        for a in 0..6 {
+            for b in a..6 {
+                let mut s = 0.0;
+                for i in 0..n {
+                    s += self.jac[(a, i)] * self.jac[(b, i)];
+                }
+                jjt[(a, b)] += s;
+                if a != b {
+                    jjt[(b, a)] += s;
+                }
+            }
+        }
+        let z = jjt.cholesky().map_or(Vector6::zeros(), |c| c.solve(&y));
+        for (i, t) in tau.iter_mut().enumerate() {
+            let mut jtz = 0.0;
+            for r in 0..6 {
+                jtz += self.jac[(r, i)] * z[r];
+            }
+            *t += self.posture_error[i] - jtz;
+        }
+    }
+}
+
+/// `zero-gravity`: gravity compensation only, `tau = g(q)`. The arm floats and is
+/// guided by hand; demonstrations are recorded in this mode.
+#[derive(Debug, Clone)]
+pub struct ZeroGravity {
+    ws: Workspace,
+    zeros: Vec<f64>,
+}
+
+impl ZeroGravity {
+    pub fn new(chain: &Chain) -> Self {
+        Self {
+            ws: chain.workspace(),
+            zeros: vec![0.0; chain.dof()],
+        }
+    }
+}
+
+impl Controller for ZeroGravity {
+    fn name(&self) -> &'static str {
+        ControllerKind::ZeroGravity.name()
+    }
+    fn reset(&mut self, _chain: &Chain, _q: &[f64]) {}
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
+        out.clear();
+        chain.rnea(input.q, &self.zeros, &self.zeros, true, &mut self.ws, &mut out.tau_rest);
+        Ok(())
+    }
+}
+
+/// `fixed`: constant Cartesian impedance around the pose at reset, franka_ros
+/// `cartesian_impedance_example_controller`:
+/// `tau = J^T (-K e - D J qd) + null-space + C qd + g`, `D = 2 sqrt(K)`.
+#[derive(Debug, Clone)]
+pub struct FixedImpedance {
+    pub gains: CartesianGains,
+    /// Equilibrium position (m) and orientation, root frame.
+    pub target_position: Vector3<f64>,
+    pub target_orientation: UnitQuaternion<f64>,
+    q_nullspace: Vec<f64>,
+    cart: CartesianState,
+}
+
+impl FixedImpedance {
+    pub fn new(chain: &Chain, gains: CartesianGains) -> Self {
+        Self {
+            gains,
+            target_position: Vector3::zeros(),
+            target_orientation: UnitQuaternion::identity(),
+            q_nullspace: vec![0.0; chain.dof()],
+            cart: CartesianState::new(chain),
+        }
+    }
+}
+
+impl Controller for FixedImpedance {
+    fn name(&self) -> &'static str {
+        ControllerKind::Fixed.name()
+    }
+    fn reset(&mut self, chain: &Chain, q: &[f64]) {
+        let tip = chain.kinematics(q, &mut self.cart.ws);
+        self.target_position = tip.translation.vector;
+        self.target_orientation = tip.rotation;
+        self.q_nullspace.copy_from_slice(q);
+    }
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
+        out.clear();
+        let c = &mut self.cart;
+        c.update(chain, input, true);
+        let (k, kr) = (self.gains.translational_n_per_m, self.gains.rotational_nm_per_rad);
+        let force = (self.target_position - c.x) * k - c.xd * (2.0 * k.sqrt());
+        let moment = orientation_error(&self.target_orientation, &c.rot) * kr - c.omega * (2.0 * kr.sqrt());
+        c.add_jt_force(&force, &mut out.tau_task);
+        c.add_jt_moment(&moment, &mut out.tau_rest);
+        c.add_nullspace(&self.gains, &self.q_nullspace, input, &mut out.tau_rest);
+        for (t, b) in out.tau_rest.iter_mut().zip(&c.bias) {
+            *t += b;
+        }
+        out.force_n = force;
+        out.reference_m = Some(self.target_position);
+        out.stiffness_n_per_m = Some(Matrix3::identity() * k);
+        Ok(())
+    }
+}
+
+/// `learned` and `learned-avoid`: `x_r` from the motion model (modulated around
+/// obstacles in `learned-avoid`), `K_p, K_v` from the impedance policy, eq. (2):
+/// `tau = J_v^T f_c + J_w^T (orientation hold) + null-space + C qd + g`.
+/// The orientation hold (rotational stiffness of [`CartesianGains`]) is our addition:
+/// the paper controls the 3-D position only, and a free wrist would flop.
+pub struct LearnedImpedance {
+    pub gains: CartesianGains,
+    pub reference: Box<dyn ReferenceSource>,
+    pub policy: Box<dyn ImpedancePolicy>,
+    /// `Some` for `learned-avoid`.
+    pub modulation: Option<Box<dyn ReferenceModulation>>,
+    target_orientation: UnitQuaternion<f64>,
+    q_nullspace: Vec<f64>,
+    cart: CartesianState,
+}
+
+impl LearnedImpedance {
+    pub fn new(
+        chain: &Chain,
+        gains: CartesianGains,
+        reference: Box<dyn ReferenceSource>,
+        policy: Box<dyn ImpedancePolicy>,
+        modulation: Option<Box<dyn ReferenceModulation>>,
+    ) -> Self {
+        Self {
+            gains,
+            reference,
+            policy,
+            modulation,
+            target_orientation: UnitQuaternion::identity(),
+            q_nullspace: vec![0.0; chain.dof()],
+            cart: CartesianState::new(chain),
+        }
+    }
+}
+
+impl Controller for LearnedImpedance {
+    fn name(&self) -> &'static str {
+        if self.modulation.is_some() {
+            ControllerKind::LearnedAvoid.name()
+        } else {
+            ControllerKind::Learned.name()
+        }
+    }
+    fn reset(&mut self, chain: &Chain, q: &[f64]) {
+        let tip = chain.kinematics(q, &mut self.cart.ws);
+        self.target_orientation = tip.rotation;
+        self.q_nullspace.copy_from_slice(q);
+        self.reference.reset(&tip.translation.vector);
+    }
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
+        out.clear();
+        let c = &mut self.cart;
+        c.update(chain, input, true);
+        let mut x_r = self.reference.next_reference(&c.x, input.time_s, input.dt_s);
+        if let Some(m) = self.modulation.as_mut() {
+            x_r = m.modulate(&x_r, &c.x);
+        }
+        let imp = self.policy.impedance(&x_r, &c.x, &c.xd, &input.f_ext_n);
+        let force = imp.force(&x_r, &c.x, &c.xd);
+        let kr = self.gains.rotational_nm_per_rad;
+        let moment = orientation_error(&self.target_orientation, &c.rot) * kr - c.omega * (2.0 * kr.sqrt());
+        c.add_jt_force(&force, &mut out.tau_task);
+        c.add_jt_moment(&moment, &mut out.tau_rest);
+        c.add_nullspace(&self.gains, &self.q_nullspace, input, &mut out.tau_rest);
+        for (t, b) in out.tau_rest.iter_mut().zip(&c.bias) {
+            *t += b;
+        }
+        out.force_n = force;
+        out.reference_m = Some(x_r);
+        out.stiffness_n_per_m = Some(imp.stiffness_n_per_m);
+        Ok(())
+    }
+}
+
+/// The learning parts a `learned` / `learned-avoid` controller needs.
+pub struct LearnedParts {
+    pub reference: Box<dyn ReferenceSource>,
+    pub policy: Box<dyn ImpedancePolicy>,
+    /// Used by `learned-avoid` only.
+    pub modulation: Option<Box<dyn ReferenceModulation>>,
+}
+
+/// Builds a controller by kind; `learned` and `learned-avoid` take `parts` (a
+/// `learned-avoid` without a modulation gets none, i.e. behaves as `learned`).
+pub fn build_controller(
+    kind: ControllerKind,
+    chain: &Chain,
+    gains: CartesianGains,
+    parts: Option<LearnedParts>,
+) -> Result<Box<dyn Controller>, ControlError> {
+    Ok(match kind {
+        ControllerKind::ZeroGravity => Box::new(ZeroGravity::new(chain)),
+        ControllerKind::Fixed => Box::new(FixedImpedance::new(chain, gains)),
+        ControllerKind::Learned | ControllerKind::LearnedAvoid => {
+            let parts = parts.ok_or_else(|| {
+                ControlError::Policy(format!("controller '{kind}' needs a reference source and an impedance policy"))
+            })?;
+            let modulation = if kind == ControllerKind::LearnedAvoid {
+                parts.modulation
+            } else {
+                None
+            };
+            Box::new(LearnedImpedance::new(chain, gains, parts.reference, parts.policy, modulation))
+        }
+    })
+}

@@ -1,0 +1,689 @@
+//! Checks of the robot model against independent computations: finite differences of
+//! the kinematics and of the kinetic and potential energy, RNEA against CRBA, energy
+//! conservation, closed-loop behaviour of the controllers, and the limiter's clips.
+
+use nalgebra::{DMatrix, Matrix3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng, rngs::StdRng};
+
+use super::*;
+
+const FIXTURE: &str = include_str!("../../../assets/robots/test_arm.urdf");
+
+fn fixture() -> Chain {
+    Chain::from_urdf_str(FIXTURE, "test_arm.urdf", None, None).unwrap()
+}
+
+/// Random joint positions inside the limits (or +-pi for unlimited joints).
+fn random_q(chain: &Chain, rng: &mut StdRng) -> Vec<f64> {
+    chain
+        .joints
+        .iter()
+        .map(|j| {
+            let (lo, hi) = if j.lower.is_finite() { (j.lower, j.upper) } else { (-3.0, 3.0) };
+            rng.random_range(lo..hi)
+        })
+        .collect()
+}
+
+fn random_vec(n: usize, scale: f64, rng: &mut StdRng) -> Vec<f64> {
+    (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+}
+
+/// max |a - b| / max(max |b|, floor).
+fn rel_err(a: &[f64], b: &[f64], floor: f64) -> f64 {
+    let scale = b.iter().fold(floor, |m, v| m.max(v.abs()));
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max) / scale
+}
+
+fn chains() -> Vec<Chain> {
+    let mut with_payload = panda();
+    with_payload
+        .set_payload(Some(Payload::solid_box(
+            1.3,
+            Vector3::new(0.1, 0.06, 0.2),
+            Vector3::new(0.01, -0.02, 0.05),
+        )))
+        .unwrap();
+    vec![panda(), fixture(), with_payload]
+}
+
+#[test]
+fn panda_loads_with_the_published_kinematics() {
+    let chain = panda();
+    assert_eq!(chain.dof(), 7);
+    assert_eq!(chain.root_link, "panda_link0");
+    assert_eq!(chain.tip_link, "panda_hand_tcp", "the TCP beats the fingers as the default tip");
+    // Moving mass: links 1..7 (Gaz et al.) plus the 0.73 kg hand with its fingers.
+    let expected = 4.970684 + 0.646926 + 3.228604 + 3.587895 + 1.225946 + 1.666555 + 0.735522 + 0.73;
+    assert!((chain.moving_mass() - expected).abs() < 1e-9, "{}", chain.moving_mass());
+    assert!((chain.base_mass - 0.629769).abs() < 1e-9);
+    let efforts: Vec<f64> = chain.joints.iter().map(|j| j.effort_limit).collect();
+    assert_eq!(efforts, [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]);
+    assert_eq!(chain.joints[3].upper, -0.0698);
+    // At q = 0 the flange is at (a7, 0, d1 + d3 + d5 - d_flange) and points down; the
+    // TCP is 0.1034 m further down.
+    let mut ws = chain.workspace();
+    let tip = chain.kinematics(&[0.0; 7], &mut ws);
+    let expected_tip = Vector3::new(0.088, 0.0, 0.333 + 0.316 + 0.384 - 0.107 - 0.1034);
+    assert!((tip.translation.vector - expected_tip).norm() < 1e-12, "{tip}");
+    let z = tip.rotation * Vector3::z();
+    assert!((z + Vector3::z()).norm() < 1e-12);
+    // Hand rotated -pi/4 about the flange z (which points down): x of the hand.
+    let x = tip.rotation * Vector3::x();
+    let s = std::f64::consts::FRAC_1_SQRT_2;
+    assert!((x - Vector3::new(s, s, 0.0)).norm() < 1e-9, "{x}");
+    assert!(chain.warnings.is_empty(), "{:?}", chain.warnings);
+}
+
+#[test]
+fn fixture_chain_has_the_prismatic_joint_and_lumps_the_finger() {
+    let chain = fixture();
+    assert_eq!(chain.tip_link, "tcp");
+    let names: Vec<&str> = chain.joint_names().collect();
+    assert_eq!(names, ["turn", "lift", "shoulder", "wrist_roll"]);
+    assert_eq!(chain.joints[1].kind, JointKind::Prismatic);
+    assert!(chain.joints[3].lower.is_infinite(), "continuous joint");
+    // The wrist body holds the wrist, the tool (fixed) and the finger (off-chain, at 0).
+    assert!((chain.bodies[3].mass - (0.6 + 0.3 + 0.05)).abs() < 1e-12);
+    assert!(
+        chain.warnings.iter().any(|w| w.contains("turntable.stl")),
+        "{:?}",
+        chain.warnings
+    );
+    let turntable = chain.links.iter().find(|l| l.name == "turntable").unwrap();
+    assert!(matches!(turntable.visuals[0].shape, Shape::Box { .. }), "fallback primitive");
+    // Picking the finger as the tip adds the finger joint.
+    let finger = Chain::from_urdf_str(FIXTURE, "test_arm.urdf", None, Some("finger")).unwrap();
+    assert_eq!(finger.dof(), 5);
+    assert_eq!(finger.joints[4].name, "finger_joint");
+}
+
+#[test]
+fn package_mesh_paths_resolve_when_the_file_exists() {
+    let dir = std::env::temp_dir().join(format!("robot-mesh-{}", std::process::id()));
+    let meshes = dir.join("test_arm").join("meshes");
+    std::fs::create_dir_all(&meshes).unwrap();
+    std::fs::write(meshes.join("turntable.stl"), b"solid x\nendsolid x\n").unwrap();
+    let urdf_dir = dir.join("test_arm").join("urdf");
+    std::fs::create_dir_all(&urdf_dir).unwrap();
+    let chain = Chain::from_urdf_str(FIXTURE, "test_arm.urdf", Some(&urdf_dir), None).unwrap();
+    let turntable = chain.links.iter().find(|l| l.name == "turntable").unwrap();
+    match &turntable.visuals[0].shape {
+        Shape::Mesh { path, .. } => assert!(path.ends_with("meshes/turntable.stl")),
+        other => panic!("expected the resolved mesh, got {other:?}"),
+    }
+    assert!(!chain.warnings.iter().any(|w| w.contains("turntable.stl")));
+    let relative = FIXTURE.replace("package://test_arm/meshes/turntable.stl", "../meshes/turntable.stl");
+    let chain = Chain::from_urdf_str(&relative, "rel.urdf", Some(&urdf_dir), None).unwrap();
+    let turntable = chain.links.iter().find(|l| l.name == "turntable").unwrap();
+    assert!(matches!(turntable.visuals[0].shape, Shape::Mesh { .. }));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn load_err(text: &str) -> RobotError {
+    Chain::from_urdf_str(text, "bad.urdf", None, None).unwrap_err()
+}
+
+const TWO_LINKS: &str = r#"<robot name="r">
+  <link name="a"><inertial><mass value="1"/><inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/></inertial></link>
+  <link name="b"><inertial><mass value="MASS"/><inertia ixx="IXX" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/></inertial></link>
+  <joint name="j" type="revolute"><parent link="a"/><child link="CHILD"/><axis xyz="0 0 1"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+</robot>"#;
+
+fn two_links(mass: &str, ixx: &str, child: &str) -> String {
+    TWO_LINKS.replace("MASS", mass).replace("IXX", ixx).replace("CHILD", child)
+}
+
+#[test]
+fn bad_urdfs_give_errors_naming_the_element() {
+    assert!(Chain::from_urdf_str(&two_links("1", "0.1", "b"), "ok", None, None).is_ok());
+    let e = load_err("this is not xml");
+    assert!(matches!(e, RobotError::NotXml { .. }), "{e}");
+    let e = load_err("<robot name='r'><link name='a'></robot>");
+    assert!(matches!(e, RobotError::NotXml { .. } | RobotError::Parse { .. }), "{e}");
+    let e = load_err(&two_links("1", "0.1", "nowhere"));
+    assert!(
+        matches!(&e, RobotError::MissingLink { joint, link, role: "child" } if joint == "j" && link == "nowhere"),
+        "{e}"
+    );
+    let no_parent = two_links("1", "0.1", "b").replace(r#"<parent link="a"/>"#, "");
+    let e = load_err(&no_parent);
+    assert!(matches!(&e, RobotError::JointWithoutParent { joint, .. } if joint == "j"), "{e}");
+    let e = load_err(&two_links("NaN", "0.1", "b"));
+    assert!(matches!(&e, RobotError::BadNumber { element, .. } if element.contains("link 'b'")), "{e}");
+    let e = load_err(&two_links("-1", "0.1", "b"));
+    assert!(matches!(&e, RobotError::BadNumber { element, .. } if element.contains("<mass>")), "{e}");
+    let e = load_err(&two_links("1", "-0.1", "b"));
+    assert!(matches!(&e, RobotError::BadNumber { element, .. } if element.contains("<inertia>")), "{e}");
+    // Triangle inequality: ixx = 0.5 > iyy + izz = 0.2.
+    let e = load_err(&two_links("1", "0.5", "b"));
+    assert!(matches!(&e, RobotError::BadNumber { reason, .. } if reason.contains("triangle")), "{e}");
+    // A loop: a -> b -> a.
+    let looped = two_links("1", "0.1", "b").replace(
+        "</robot>",
+        r#"<joint name="back" type="fixed"><parent link="b"/><child link="a"/></joint></robot>"#,
+    );
+    let e = load_err(&looped);
+    assert!(matches!(e, RobotError::Cycle { .. } | RobotError::ClosedLoop { .. }), "{e}");
+    // A link with two parents.
+    let two_parents = two_links("1", "0.1", "b").replace(
+        "</robot>",
+        r#"<link name="c"/><joint name="k" type="fixed"><parent link="c"/><child link="b"/></joint></robot>"#,
+    );
+    let e = load_err(&two_parents);
+    assert!(matches!(&e, RobotError::ClosedLoop { link, .. } if link == "b"), "{e}");
+    let e = Chain::from_urdf_str(&two_links("1", "0.1", "b"), "x", None, Some("zz")).unwrap_err();
+    assert!(matches!(e, RobotError::UnknownTip { .. }), "{e}");
+    let e = load_err(&two_links("1", "0.1", "b").replace(r#"lower="-1""#, r#"lower="2""#));
+    assert!(matches!(e, RobotError::BadNumber { .. }), "{e}");
+    let e = Chain::from_urdf_file(std::path::Path::new("/nonexistent/robot.urdf"), None).unwrap_err();
+    assert!(matches!(e, RobotError::Io { .. }) && e.to_string().contains("/nonexistent/robot.urdf"));
+}
+
+#[test]
+fn jacobian_matches_finite_differences_of_forward_kinematics() {
+    let mut rng = StdRng::seed_from_u64(1);
+    for chain in chains() {
+        let n = chain.dof();
+        let mut ws = chain.workspace();
+        let mut jac = DMatrix::zeros(6, n);
+        for _ in 0..5 {
+            let q = random_q(&chain, &mut rng);
+            chain.jacobian(&q, &mut ws, &mut jac);
+            let h = 1e-6;
+            let mut fd = DMatrix::zeros(6, n);
+            for i in 0..n {
+                let (mut qp, mut qm) = (q.clone(), q.clone());
+                qp[i] += h;
+                qm[i] -= h;
+                let tp = chain.kinematics(&qp, &mut ws);
+                let tm = chain.kinematics(&qm, &mut ws);
+                let lin = (tp.translation.vector - tm.translation.vector) / (2.0 * h);
+                let ang = (tp.rotation * tm.rotation.inverse()).scaled_axis() / (2.0 * h);
+                for r in 0..3 {
+                    fd[(r, i)] = lin[r];
+                    fd[(r + 3, i)] = ang[r];
+                }
+            }
+            let err = rel_err(jac.as_slice(), fd.as_slice(), 1.0);
+            assert!(err < 1e-6, "{}: jacobian vs FD {err:e}", chain.name);
+        }
+    }
+}
+
+#[test]
+fn crba_mass_matrix_matches_rnea_columns_and_is_spd() {
+    let mut rng = StdRng::seed_from_u64(2);
+    for chain in chains() {
+        let n = chain.dof();
+        let mut ws = chain.workspace();
+        let mut m = DMatrix::zeros(n, n);
+        let mut col = vec![0.0; n];
+        for _ in 0..5 {
+            let q = random_q(&chain, &mut rng);
+            chain.mass_matrix(&q, &mut ws, &mut m);
+            let mut from_rnea = DMatrix::zeros(n, n);
+            for j in 0..n {
+                let mut e = vec![0.0; n];
+                e[j] = 1.0;
+                chain.rnea(&q, &vec![0.0; n], &e, false, &mut ws, &mut col);
+                from_rnea.column_mut(j).copy_from_slice(&col);
+            }
+            let err = rel_err(m.as_slice(), from_rnea.as_slice(), 1e-3);
+            assert!(err < 1e-9, "{}: CRBA vs RNEA {err:e}", chain.name);
+            assert!((m.clone() - m.transpose()).abs().max() < 1e-14);
+            assert!(m.clone().cholesky().is_some(), "M(q) positive definite");
+        }
+    }
+}
+
+#[test]
+fn coriolis_matches_christoffel_symbols_of_the_mass_matrix() {
+    let mut rng = StdRng::seed_from_u64(3);
+    for chain in chains() {
+        let n = chain.dof();
+        let mut ws = chain.workspace();
+        for _ in 0..3 {
+            let q = random_q(&chain, &mut rng);
+            let qd = random_vec(n, 1.5, &mut rng);
+            // dM/dq_k by central differences.
+            let h = 1e-5;
+            let dm: Vec<DMatrix<f64>> = (0..n)
+                .map(|k| {
+                    let (mut qp, mut qm) = (q.clone(), q.clone());
+                    qp[k] += h;
+                    qm[k] -= h;
+                    let (mut mp, mut mm) = (DMatrix::zeros(n, n), DMatrix::zeros(n, n));
+                    chain.mass_matrix(&qp, &mut ws, &mut mp);
+                    chain.mass_matrix(&qm, &mut ws, &mut mm);
+                    (mp - mm) / (2.0 * h)
+                })
+                .collect();
+            // c_i = sum_jk Gamma_ijk qd_j qd_k, Gamma_ijk = (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) / 2.
+            let mut expected = vec![0.0; n];
+            for (i, e) in expected.iter_mut().enumerate() {
+                for j in 0..n {
+                    for k in 0..n {
+                        let gamma = 0.5 * (dm[k][(i, j)] + dm[j][(i, k)] - dm[i][(j, k)]);
+                        *e += gamma * qd[j] * qd[k];
+                    }
+                }
+            }
+            let mut c = vec![0.0; n];
+            chain.coriolis_torques(&q, &qd, &mut ws, &mut c);
+            let err = rel_err(&c, &expected, 1e-2);
+            assert!(err < 1e-6, "{}: Coriolis vs Christoffel {err:e}\n{c:?}\n{expected:?}", chain.name);
+        }
+    }
+}
+
+#[test]
+fn gravity_torques_match_finite_differences_of_potential_energy() {
+    let mut rng = StdRng::seed_from_u64(4);
+    for chain in chains() {
+        let n = chain.dof();
+        let mut ws = chain.workspace();
+        for _ in 0..5 {
+            let q = random_q(&chain, &mut rng);
+            let mut g = vec![0.0; n];
+            chain.gravity_torques(&q, &mut ws, &mut g);
+            let h = 1e-6;
+            let fd: Vec<f64> = (0..n)
+                .map(|i| {
+                    let (mut qp, mut qm) = (q.clone(), q.clone());
+                    qp[i] += h;
+                    qm[i] -= h;
+                    (chain.potential_energy(&qp, &mut ws) - chain.potential_energy(&qm, &mut ws)) / (2.0 * h)
+                })
+                .collect();
+            let err = rel_err(&g, &fd, 1e-2);
+            assert!(err < 1e-6, "{}: g vs dU/dq {err:e}", chain.name);
+        }
+    }
+}
+
+#[test]
+fn kinetic_energy_from_body_velocities_matches_the_mass_matrix() {
+    let mut rng = StdRng::seed_from_u64(5);
+    for chain in chains() {
+        let n = chain.dof();
+        let mut ws = chain.workspace();
+        let mut m = DMatrix::zeros(n, n);
+        let q = random_q(&chain, &mut rng);
+        let qd = random_vec(n, 2.0, &mut rng);
+        chain.mass_matrix(&q, &mut ws, &mut m);
+        let v = nalgebra::DVector::from_column_slice(&qd);
+        let from_m = 0.5 * (v.transpose() * &m * &v)[0];
+        let direct = chain.kinetic_energy(&q, &qd, &mut ws);
+        assert!((from_m - direct).abs() <= 1e-10 * direct.abs().max(1.0), "{from_m} vs {direct}");
+    }
+}
+
+#[test]
+fn forward_dynamics_inverts_inverse_dynamics() {
+    let mut rng = StdRng::seed_from_u64(6);
+    for chain in chains() {
+        let n = chain.dof();
+        let mut ws = chain.workspace();
+        let mut m = DMatrix::zeros(n, n);
+        let q = random_q(&chain, &mut rng);
+        let qd = random_vec(n, 1.0, &mut rng);
+        let tau = random_vec(n, 5.0, &mut rng);
+        let mut qdd = vec![0.0; n];
+        chain.forward_dynamics(&q, &qd, &tau, &mut ws, &mut m, &mut qdd).unwrap();
+        let mut back = vec![0.0; n];
+        chain.rnea(&q, &qd, &qdd, true, &mut ws, &mut back);
+        for i in 0..n {
+            back[i] += chain.joints[i].damping * qd[i];
+        }
+        assert!(rel_err(&back, &tau, 1.0) < 1e-9, "{back:?} vs {tau:?}");
+    }
+}
+
+#[test]
+fn payload_adds_its_weight_through_the_jacobian() {
+    let chain = panda();
+    let mut loaded = panda();
+    let mass = 2.0;
+    loaded
+        .set_payload(Some(Payload {
+            mass,
+            com: Vector3::zeros(),
+            inertia: Matrix3::zeros(),
+        }))
+        .unwrap();
+    let q = PANDA_READY;
+    let mut ws = chain.workspace();
+    let (mut g0, mut g1) = (vec![0.0; 7], vec![0.0; 7]);
+    chain.gravity_torques(&q, &mut ws, &mut g0);
+    loaded.gravity_torques(&q, &mut ws, &mut g1);
+    let mut jac = DMatrix::zeros(6, 7);
+    chain.jacobian(&q, &mut ws, &mut jac);
+    // A point mass at the TCP: delta g = J_v^T (0, 0, m g).
+    for i in 0..7 {
+        let expected = jac[(2, i)] * mass * model::STANDARD_GRAVITY;
+        assert!((g1[i] - g0[i] - expected).abs() < 1e-9, "joint {i}");
+    }
+    assert!((loaded.moving_mass() - chain.moving_mass() - mass).abs() < 1e-12);
+    loaded.set_payload(None).unwrap();
+    assert_eq!(loaded.bodies, chain.bodies);
+}
+
+#[test]
+fn energy_is_conserved_without_damping_or_torque() {
+    for mut chain in [panda(), fixture()] {
+        for j in &mut chain.joints {
+            j.damping = 0.0;
+            j.lower = f64::NEG_INFINITY;
+            j.upper = f64::INFINITY;
+        }
+        let n = chain.dof();
+        let q0: Vec<f64> = if n == 7 {
+            PANDA_READY.to_vec()
+        } else {
+            vec![0.3, 0.1, 0.4, 0.2]
+        };
+        let mut sim = ArmSim::new(chain, &q0, 1e-3).unwrap();
+        sim.state.qd = (0..n).map(|i| 0.5 - 0.2 * i as f64).collect();
+        let e0 = sim.energy();
+        let zero = vec![0.0; n];
+        let (mut max_drift, mut max_kinetic) = (0.0f64, 0.0f64);
+        for _ in 0..1000 {
+            sim.step(&zero, &[]).unwrap();
+            let kinetic = sim.chain.kinetic_energy(&sim.state.q.clone(), &sim.state.qd.clone(), &mut sim.chain.workspace());
+            max_kinetic = max_kinetic.max(kinetic);
+            max_drift = max_drift.max((sim.energy() - e0).abs());
+        }
+        let rel = max_drift / max_kinetic;
+        assert!(max_kinetic > 1.0, "the arm moved: {max_kinetic} J");
+        assert!(rel < 1e-6, "{}: energy drift {max_drift:e} J over 1 s, {rel:e} of {max_kinetic} J", sim.chain.name);
+    }
+}
+
+#[test]
+fn damping_dissipates_energy_and_limits_stop_the_joints() {
+    let chain = panda();
+    let mut sim = ArmSim::new(chain, &PANDA_READY, 1e-3).unwrap();
+    let e0 = sim.energy();
+    let zero = [0.0; 7];
+    let mut hit = false;
+    for _ in 0..2000 {
+        sim.step(&zero, &[]).unwrap();
+        hit |= sim.limit_hits > 0;
+        for (q, j) in sim.state.q.iter().zip(&sim.chain.joints) {
+            assert!(*q >= j.lower && *q <= j.upper);
+        }
+    }
+    assert!(hit, "an unpowered Panda falls into a joint limit");
+    assert!(sim.energy() < e0);
+}
+
+fn safe(chain: &Chain, controller: Box<dyn Controller>, q: &[f64]) -> SafeController {
+    SafeController::new(chain, controller, SafetyLimits::from_chain(chain), q).unwrap()
+}
+
+#[test]
+fn zero_gravity_holds_the_arm_still() {
+    let chain = panda();
+    let mut controller = safe(&chain, Box::new(ZeroGravity::new(&chain)), &PANDA_READY);
+    let mut sim = ArmSim::new(chain, &PANDA_READY, 1e-3).unwrap();
+    for _ in 0..1000 {
+        assert!(sim.step_controlled(&mut controller, &Vector3::zeros(), &[]).unwrap().is_none());
+    }
+    let drift = rel_err(&sim.state.q, &PANDA_READY, 1.0);
+    assert!(drift < 1e-9, "drift {drift:e} rad");
+    assert_eq!(controller.stats().total(), 0);
+}
+
+#[test]
+fn zero_gravity_lets_a_push_move_the_arm() {
+    let chain = panda();
+    let mut controller = safe(&chain, Box::new(ZeroGravity::new(&chain)), &PANDA_READY);
+    let mut sim = ArmSim::new(chain, &PANDA_READY, 1e-3).unwrap();
+    let x0 = sim.tip_pose().translation.vector;
+    for _ in 0..300 {
+        sim.step_controlled(&mut controller, &Vector3::new(5.0, 0.0, 0.0), &[]).unwrap();
+    }
+    let dx = sim.tip_pose().translation.vector - x0;
+    assert!(dx.x > 0.01, "pushed along +x: {dx}");
+}
+
+#[test]
+fn fixed_impedance_deflects_by_force_over_stiffness() {
+    let chain = panda();
+    let gains = CartesianGains::default();
+    let mut controller = safe(&chain, Box::new(FixedImpedance::new(&chain, gains)), &PANDA_READY);
+    let mut sim = ArmSim::new(chain, &PANDA_READY, 1e-3).unwrap();
+    let x0 = sim.tip_pose().translation.vector;
+    let force = Vector3::new(0.0, 6.0, -4.0);
+    for _ in 0..4000 {
+        sim.step_controlled(&mut controller, &force, &[]).unwrap();
+    }
+    let dx = sim.tip_pose().translation.vector - x0;
+    let expected = force / gains.translational_n_per_m;
+    assert!((dx - expected).norm() < 0.02 * expected.norm(), "deflection {dx} vs F/K {expected}");
+}
+
+fn learned(chain: &Chain, goal: Vector3<f64>, avoid: Option<SphereModulation>) -> Box<dyn Controller> {
+    let parts = LearnedParts {
+        reference: Box::new(StraightLineReference::new(goal, 0.1)),
+        policy: Box::new(ConstantImpedance::new(Matrix3::from_diagonal(&Vector3::new(400.0, 300.0, 500.0)), 2.0)),
+        modulation: avoid.map(|m| Box::new(m) as Box<dyn ReferenceModulation>),
+    };
+    let kind = if avoid.is_some() {
+        ControllerKind::LearnedAvoid
+    } else {
+        ControllerKind::Learned
+    };
+    build_controller(kind, chain, CartesianGains::default(), Some(parts)).unwrap()
+}
+
+#[test]
+fn learned_controller_follows_the_stand_in_reference_and_avoids_the_sphere() {
+    let chain = panda();
+    let mut ws = chain.workspace();
+    let x0 = chain.kinematics(&PANDA_READY, &mut ws).translation.vector;
+    let goal = x0 + Vector3::new(0.0, 0.15, -0.05);
+    let centre = (x0 + goal) / 2.0;
+    let sphere = SphereModulation::new(centre, 0.04);
+    let mut closest = Vec::new();
+    for avoid in [None, Some(sphere)] {
+        let mut controller = safe(&chain, learned(&chain, goal, avoid), &PANDA_READY);
+        assert_eq!(controller.controller_name(), if avoid.is_some() { "learned-avoid" } else { "learned" });
+        let mut sim = ArmSim::new(chain.clone(), &PANDA_READY, 1e-3).unwrap();
+        let mut min_distance = f64::INFINITY;
+        for _ in 0..3500 {
+            sim.step_controlled(&mut controller, &Vector3::zeros(), &[]).unwrap();
+            min_distance = min_distance.min((sim.tip_pose().translation.vector - centre).norm());
+        }
+        let x = sim.tip_pose().translation.vector;
+        assert!((x - goal).norm() < 0.005, "reached the goal: {} m off", (x - goal).norm());
+        closest.push(min_distance);
+    }
+    assert!(closest[0] < 0.01, "learned passes through the centre: {}", closest[0]);
+    assert!(closest[1] > 0.03, "learned-avoid keeps clear: {}", closest[1]);
+}
+
+#[test]
+fn controller_kinds_parse_from_their_cli_names() {
+    for kind in ControllerKind::ALL {
+        assert_eq!(kind.name().parse::<ControllerKind>().unwrap(), kind);
+    }
+    assert!("stiff".parse::<ControllerKind>().is_err());
+    let chain = panda();
+    assert!(build_controller(ControllerKind::Learned, &chain, CartesianGains::default(), None).is_err());
+}
+
+/// A controller that commands a fixed torque pattern, for limiter tests.
+struct Constant {
+    task: Vec<f64>,
+    rest: Vec<f64>,
+    force: Vector3<f64>,
+}
+
+impl Controller for Constant {
+    fn name(&self) -> &'static str {
+        "constant"
+    }
+    fn reset(&mut self, _: &Chain, _: &[f64]) {}
+    fn compute(&mut self, _: &Chain, _: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
+        out.tau_task.copy_from_slice(&self.task);
+        out.tau_rest.copy_from_slice(&self.rest);
+        out.force_n = self.force;
+        Ok(())
+    }
+}
+
+fn input<'a>(q: &'a [f64], qd: &'a [f64]) -> ControlInput<'a> {
+    ControlInput {
+        time_s: 0.0,
+        dt_s: 1e-3,
+        q,
+        qd,
+        f_ext_n: Vector3::zeros(),
+    }
+}
+
+#[test]
+fn limiter_clips_rate_torque_and_force_and_reports_each_clip() {
+    let chain = panda();
+    let q = PANDA_READY;
+    let qd = [0.0; 7];
+    let mut ws = chain.workspace();
+    let mut g = vec![0.0; 7];
+    chain.gravity_torques(&q, &mut ws, &mut g);
+    // Command: gravity + 200 N m on joint 0 and +20 on joint 5: rate-limited to 1 N m per
+    // 1 ms tick from the gravity torques, then saturating at 87 / 12 N m.
+    let mut rest = g.clone();
+    rest[0] += 200.0;
+    rest[5] += 20.0;
+    let c = Constant {
+        task: vec![0.0; 7],
+        rest,
+        force: Vector3::zeros(),
+    };
+    let mut limited = safe(&chain, Box::new(c), &q);
+    let first = limited.tick(&chain, &input(&q, &qd)).unwrap().to_vec();
+    assert!((first[0] - (g[0] + 1.0)).abs() < 1e-12, "rate limit 1000 N m/s * 1 ms");
+    assert!((first[1] - g[1]).abs() < 1e-12);
+    let clip = limited.last_clips().iter().find(|c| c.joint == Some(0)).unwrap();
+    assert_eq!(clip.kind, ClipKind::TorqueRate);
+    assert!((clip.amount - 199.0).abs() < 1e-9);
+    let mut prev = first;
+    for _ in 0..200 {
+        let tau = limited.tick(&chain, &input(&q, &qd)).unwrap().to_vec();
+        for i in 0..7 {
+            assert!((tau[i] - prev[i]).abs() <= 1.0 + 1e-12);
+            assert!(tau[i].abs() <= chain.joints[i].effort_limit);
+        }
+        prev = tau;
+    }
+    assert_eq!(prev[0], 87.0);
+    assert_eq!(prev[5], 12.0);
+    let stats = limited.stats();
+    assert!(stats.torque_clips[0] > 0 && stats.torque_clips[5] > 0 && stats.torque_clips[2] == 0);
+    assert!(stats.rate_clips[0] > 80);
+
+    // Force limit: f_c of 50 N against a limit of 20 N scales J^T f_c by 0.4.
+    let task: Vec<f64> = (0..7).map(|i| 0.1 * i as f64).collect();
+    let c = Constant {
+        task: task.clone(),
+        rest: g.clone(),
+        force: Vector3::new(30.0, 40.0, 0.0),
+    };
+    let mut limited = safe(&chain, Box::new(c), &q);
+    limited.set_max_force(20.0).unwrap();
+    let tau = limited.tick(&chain, &input(&q, &qd)).unwrap().to_vec();
+    for i in 0..7 {
+        assert!((tau[i] - (g[i] + 0.4 * task[i])).abs() < 1e-12);
+    }
+    let clip = limited.last_clips()[0];
+    assert_eq!(clip.kind, ClipKind::CartesianForce);
+    assert!((clip.amount - 30.0).abs() < 1e-12);
+}
+
+#[test]
+fn non_finite_commands_and_states_are_a_latched_safe_stop() {
+    let chain = panda();
+    let q = PANDA_READY;
+    let qd = [0.0; 7];
+    let mut rest = vec![0.0; 7];
+    rest[3] = f64::NAN;
+    let c = Constant {
+        task: vec![0.0; 7],
+        rest,
+        force: Vector3::zeros(),
+    };
+    let mut limited = safe(&chain, Box::new(c), &q);
+    let e = limited.tick(&chain, &input(&q, &qd)).unwrap_err();
+    assert!(matches!(e, SafetyError::NonFiniteCommand { joint: 3, .. }), "{e}");
+    assert!(e.to_string().contains("constant"));
+    let mut g = vec![0.0; 7];
+    chain.gravity_torques(&q, &mut chain.workspace(), &mut g);
+    assert!(rel_err(limited.torque(), &g, 1.0) < 1e-12, "brake = gravity compensation at rest");
+    let e = limited.tick(&chain, &input(&q, &qd)).unwrap_err();
+    assert!(matches!(e, SafetyError::Stopped { .. }), "latched: {e}");
+    assert!(limited.torque().iter().all(|t| t.is_finite()));
+
+    let mut zg = safe_zero_gravity(&chain, &q);
+    let mut bad_q = q;
+    bad_q[1] = f64::INFINITY;
+    let e = zg.tick(&chain, &input(&bad_q, &qd)).unwrap_err();
+    assert!(matches!(e, SafetyError::NonFiniteState { what: "q", joint: 1, .. }), "{e}");
+    assert!(zg.torque().iter().all(|&t| t == 0.0));
+    zg.reset(&chain, &q);
+    assert!(zg.tick(&chain, &input(&q, &qd)).is_ok());
+}
+
+fn safe_zero_gravity(chain: &Chain, q: &[f64]) -> SafeController {
+    safe(chain, Box::new(ZeroGravity::new(chain)), q)
+}
+
+#[test]
+fn live_switch_is_smooth_under_the_rate_limit() {
+    let chain = panda();
+    let mut controller = safe_zero_gravity(&chain, &PANDA_READY);
+    let mut sim = ArmSim::new(chain.clone(), &PANDA_READY, 1e-3).unwrap();
+    let push = Vector3::new(8.0, 0.0, 0.0);
+    for _ in 0..300 {
+        sim.step_controlled(&mut controller, &push, &[]).unwrap();
+    }
+    let mut prev = controller.torque().to_vec();
+    let q = sim.state.q.clone();
+    controller.switch(&chain, Box::new(FixedImpedance::new(&chain, CartesianGains::default())), &q);
+    assert_eq!(controller.controller_name(), "fixed");
+    for _ in 0..100 {
+        sim.step_controlled(&mut controller, &Vector3::zeros(), &[]).unwrap();
+        let tau = controller.torque();
+        assert!(tau.iter().zip(&prev).all(|(a, b)| (a - b).abs() <= 1.0 + 1e-9));
+        prev = tau.to_vec();
+    }
+}
+
+#[test]
+fn limits_from_demonstrations() {
+    let forces: Vec<Vector3<f64>> = (0..101).map(|k| Vector3::new(k as f64 * 0.1, 0.0, 0.0)).collect();
+    assert!((force_limit_from_demonstrations(&forces, 1.0, 1.5).unwrap() - 15.0).abs() < 1e-12);
+    assert!((force_limit_from_demonstrations(&forces, 0.9, 1.0).unwrap() - 9.0).abs() < 1e-12);
+    assert!(force_limit_from_demonstrations(&[], 1.0, 1.0).is_err());
+    assert!(force_limit_from_demonstrations(&[Vector3::new(f64::NAN, 0.0, 0.0)], 1.0, 1.0).is_err());
+    let chain = panda();
+    let samples = vec![(PANDA_READY.to_vec(), Vector3::new(10.0, 0.0, 0.0))];
+    let limits = torque_limits_from_demonstrations(&chain, &samples, 2.0).unwrap();
+    let mut jac = DMatrix::zeros(6, 7);
+    chain.jacobian(&PANDA_READY, &mut chain.workspace(), &mut jac);
+    for i in 0..7 {
+        let expected = (2.0 * 10.0 * jac[(0, i)].abs()).clamp(1e-3, chain.joints[i].effort_limit);
+        assert!((limits[i] - expected).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn damping_from_stiffness_is_the_matrix_square_root() {
+    let r = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.7).to_rotation_matrix();
+    let k = r.matrix() * Matrix3::from_diagonal(&Vector3::new(100.0, 400.0, 25.0)) * r.matrix().transpose();
+    let d = damping_from_stiffness(&k, 1.0);
+    assert!((d * d - k).abs().max() < 1e-9);
+    assert!((damping_from_stiffness(&k, 2.0) - 2.0 * d).abs().max() < 1e-12);
+}
