@@ -1,19 +1,352 @@
-//! `impedance-lfd robot inspect`: kinematics and dynamics of a URDF chain.
+//! `impedance-lfd robot inspect|simulate`: kinematics and dynamics of a URDF chain, and
+//! a headless closed-loop run of a controller behind the safety limiter.
 
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
 use clap::Subcommand;
+use nalgebra::{DMatrix, Matrix3, Vector3};
+use serde::Serialize;
+
+use impedance_lfd::core_lib::robot::{
+    ArmSim, CartesianGains, Chain, ConstantImpedance, ControllerKind, Integrator, LearnedParts, PANDA_READY,
+    SafeController, SafetyLimits, SphereModulation, StraightLineReference, build_controller,
+};
+
+use super::output::{Table, print_json};
 
 #[derive(Debug, Subcommand)]
 pub enum RobotCommand {
-    /// Print the end-effector pose, Jacobian, mass matrix and gravity torques at q.
+    /// Print the end-effector pose, geometric Jacobian, mass matrix M(q) and gravity
+    /// torques g(q) of the chain from the root to the tip, in the URDF's frames and SI
+    /// units, gravity along -z of the root.
     Inspect {
-        /// The URDF file.
+        /// The URDF file (default: the shipped Panda, assets/robots/panda.urdf).
         #[arg(long)]
-        urdf: std::path::PathBuf,
+        urdf: Option<PathBuf>,
+        /// The tip link (default: the end of the longest chain). Joints off the chain,
+        /// such as fingers, are held at zero.
+        #[arg(long)]
+        tip: Option<String>,
+        /// Comma-separated values of the chain's revolute/prismatic joints, root to tip
+        /// (rad / m; default all zero).
+        #[arg(long, allow_hyphen_values = true, value_name = "q1,..,qn")]
+        q: Option<String>,
+        /// Print JSON: {"ee_position", "ee_quaternion_xyzw", "jacobian" (6 rows, linear
+        /// then angular), "mass_matrix", "gravity_torques", ...}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run a controller (behind the safety limiter) on the simulated arm at 1 kHz with a
+    /// constant push at the tip, and report where the arm went, the clips and the speed.
+    /// `learned` / `learned-avoid` use the stand-in reference (a straight line to
+    /// --goal-offset) and a constant 300 N/m stiffness until the learned parts are in.
+    Simulate {
+        #[arg(long)]
+        urdf: Option<PathBuf>,
+        #[arg(long)]
+        tip: Option<String>,
+        /// Start joint values (default: the Panda ready pose for 7 joints, else zeros).
+        #[arg(long, allow_hyphen_values = true, value_name = "q1,..,qn")]
+        q: Option<String>,
+        /// zero-gravity, fixed, learned or learned-avoid.
+        #[arg(long, default_value = "zero-gravity")]
+        controller: String,
+        /// Simulated time (s).
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+        /// Constant force at the tip (N, root frame), "fx,fy,fz".
+        #[arg(long, allow_hyphen_values = true, default_value = "0,0,0")]
+        push: String,
+        /// Goal of the stand-in reference relative to the start (m), "dx,dy,dz".
+        #[arg(long, allow_hyphen_values = true, default_value = "0,0.15,-0.05")]
+        goal_offset: String,
+        /// Payload mass at the tip (kg).
+        #[arg(long, default_value_t = 0.0)]
+        payload_kg: f64,
+        /// rk4 or euler (semi-implicit).
+        #[arg(long, default_value = "rk4")]
+        integrator: String,
+        #[arg(long)]
+        json: bool,
     },
 }
 
 pub fn run(command: RobotCommand) -> anyhow::Result<()> {
     match command {
-        RobotCommand::Inspect { urdf } => anyhow::bail!("robot inspect {}: not built yet", urdf.display()),
+        RobotCommand::Inspect { urdf, tip, q, json } => inspect(urdf, tip, q, json),
+        RobotCommand::Simulate {
+            urdf,
+            tip,
+            q,
+            controller,
+            seconds,
+            push,
+            goal_offset,
+            payload_kg,
+            integrator,
+            json,
+        } => simulate(SimulateArgs {
+            urdf,
+            tip,
+            q,
+            controller,
+            seconds,
+            push,
+            goal_offset,
+            payload_kg,
+            integrator,
+            json,
+        }),
     }
+}
+
+fn load_chain(urdf: Option<PathBuf>, tip: Option<&str>) -> anyhow::Result<Chain> {
+    let path = urdf.unwrap_or_else(|| impedance_lfd::assets_dir().join("robots").join("panda.urdf"));
+    let chain = Chain::from_urdf_file(&path, tip)?;
+    for w in &chain.warnings {
+        eprintln!("warning: {}: {w}", path.display());
+    }
+    Ok(chain)
+}
+
+/// Parses "a,b,c" into numbers, naming the flag and the position of a bad entry.
+fn parse_list(flag: &str, text: &str) -> anyhow::Result<Vec<f64>> {
+    if text.trim().is_empty() {
+        return Ok(Vec::new());
+    }
+    text.split(',')
+        .enumerate()
+        .map(|(i, s)| {
+            s.trim()
+                .parse::<f64>()
+                .with_context(|| format!("{flag}: entry {} ({:?}) is not a number", i + 1, s.trim()))
+        })
+        .collect()
+}
+
+fn parse_q(chain: &Chain, q: Option<&str>, default: impl FnOnce(usize) -> Vec<f64>) -> anyhow::Result<Vec<f64>> {
+    let values = match q {
+        Some(text) => parse_list("--q", text)?,
+        None => default(chain.dof()),
+    };
+    chain.check_joints("--q", &values).with_context(|| {
+        format!(
+            "the chain {} -> {} has the joints [{}]",
+            chain.root_link,
+            chain.tip_link,
+            chain.joint_names().collect::<Vec<_>>().join(", ")
+        )
+    })?;
+    Ok(values)
+}
+
+fn parse_vec3(flag: &str, text: &str) -> anyhow::Result<Vector3<f64>> {
+    let v = parse_list(flag, text)?;
+    anyhow::ensure!(v.len() == 3, "{flag}: expected 3 comma-separated numbers, got {}", v.len());
+    anyhow::ensure!(v.iter().all(|x| x.is_finite()), "{flag}: {v:?} has a non-finite entry");
+    Ok(Vector3::new(v[0], v[1], v[2]))
+}
+
+fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
+    (0..m.nrows()).map(|r| m.row(r).iter().copied().collect()).collect()
+}
+
+#[derive(Serialize)]
+struct Inspection {
+    robot: String,
+    root_link: String,
+    tip_link: String,
+    joints: Vec<String>,
+    q: Vec<f64>,
+    ee_position: [f64; 3],
+    ee_quaternion_xyzw: [f64; 4],
+    ee_rotation: [[f64; 3]; 3],
+    jacobian: Vec<Vec<f64>>,
+    mass_matrix: Vec<Vec<f64>>,
+    gravity_torques: Vec<f64>,
+    moving_mass_kg: f64,
+    gravity: [f64; 3],
+    warnings: Vec<String>,
+}
+
+fn inspect(urdf: Option<PathBuf>, tip: Option<String>, q: Option<String>, json: bool) -> anyhow::Result<()> {
+    let chain = load_chain(urdf, tip.as_deref())?;
+    let q = parse_q(&chain, q.as_deref(), |n| vec![0.0; n])?;
+    let n = chain.dof();
+    let mut ws = chain.workspace();
+    let mut jac = DMatrix::zeros(6, n);
+    let mut mass = DMatrix::zeros(n, n);
+    let mut gravity = vec![0.0; n];
+    let pose = chain.jacobian(&q, &mut ws, &mut jac);
+    chain.mass_matrix(&q, &mut ws, &mut mass);
+    chain.gravity_torques(&q, &mut ws, &mut gravity);
+    let t = pose.translation.vector;
+    let r = pose.rotation;
+    let rot = r.to_rotation_matrix();
+    let report = Inspection {
+        robot: chain.name.clone(),
+        root_link: chain.root_link.clone(),
+        tip_link: chain.tip_link.clone(),
+        joints: chain.joint_names().map(str::to_owned).collect(),
+        q: q.clone(),
+        ee_position: [t.x, t.y, t.z],
+        ee_quaternion_xyzw: [r.i, r.j, r.k, r.w],
+        ee_rotation: std::array::from_fn(|i| std::array::from_fn(|j| rot[(i, j)])),
+        jacobian: rows(&jac),
+        mass_matrix: rows(&mass),
+        gravity_torques: gravity.clone(),
+        moving_mass_kg: chain.moving_mass(),
+        gravity: [chain.gravity.x, chain.gravity.y, chain.gravity.z],
+        warnings: chain.warnings.clone(),
+    };
+    if json {
+        return print_json(&report);
+    }
+    println!(
+        "{} : {} -> {} ({} joints, moving mass {:.4} kg), gravity {:?} m/s^2",
+        report.robot, report.root_link, report.tip_link, n, report.moving_mass_kg, report.gravity
+    );
+    let mut joints = Table::new(["joint", "type", "q", "lower", "upper", "effort", "damping", "g(q)"]);
+    for (i, j) in chain.joints.iter().enumerate() {
+        joints.row([
+            j.name.clone(),
+            format!("{:?}", j.kind).to_lowercase(),
+            format!("{:.6}", q[i]),
+            format!("{:.4}", j.lower),
+            format!("{:.4}", j.upper),
+            format!("{}", j.effort_limit),
+            format!("{}", j.damping),
+            format!("{:.6}", gravity[i]),
+        ]);
+    }
+    joints.print();
+    println!("\nee_position (m): [{:.6}, {:.6}, {:.6}]", t.x, t.y, t.z);
+    println!("ee_quaternion_xyzw: [{:.6}, {:.6}, {:.6}, {:.6}]", r.i, r.j, r.k, r.w);
+    print_matrix("jacobian (rows vx vy vz wx wy wz)", &jac);
+    print_matrix("mass_matrix M(q) (kg m^2)", &mass);
+    Ok(())
+}
+
+fn print_matrix(title: &str, m: &DMatrix<f64>) {
+    println!("\n{title}:");
+    for r in 0..m.nrows() {
+        let cells: Vec<String> = m.row(r).iter().map(|v| format!("{v:>10.5}")).collect();
+        println!("  {}", cells.join(" "));
+    }
+}
+
+struct SimulateArgs {
+    urdf: Option<PathBuf>,
+    tip: Option<String>,
+    q: Option<String>,
+    controller: String,
+    seconds: f64,
+    push: String,
+    goal_offset: String,
+    payload_kg: f64,
+    integrator: String,
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct SimulationReport {
+    controller: String,
+    seconds: f64,
+    steps: u64,
+    wall_s: f64,
+    real_time_factor: f64,
+    ee_start: [f64; 3],
+    ee_end: [f64; 3],
+    ee_displacement_m: f64,
+    q_end: Vec<f64>,
+    clips_total: u64,
+    torque_clips: Vec<u64>,
+    rate_clips: Vec<u64>,
+    force_clips: u64,
+    safe_stop: Option<String>,
+}
+
+fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
+    let mut chain = load_chain(args.urdf, args.tip.as_deref())?;
+    anyhow::ensure!(
+        args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 3600.0,
+        "--seconds must be in (0, 3600], got {}",
+        args.seconds
+    );
+    let kind: ControllerKind = args.controller.parse()?;
+    let push = parse_vec3("--push", &args.push)?;
+    let goal_offset = parse_vec3("--goal-offset", &args.goal_offset)?;
+    anyhow::ensure!(
+        args.payload_kg.is_finite() && args.payload_kg >= 0.0,
+        "--payload-kg must be a non-negative number"
+    );
+    if args.payload_kg > 0.0 {
+        chain.set_payload(Some(impedance_lfd::core_lib::robot::Payload::solid_box(
+            args.payload_kg,
+            Vector3::repeat(0.08),
+            Vector3::new(0.0, 0.0, 0.04),
+        )))?;
+    }
+    let q0 = parse_q(&chain, args.q.as_deref(), |n| {
+        if n == 7 { PANDA_READY.to_vec() } else { vec![0.0; n] }
+    })?;
+    let mut sim = ArmSim::new(chain.clone(), &q0, 1e-3)?;
+    sim.integrator = match args.integrator.as_str() {
+        "rk4" => Integrator::Rk4,
+        "euler" => Integrator::SemiImplicitEuler,
+        other => anyhow::bail!("--integrator: unknown '{other}' (rk4 or euler)"),
+    };
+    let ee_start = sim.tip_pose().translation.vector;
+    let parts = LearnedParts {
+        reference: Box::new(StraightLineReference::new(ee_start + goal_offset, 0.1)),
+        policy: Box::new(ConstantImpedance::new(Matrix3::identity() * 300.0, 2.0)),
+        modulation: Some(Box::new(SphereModulation::new(ee_start + goal_offset / 2.0, 0.04))),
+    };
+    let controller = build_controller(kind, &chain, CartesianGains::default(), Some(parts))?;
+    let mut controller = SafeController::new(&chain, controller, SafetyLimits::from_chain(&chain), &q0)?;
+    let steps = (args.seconds / sim.dt_s).round() as u64;
+    let mut safe_stop = None;
+    let start = Instant::now();
+    for _ in 0..steps {
+        if let Some(stop) = sim.step_controlled(&mut controller, &push, &[])? {
+            safe_stop.get_or_insert(stop.to_string());
+        }
+    }
+    let wall_s = start.elapsed().as_secs_f64();
+    let ee_end = sim.tip_pose().translation.vector;
+    let stats = controller.stats();
+    let report = SimulationReport {
+        controller: kind.to_string(),
+        seconds: steps as f64 * sim.dt_s,
+        steps,
+        wall_s,
+        real_time_factor: steps as f64 * sim.dt_s / wall_s.max(1e-12),
+        ee_start: ee_start.into(),
+        ee_end: ee_end.into(),
+        ee_displacement_m: (ee_end - ee_start).norm(),
+        q_end: sim.state.q.clone(),
+        clips_total: stats.total(),
+        torque_clips: stats.torque_clips.clone(),
+        rate_clips: stats.rate_clips.clone(),
+        force_clips: stats.force_clips,
+        safe_stop,
+    };
+    if args.json {
+        return print_json(&report);
+    }
+    println!(
+        "{}: {} steps ({:.3} s simulated) in {:.3} s wall = {:.0}x real time",
+        report.controller, report.steps, report.seconds, report.wall_s, report.real_time_factor
+    );
+    println!(
+        "ee {:?} -> {:?} (moved {:.4} m); clips: {}; safe stop: {}",
+        report.ee_start,
+        report.ee_end,
+        report.ee_displacement_m,
+        report.clips_total,
+        report.safe_stop.as_deref().unwrap_or("none")
+    );
+    Ok(())
 }
