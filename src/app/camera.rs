@@ -44,7 +44,12 @@ pub(super) fn plugin(app: &mut App) {
 
 fn spawn_camera(mut commands: Commands) {
     let orbit = OrbitCamera::default();
-    commands.spawn((Name::new("camera"), Camera3d::default(), orbit.transform(), orbit));
+    commands.spawn((
+        Name::new("camera"),
+        Camera3d::default(),
+        orbit.transform(),
+        orbit,
+    ));
 }
 
 fn orbit_with_mouse(
@@ -61,8 +66,8 @@ fn orbit_with_mouse(
         MouseScrollUnit::Pixel => scroll.delta.y / 40.0,
     };
     for (mut orbit, mut transform) in &mut cameras {
-        let pan = buttons.pressed(MouseButton::Middle)
-            || (shift && buttons.pressed(MouseButton::Right));
+        let pan =
+            buttons.pressed(MouseButton::Middle) || (shift && buttons.pressed(MouseButton::Right));
         if pan && delta != Vec2::ZERO {
             let right = transform.right();
             let up = transform.up();

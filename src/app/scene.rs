@@ -44,8 +44,7 @@ fn spawn_scene(
     mut materials: Option<ResMut<Assets<StandardMaterial>>>,
 ) {
     let mut visual = |commands: &mut EntityCommands, mesh: Mesh, color: Color| {
-        if let (Some(meshes), Some(materials)) = (meshes.as_deref_mut(), materials.as_deref_mut())
-        {
+        if let (Some(meshes), Some(materials)) = (meshes.as_deref_mut(), materials.as_deref_mut()) {
             commands.insert((
                 Mesh3d(meshes.add(mesh)),
                 MeshMaterial3d(materials.add(StandardMaterial {
@@ -107,10 +106,7 @@ fn spawn_scene(
         ));
         visual(&mut entity, Capsule3d::new(radius, length).into(), color);
     }
-    let mut joint = commands.spawn((
-        ArmPlaceholder,
-        Transform::from_xyz(0.0, 0.333, 0.0),
-    ));
+    let mut joint = commands.spawn((ArmPlaceholder, Transform::from_xyz(0.0, 0.333, 0.0)));
     visual(&mut joint, Sphere::new(0.075).into(), palette::ARM_JOINT);
 
     if materials.is_some() {

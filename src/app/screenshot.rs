@@ -35,16 +35,17 @@ fn count_frames_and_capture(mut commands: Commands, mut pending: ResMut<PendingS
     pending.requested = true;
     let path = pending.request.path.clone();
     commands.spawn(Screenshot::primary_window()).observe(
-        move |captured: On<ScreenshotCaptured>, mut exit: MessageWriter<AppExit>| {
-            match save_png(&captured.image, &path) {
-                Ok(()) => {
-                    info!("screenshot saved to {}", path.display());
-                    exit.write(AppExit::Success);
-                }
-                Err(reason) => {
-                    error!("cannot save screenshot to {}: {reason}", path.display());
-                    exit.write(AppExit::error());
-                }
+        move |captured: On<ScreenshotCaptured>, mut exit: MessageWriter<AppExit>| match save_png(
+            &captured.image,
+            &path,
+        ) {
+            Ok(()) => {
+                info!("screenshot saved to {}", path.display());
+                exit.write(AppExit::Success);
+            }
+            Err(reason) => {
+                error!("cannot save screenshot to {}: {reason}", path.display());
+                exit.write(AppExit::error());
             }
         },
     );

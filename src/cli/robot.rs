@@ -14,6 +14,8 @@ pub enum RobotCommand {
 
 pub fn run(command: RobotCommand) -> anyhow::Result<()> {
     match command {
-        RobotCommand::Inspect { urdf } => anyhow::bail!("robot inspect {}: not built yet", urdf.display()),
+        RobotCommand::Inspect { urdf } => {
+            anyhow::bail!("robot inspect {}: not built yet", urdf.display())
+        }
     }
 }

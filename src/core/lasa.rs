@@ -52,7 +52,9 @@ pub enum LasaError {
     Mat(#[from] MatError),
     #[error("unknown LASA shape '{name}': expected a path to a .mat file or one of: {}", LASA_SHAPES.join(", "))]
     UnknownShape { name: String },
-    #[error("{path}: no variable 'demos' (the file holds: {found}); a LASA file has a 1xN cell 'demos' of structs with pos, vel, acc, t, dt")]
+    #[error(
+        "{path}: no variable 'demos' (the file holds: {found}); a LASA file has a 1xN cell 'demos' of structs with pos, vel, acc, t, dt"
+    )]
     MissingDemos { path: PathBuf, found: String },
     #[error("{path}: {what}: {reason}")]
     BadLayout {
@@ -60,7 +62,9 @@ pub enum LasaError {
         what: String,
         reason: String,
     },
-    #[error("{path}: demo {demo}, field '{field}': value {value} at sample {sample} (row {row}) is not finite")]
+    #[error(
+        "{path}: demo {demo}, field '{field}': value {value} at sample {sample} (row {row}) is not finite"
+    )]
     NotFinite {
         path: PathBuf,
         demo: usize,
@@ -201,7 +205,10 @@ pub fn load_shape_file(path: &Path) -> Result<LasaShape, LasaError> {
     let MatValue::Cell { items, .. } = &demos_var.value else {
         return Err(bad(
             "variable 'demos'",
-            format!("is a {}, expected a cell of structs", demos_var.value.describe()),
+            format!(
+                "is a {}, expected a cell of structs",
+                demos_var.value.describe()
+            ),
         ));
     };
     if items.is_empty() {
@@ -286,7 +293,11 @@ fn read_demo(path: &Path, index: usize, item: &MatValue) -> Result<LasaDemo, Las
     }
     let dt = match dt.as_slice() {
         [dt] if *dt > 0.0 => *dt,
-        other => return Err(bad(format!("field 'dt' is {other:?}, expected one positive number"))),
+        other => {
+            return Err(bad(format!(
+                "field 'dt' is {other:?}, expected one positive number"
+            )));
+        }
     };
     if t.windows(2).any(|w| w[1] <= w[0]) {
         return Err(bad("field 't' is not strictly increasing".into()));
@@ -318,20 +329,77 @@ mod tests {
     fn samples_match_an_independent_reader() {
         // (shape, demo, first pos, first vel, last t, dt, acc[3])
         let cases: [(&str, usize, [f64; 2], [f64; 2], f64, f64, [f64; 2]); 6] = [
-            ("Angle", 0, [-43.79310344827582, -3.10344827586205], [-1.4477664689549334e-12, 0.27029443417725313], 2.451473384159569, 0.00245393, [5.899793617305844e-10, 144.4724273325905]),
-            ("Angle", 6, [-48.96551724137929, -1.724137931034484], [9.058348320408278, 14.66467007165317], 3.1252057248807317, 0.00312833, [-336.6940029750134, -177.54015852467208]),
-            ("heee", 0, [-31.414643271422364, 18.078238109026103], [0.05789840038051614, 0.07683460213148618], 3.909976966059584, 0.00391389, [25.472082929343543, 28.379236478265387]),
-            ("Multi_Models_1", 6, [-2.018633540372665, 13.198757763975152], [-2.2155475356369744e-12, -0.07309537286743607], 1.6019340176789796, 0.00160354, [0.0, -56.430141669637294]),
-            ("Zshape", 0, [-39.58583824474815, 38.87894827609195], [21.849302309498707, -4.172829056993732e-12], 3.4021628172601477, 0.00340557, [169.19612731793296, 0.0]),
-            ("Zshape", 6, [-39.58583824474816, 45.240957993997895], [1.0198886665888935, 0.0], 3.9723778399544214, 0.00397635, [180.15592743925882, 3.141956736298861]),
+            (
+                "Angle",
+                0,
+                [-43.79310344827582, -3.10344827586205],
+                [-1.4477664689549334e-12, 0.27029443417725313],
+                2.451473384159569,
+                0.00245393,
+                [5.899793617305844e-10, 144.4724273325905],
+            ),
+            (
+                "Angle",
+                6,
+                [-48.96551724137929, -1.724137931034484],
+                [9.058348320408278, 14.66467007165317],
+                3.1252057248807317,
+                0.00312833,
+                [-336.6940029750134, -177.54015852467208],
+            ),
+            (
+                "heee",
+                0,
+                [-31.414643271422364, 18.078238109026103],
+                [0.05789840038051614, 0.07683460213148618],
+                3.909976966059584,
+                0.00391389,
+                [25.472082929343543, 28.379236478265387],
+            ),
+            (
+                "Multi_Models_1",
+                6,
+                [-2.018633540372665, 13.198757763975152],
+                [-2.2155475356369744e-12, -0.07309537286743607],
+                1.6019340176789796,
+                0.00160354,
+                [0.0, -56.430141669637294],
+            ),
+            (
+                "Zshape",
+                0,
+                [-39.58583824474815, 38.87894827609195],
+                [21.849302309498707, -4.172829056993732e-12],
+                3.4021628172601477,
+                0.00340557,
+                [169.19612731793296, 0.0],
+            ),
+            (
+                "Zshape",
+                6,
+                [-39.58583824474816, 45.240957993997895],
+                [1.0198886665888935, 0.0],
+                3.9723778399544214,
+                0.00397635,
+                [180.15592743925882, 3.141956736298861],
+            ),
         ];
         for (name, demo, pos0, vel0, t_last, dt, acc3) in cases {
             let shape = load_shape(name, &lasa_dir()).unwrap();
             let d = &shape.demos[demo];
             let close = |a: f64, b: f64, tol: f64| (a - b).abs() <= tol * (1.0 + b.abs());
-            assert!(close(d.pos[0].x, pos0[0], 1e-12) && close(d.pos[0].y, pos0[1], 1e-12), "{name} {demo} pos");
-            assert!(close(d.vel[0].x, vel0[0], 1e-12) && close(d.vel[0].y, vel0[1], 1e-12), "{name} {demo} vel");
-            assert!(close(d.acc[3].x, acc3[0], 1e-12) && close(d.acc[3].y, acc3[1], 1e-12), "{name} {demo} acc");
+            assert!(
+                close(d.pos[0].x, pos0[0], 1e-12) && close(d.pos[0].y, pos0[1], 1e-12),
+                "{name} {demo} pos"
+            );
+            assert!(
+                close(d.vel[0].x, vel0[0], 1e-12) && close(d.vel[0].y, vel0[1], 1e-12),
+                "{name} {demo} vel"
+            );
+            assert!(
+                close(d.acc[3].x, acc3[0], 1e-12) && close(d.acc[3].y, acc3[1], 1e-12),
+                "{name} {demo} acc"
+            );
             assert!(close(d.duration_s(), t_last, 1e-12), "{name} {demo} t");
             // SciPy printed dt rounded to 6 significant digits.
             assert!(close(d.dt, dt, 1e-5), "{name} {demo} dt {}", d.dt);
@@ -346,7 +414,12 @@ mod tests {
             assert_eq!(shape.demos.len(), 7, "{}", shape.name);
             for (i, d) in shape.demos.iter().enumerate() {
                 assert_eq!(d.len(), 1000, "{} demo {i}", shape.name);
-                assert_eq!(*d.pos.last().unwrap(), Vector2::zeros(), "{} demo {i}", shape.name);
+                assert_eq!(
+                    *d.pos.last().unwrap(),
+                    Vector2::zeros(),
+                    "{} demo {i}",
+                    shape.name
+                );
                 assert_eq!(d.t[0], 0.0);
             }
         }
@@ -354,7 +427,11 @@ mod tests {
 
     #[test]
     fn names_resolve_case_insensitively_and_unknown_names_are_errors() {
-        assert!(resolve_shape("sshape", &lasa_dir()).unwrap().ends_with("Sshape.mat"));
+        assert!(
+            resolve_shape("sshape", &lasa_dir())
+                .unwrap()
+                .ends_with("Sshape.mat")
+        );
         let err = load_shape("Circle", &lasa_dir()).unwrap_err();
         assert!(matches!(err, LasaError::UnknownShape { .. }));
         assert!(err.to_string().contains("'Circle'") && err.to_string().contains("Angle"));
@@ -370,7 +447,10 @@ mod tests {
             let err = load_shape(path.to_str().unwrap(), &lasa_dir()).unwrap_err();
             let message = err.to_string();
             assert!(message.contains("Angle_cut.mat"), "{message}");
-            assert!(message.contains("truncated") || message.contains("inflate"), "{message}");
+            assert!(
+                message.contains("truncated") || message.contains("inflate"),
+                "{message}"
+            );
         }
     }
 
@@ -386,7 +466,10 @@ mod tests {
         let err = load_shape_file(&path).unwrap_err();
         let message = err.to_string();
         assert!(matches!(err, LasaError::MissingDemos { .. }), "{message}");
-        assert!(message.contains("other.mat") && message.contains("'weights' (1x2 numeric)"), "{message}");
+        assert!(
+            message.contains("other.mat") && message.contains("'weights' (1x2 numeric)"),
+            "{message}"
+        );
     }
 
     fn demo_struct(pos: Vec<f64>) -> MatValue {
@@ -422,10 +505,21 @@ mod tests {
         let err = load_shape_file(&path).unwrap_err();
         let message = err.to_string();
         assert!(
-            matches!(err, LasaError::NotFinite { demo: 1, sample: 1, row: 1, .. }),
+            matches!(
+                err,
+                LasaError::NotFinite {
+                    demo: 1,
+                    sample: 1,
+                    row: 1,
+                    ..
+                }
+            ),
             "{message}"
         );
-        assert!(message.contains("nan.mat") && message.contains("'pos'"), "{message}");
+        assert!(
+            message.contains("nan.mat") && message.contains("'pos'"),
+            "{message}"
+        );
     }
 
     #[test]

@@ -20,7 +20,9 @@ pub enum MatError {
     },
     #[error("{path}: not a MATLAB 5 MAT-file: {reason}")]
     NotMat5 { path: PathBuf, reason: String },
-    #[error("{path}: file is truncated: {what} at byte {offset} needs {needed} bytes, {available} left")]
+    #[error(
+        "{path}: file is truncated: {what} at byte {offset} needs {needed} bytes, {available} left"
+    )]
     Truncated {
         path: PathBuf,
         what: String,
@@ -44,7 +46,10 @@ pub enum MatValue {
     /// A char array.
     Char { dims: Vec<usize>, text: String },
     /// A cell array, column-major.
-    Cell { dims: Vec<usize>, items: Vec<MatValue> },
+    Cell {
+        dims: Vec<usize>,
+        items: Vec<MatValue>,
+    },
     /// A struct array: `elements[i]` holds the field values of element `i`, in the order
     /// of `field_names`.
     Struct {
@@ -258,9 +263,9 @@ impl<'a> Reader<'a> {
     fn malformed(&self, offset: usize, reason: String) -> MatError {
         let reason = match self.context {
             None => reason,
-            Some(element) => format!(
-                "{reason} (byte {offset} of the compressed variable at byte {element})"
-            ),
+            Some(element) => {
+                format!("{reason} (byte {offset} of the compressed variable at byte {element})")
+            }
         };
         MatError::Malformed {
             path: self.path.to_owned(),
@@ -337,13 +342,21 @@ impl<'a> Reader<'a> {
                 if data.len() % $n != 0 {
                     return Err(self.malformed(
                         tag.data_offset,
-                        format!("{what}: {} bytes is not a whole number of {}-byte values", data.len(), $n),
+                        format!(
+                            "{what}: {} bytes is not a whole number of {}-byte values",
+                            data.len(),
+                            $n
+                        ),
                     ));
                 }
                 data.chunks_exact($n)
                     .map(|c| {
                         let arr: [u8; $n] = c.try_into().expect("chunk has exact size");
-                        (if le { <$t>::from_le_bytes(arr) } else { <$t>::from_be_bytes(arr) }) as f64
+                        (if le {
+                            <$t>::from_le_bytes(arr)
+                        } else {
+                            <$t>::from_be_bytes(arr)
+                        }) as f64
                     })
                     .collect()
             }};
@@ -424,7 +437,8 @@ impl<'a> Reader<'a> {
             }
             MX_STRUCT => {
                 let len_tag = self.tag(cursor, "struct field-name length")?;
-                let name_len = self.u32_at(len_tag.data_offset, "struct field-name length")? as usize;
+                let name_len =
+                    self.u32_at(len_tag.data_offset, "struct field-name length")? as usize;
                 cursor = len_tag.end_aligned();
                 let names_tag = self.tag(cursor, "struct field names")?;
                 let raw = self.payload(&names_tag, "struct field names")?;
@@ -472,8 +486,18 @@ impl<'a> Reader<'a> {
                 };
                 MatValue::Char { dims, text }
             }
-            MX_SPARSE => return Err(self.malformed(tag.data_offset, format!("variable '{name}' is a sparse array, which is not supported"))),
-            MX_OBJECT => return Err(self.malformed(tag.data_offset, format!("variable '{name}' is a MATLAB object, which is not supported"))),
+            MX_SPARSE => {
+                return Err(self.malformed(
+                    tag.data_offset,
+                    format!("variable '{name}' is a sparse array, which is not supported"),
+                ));
+            }
+            MX_OBJECT => {
+                return Err(self.malformed(
+                    tag.data_offset,
+                    format!("variable '{name}' is a MATLAB object, which is not supported"),
+                ));
+            }
             6..=15 => {
                 let real_tag = self.tag(cursor, "numeric data")?;
                 let data = self.numbers(&real_tag, "numeric data")?;
@@ -488,7 +512,10 @@ impl<'a> Reader<'a> {
                     ));
                 }
                 if complex {
-                    return Err(self.malformed(tag.data_offset, format!("array '{name}' is complex, which is not supported")));
+                    return Err(self.malformed(
+                        tag.data_offset,
+                        format!("array '{name}' is complex, which is not supported"),
+                    ));
                 }
                 MatValue::Numeric { dims, data }
             }
@@ -546,7 +573,10 @@ pub(crate) mod test_writer {
         flags.extend_from_slice(&class.to_le_bytes());
         flags.extend_from_slice(&0u32.to_le_bytes());
         element(&mut body, MI_UINT32, &flags);
-        let dim_bytes: Vec<u8> = dims.iter().flat_map(|&d| (d as i32).to_le_bytes()).collect();
+        let dim_bytes: Vec<u8> = dims
+            .iter()
+            .flat_map(|&d| (d as i32).to_le_bytes())
+            .collect();
         element(&mut body, MI_INT32, &dim_bytes);
         element(&mut body, MI_INT8, name.as_bytes());
         match value {
@@ -634,7 +664,10 @@ mod tests {
             dims: vec![1, 2],
             items: vec![numeric(1, 1, vec![7.0]), strukt.clone()],
         };
-        let bytes = encode(&[("x", numeric(1, 3, vec![1.0, 2.0, 3.0])), ("c", cell.clone())]);
+        let bytes = encode(&[
+            ("x", numeric(1, 3, vec![1.0, 2.0, 3.0])),
+            ("c", cell.clone()),
+        ]);
         let vars = parse_mat(&bytes, Path::new("mem.mat")).unwrap();
         assert_eq!(vars.len(), 2);
         assert_eq!(vars[0].name, "x");

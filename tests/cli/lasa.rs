@@ -23,7 +23,11 @@ fn lasa_list_prints_a_table() {
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.lines().next().unwrap().starts_with("shape"));
-    assert_eq!(text.lines().count(), 32, "header, rule and 30 rows:\n{text}");
+    assert_eq!(
+        text.lines().count(),
+        32,
+        "header, rule and 30 rows:\n{text}"
+    );
 }
 
 #[test]
@@ -41,7 +45,10 @@ fn lasa_show_accepts_a_name_or_a_path() {
 #[test]
 fn bad_shapes_fail_with_a_clear_message() {
     let stderr = run_failing(&["lasa", "show", "NoSuchShape"]);
-    assert!(stderr.contains("unknown LASA shape 'NoSuchShape'"), "{stderr}");
+    assert!(
+        stderr.contains("unknown LASA shape 'NoSuchShape'"),
+        "{stderr}"
+    );
     let stderr = run_failing(&["lasa", "show", "/nonexistent/x.mat"]);
     assert!(stderr.contains("/nonexistent/x.mat"), "{stderr}");
     let readme = format!("{}/README.md", env!("CARGO_MANIFEST_DIR"));

@@ -1,1 +1,1121 @@
 //! The invertible coupling-layer network G (eq. 6-10) and the trained motion model.
+//!
+//! [`Flow`] is `G` on normalised coordinates: `k` affine coupling layers (eq. 6)
+//!
+//! ```text
+//! z_k^a = z_{k-1}^a,    z_k^b = z_{k-1}^b * exp(s_k(z_{k-1}^a)) + t_k(z_{k-1}^a)
+//! ```
+//!
+//! with the halves alternating from layer to layer (even layers: `a = [0, h)`, `b = [h, d)`,
+//! odd layers the other way round, `h = d / 2`). `s_k(z) = c phi(z)^T W_s` uses random
+//! Fourier features `phi_i(z) = cos(a_i^T z + b_i)` (eq. 7-8), `t_k(z) = c zeta(z)^T W_t`
+//! swish features `zeta_{i,c}(z) = sigmoid(g_i^T z) z_c` (eq. 9-10), `c = sqrt(2/m)`,
+//! `a_i, g_i ~ N(0, l^-2 I)`, `b_i ~ U(0, 2 pi)` fixed; only `W_s`, `W_t` are trained.
+//! Since `t_k(0) = 0` and `s_k` only scales, `G(0) = 0`.
+//!
+//! [`MotionModel`] adds the normalisation (goal shift and scale) and the latent rate
+//! `alpha`, implements [`LatentMotion`] in data units (mm for LASA) with the goal at the
+//! origin, and saves / loads as safetensors plus a JSON sidecar. For inference it holds
+//! cubic Hermite tables of the 1-D `s` and `t` functions of every layer whose `a` half is
+//! one-dimensional (all layers in 2-D); points outside a table fall back to the exact sum,
+//! so the tables change speed, not the domain. The table error is measured in a test.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::LatentMotion;
+
+/// Largest supported task-space dimension (stack buffers of the allocation-free paths).
+pub const MAX_DIM: usize = 6;
+
+/// Version of the on-disk model format (`model.json` + `model.safetensors`).
+pub const FORMAT_VERSION: u32 = 1;
+
+/// File names inside a model directory.
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+pub const SIDECAR_FILE: &str = "model.json";
+
+/// An error building, loading or saving a motion model.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ModelError {
+    #[error("invalid model configuration: {field} = {value}: {reason}")]
+    BadConfig {
+        field: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: not a valid model sidecar: {source}")]
+    Json {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error("{path}: cannot read the weights: {source}")]
+    Weights {
+        path: PathBuf,
+        source: candle_core::Error,
+    },
+    #[error(
+        "{path}: model format version {found}, this build reads version {expected}; retrain with `lasa train`"
+    )]
+    FormatVersion {
+        path: PathBuf,
+        found: u32,
+        expected: u32,
+    },
+    #[error("{path}: tensor '{name}' is missing")]
+    MissingTensor { path: PathBuf, name: String },
+    #[error(
+        "{path}: tensor '{name}' has shape {found:?}, the sidecar's architecture needs {expected:?}"
+    )]
+    TensorShape {
+        path: PathBuf,
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    #[error("{path}: the model was trained for {what} '{found}', but '{expected}' was asked for")]
+    Mismatch {
+        path: PathBuf,
+        what: &'static str,
+        expected: String,
+        found: String,
+    },
+}
+
+/// Architecture of `G`: everything needed to rebuild it besides the trained weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlowConfig {
+    /// Task / latent dimension (2 for LASA, 3 for the robot).
+    pub dim: usize,
+    /// Number of coupling layers `k` (paper: 8).
+    pub layers: usize,
+    /// Number of random features `m` per `s` and per `t` net (paper: 128).
+    pub features: usize,
+    /// Length scale `l` of the feature frequencies, in normalised units.
+    pub length_scale: f64,
+    /// Seed of the random feature frequencies and phases.
+    pub seed: u64,
+}
+
+impl Default for FlowConfig {
+    fn default() -> Self {
+        Self {
+            dim: 2,
+            layers: 8,
+            features: 128,
+            length_scale: 0.45,
+            seed: 0,
+        }
+    }
+}
+
+impl FlowConfig {
+    /// Checks the fields; every error names the field.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |field, value: String, reason| {
+            Err(ModelError::BadConfig {
+                field,
+                value,
+                reason,
+            })
+        };
+        if self.dim < 2 || self.dim > MAX_DIM {
+            return bad("dim", self.dim.to_string(), "must be between 2 and 6");
+        }
+        if self.layers == 0 || self.layers > 64 {
+            return bad(
+                "layers",
+                self.layers.to_string(),
+                "must be between 1 and 64",
+            );
+        }
+        if self.features == 0 || self.features > 4096 {
+            return bad(
+                "features",
+                self.features.to_string(),
+                "must be between 1 and 4096",
+            );
+        }
+        if !(self.length_scale.is_finite() && self.length_scale > 0.0) {
+            return bad(
+                "length_scale",
+                self.length_scale.to_string(),
+                "must be finite and positive",
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One affine coupling layer: which coordinates it reads (`a`) and writes (`b`), its fixed
+/// random features and the offsets of its trained weights in [`Flow::theta`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Coupling {
+    pub a_off: usize,
+    pub a_len: usize,
+    pub b_off: usize,
+    pub b_len: usize,
+    /// RFF frequencies `a_i`, row-major `m x a_len`.
+    pub freq: Vec<f64>,
+    /// RFF phases `b_i`, `m`.
+    pub phase: Vec<f64>,
+    /// Swish gate directions `g_i`, row-major `m x a_len`.
+    pub gate: Vec<f64>,
+    /// Offset of `W_s` (`m x b_len`, row-major) in `theta`.
+    pub ws_off: usize,
+    /// Offset of `W_t` (`(a_len * m) x b_len`, row `c * m + i`) in `theta`.
+    pub wt_off: usize,
+}
+
+impl Coupling {
+    /// Number of entries of `W_s`.
+    pub fn ws_len(&self) -> usize {
+        self.phase.len() * self.b_len
+    }
+    /// Number of entries of `W_t`.
+    pub fn wt_len(&self) -> usize {
+        self.phase.len() * self.a_len * self.b_len
+    }
+}
+
+/// The logistic sigmoid.
+#[inline]
+pub fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// `G` on normalised coordinates: the coupling layers and the flat vector of trained weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Flow {
+    pub config: FlowConfig,
+    pub layers: Vec<Coupling>,
+    /// All trained weights, layer after layer `[W_s, W_t]`. Zero is the identity map.
+    pub theta: Vec<f64>,
+}
+
+impl Flow {
+    /// A flow with features drawn from `config.seed` and zero weights (`G` = identity).
+    pub fn new(config: FlowConfig) -> Result<Self, ModelError> {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal, Uniform};
+        config.validate()?;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
+        let normal =
+            Normal::new(0.0, 1.0 / config.length_scale).map_err(|_| ModelError::BadConfig {
+                field: "length_scale",
+                value: config.length_scale.to_string(),
+                reason: "must be finite and positive",
+            })?;
+        let uniform = Uniform::new(0.0, std::f64::consts::TAU).expect("valid range");
+        let m = config.features;
+        let d = config.dim;
+        let h = d / 2;
+        let mut layers = Vec::with_capacity(config.layers);
+        let mut offset = 0;
+        for k in 0..config.layers {
+            let (a_off, a_len, b_off, b_len) = if k % 2 == 0 {
+                (0, h, h, d - h)
+            } else {
+                (h, d - h, 0, h)
+            };
+            let freq = (0..m * a_len).map(|_| normal.sample(&mut rng)).collect();
+            let phase = (0..m).map(|_| uniform.sample(&mut rng)).collect();
+            let gate = (0..m * a_len).map(|_| normal.sample(&mut rng)).collect();
+            let ws_off = offset;
+            let wt_off = ws_off + m * b_len;
+            offset = wt_off + m * a_len * b_len;
+            layers.push(Coupling {
+                a_off,
+                a_len,
+                b_off,
+                b_len,
+                freq,
+                phase,
+                gate,
+                ws_off,
+                wt_off,
+            });
+        }
+        Ok(Self {
+            config,
+            layers,
+            theta: vec![0.0; offset],
+        })
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.config.dim
+    }
+
+    /// Feature normaliser `c = sqrt(2 / m)` of eq. (8) and (10).
+    pub fn feature_scale(&self) -> f64 {
+        (2.0 / self.config.features as f64).sqrt()
+    }
+
+    /// `s_k(z^a)` and `t_k(z^a)` of layer `l` (exact sums), written to `s`, `t` (`b_len`).
+    #[inline]
+    pub fn layer_st(&self, l: &Coupling, za: &[f64], s: &mut [f64], t: &mut [f64]) {
+        let m = l.phase.len();
+        let (al, bl) = (l.a_len, l.b_len);
+        let ws = &self.theta[l.ws_off..l.ws_off + m * bl];
+        let wt = &self.theta[l.wt_off..l.wt_off + m * al * bl];
+        s[..bl].fill(0.0);
+        t[..bl].fill(0.0);
+        if al == 1 && bl == 1 {
+            // The 2-D case, written out so it vectorises.
+            let z = za[0];
+            let (mut ss, mut tt) = (0.0, 0.0);
+            for i in 0..m {
+                ss += (l.freq[i] * z + l.phase[i]).cos() * ws[i];
+                tt += sigmoid(l.gate[i] * z) * wt[i];
+            }
+            let c = self.feature_scale();
+            s[0] = c * ss;
+            t[0] = c * tt * z;
+            return;
+        }
+        for i in 0..m {
+            let mut arg = l.phase[i];
+            let mut garg = 0.0;
+            for c in 0..al {
+                arg += l.freq[i * al + c] * za[c];
+                garg += l.gate[i * al + c] * za[c];
+            }
+            let cs = arg.cos();
+            let sg = sigmoid(garg);
+            for j in 0..bl {
+                s[j] += cs * ws[i * bl + j];
+            }
+            for c in 0..al {
+                let zeta = sg * za[c];
+                let row = (c * m + i) * bl;
+                for j in 0..bl {
+                    t[j] += zeta * wt[row + j];
+                }
+            }
+        }
+        let c = self.feature_scale();
+        for j in 0..bl {
+            s[j] *= c;
+            t[j] *= c;
+        }
+    }
+
+    /// `G(x)` in place on one point (exact, allocation-free).
+    pub fn forward_point(&self, z: &mut [f64]) {
+        let mut s = [0.0; MAX_DIM];
+        let mut t = [0.0; MAX_DIM];
+        let mut za = [0.0; MAX_DIM];
+        for l in &self.layers {
+            za[..l.a_len].copy_from_slice(&z[l.a_off..l.a_off + l.a_len]);
+            self.layer_st(l, &za[..l.a_len], &mut s, &mut t);
+            for j in 0..l.b_len {
+                let zb = &mut z[l.b_off + j];
+                *zb = *zb * s[j].exp() + t[j];
+            }
+        }
+    }
+
+    /// `G^{-1}(y)` in place on one point (exact, allocation-free).
+    pub fn inverse_point(&self, z: &mut [f64]) {
+        let mut s = [0.0; MAX_DIM];
+        let mut t = [0.0; MAX_DIM];
+        let mut za = [0.0; MAX_DIM];
+        for l in self.layers.iter().rev() {
+            za[..l.a_len].copy_from_slice(&z[l.a_off..l.a_off + l.a_len]);
+            self.layer_st(l, &za[..l.a_len], &mut s, &mut t);
+            for j in 0..l.b_len {
+                let zb = &mut z[l.b_off + j];
+                *zb = (*zb - t[j]) * (-s[j]).exp();
+            }
+        }
+    }
+
+    /// `G` on a batch of points, row-major `n x dim`, in place.
+    pub fn forward_batch(&self, points: &mut [f64]) {
+        for p in points.chunks_exact_mut(self.dim()) {
+            self.forward_point(p);
+        }
+    }
+
+    /// `G^{-1}` on a batch of points, row-major `n x dim`, in place.
+    pub fn inverse_batch(&self, points: &mut [f64]) {
+        for p in points.chunks_exact_mut(self.dim()) {
+            self.inverse_point(p);
+        }
+    }
+
+    /// `ds/dz^a` and `dt/dz^a` of layer `l` at `za` (exact), row-major `b_len x a_len`.
+    pub fn layer_st_jacobian(&self, l: &Coupling, za: &[f64], ds: &mut [f64], dt: &mut [f64]) {
+        let m = l.phase.len();
+        let (al, bl) = (l.a_len, l.b_len);
+        let ws = &self.theta[l.ws_off..l.ws_off + m * bl];
+        let wt = &self.theta[l.wt_off..l.wt_off + m * al * bl];
+        ds[..al * bl].fill(0.0);
+        dt[..al * bl].fill(0.0);
+        let c = self.feature_scale();
+        for i in 0..m {
+            let mut arg = l.phase[i];
+            let mut garg = 0.0;
+            for q in 0..al {
+                arg += l.freq[i * al + q] * za[q];
+                garg += l.gate[i * al + q] * za[q];
+            }
+            let sn = arg.sin();
+            let sg = sigmoid(garg);
+            let dsg = sg * (1.0 - sg);
+            for j in 0..bl {
+                for q in 0..al {
+                    ds[j * al + q] -= c * sn * l.freq[i * al + q] * ws[i * bl + j];
+                }
+            }
+            for cc in 0..al {
+                let row = (cc * m + i) * bl;
+                for j in 0..bl {
+                    let w = c * wt[row + j];
+                    for q in 0..al {
+                        let dzeta =
+                            dsg * l.gate[i * al + q] * za[cc] + if q == cc { sg } else { 0.0 };
+                        dt[j * al + q] += w * dzeta;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Jacobian `dG/dx` at `x` (row-major `dim x dim`), by forward-mode through the layers.
+    pub fn jacobian(&self, x: &[f64], jac: &mut [f64]) {
+        let d = self.dim();
+        let mut z = [0.0; MAX_DIM];
+        z[..d].copy_from_slice(x);
+        jac[..d * d].fill(0.0);
+        for i in 0..d {
+            jac[i * d + i] = 1.0;
+        }
+        let mut s = [0.0; MAX_DIM];
+        let mut t = [0.0; MAX_DIM];
+        let mut ds = [0.0; MAX_DIM * MAX_DIM];
+        let mut dtj = [0.0; MAX_DIM * MAX_DIM];
+        for l in &self.layers {
+            let za: Vec<f64> = z[l.a_off..l.a_off + l.a_len].to_vec();
+            self.layer_st(l, &za, &mut s, &mut t);
+            self.layer_st_jacobian(l, &za, &mut ds, &mut dtj);
+            // rows b of the new Jacobian: e^s * J_b + (z_b e^s ds + dt) J_a
+            for j in 0..l.b_len {
+                let es = s[j].exp();
+                let zb = z[l.b_off + j];
+                let mut row = [0.0; MAX_DIM];
+                for col in 0..d {
+                    let mut v = es * jac[(l.b_off + j) * d + col];
+                    for q in 0..l.a_len {
+                        let coef = zb * es * ds[j * l.a_len + q] + dtj[j * l.a_len + q];
+                        v += coef * jac[(l.a_off + q) * d + col];
+                    }
+                    row[col] = v;
+                }
+                jac[(l.b_off + j) * d..(l.b_off + j) * d + d].copy_from_slice(&row[..d]);
+                z[l.b_off + j] = zb * es + t[j];
+            }
+        }
+    }
+}
+
+/// Cubic Hermite tables of `s_k` and `t_k` for the layers with a one-dimensional `a` half.
+#[derive(Debug, Clone, PartialEq)]
+struct FastTables {
+    /// Per layer: `None` (exact evaluation) or the table.
+    layers: Vec<Option<LayerTable>>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+struct LayerTable {
+    lo: f64,
+    inv_h: f64,
+    h: f64,
+    nodes: usize,
+    b_len: usize,
+    /// Per node, per output `j`: `[s, ds/dz, t, dt/dz]`.
+    data: Vec<f64>,
+}
+
+/// Nodes per table.
+const TABLE_NODES: usize = 2048;
+
+impl FastTables {
+    /// Tables covering the layer inputs seen when `region` (normalised points, `n x dim`)
+    /// is pushed through `G`, widened by 50 % of the range on each side.
+    fn build(flow: &Flow, region: &[f64]) -> Self {
+        let d = flow.dim();
+        let mut lo = vec![f64::INFINITY; flow.layers.len()];
+        let mut hi = vec![f64::NEG_INFINITY; flow.layers.len()];
+        let mut s = [0.0; MAX_DIM];
+        let mut t = [0.0; MAX_DIM];
+        for p in region.chunks_exact(d) {
+            let mut z = [0.0; MAX_DIM];
+            z[..d].copy_from_slice(p);
+            for (k, l) in flow.layers.iter().enumerate() {
+                let za = &z[l.a_off..l.a_off + l.a_len];
+                if l.a_len == 1 && za[0].is_finite() {
+                    lo[k] = lo[k].min(za[0]);
+                    hi[k] = hi[k].max(za[0]);
+                }
+                let zac: Vec<f64> = za.to_vec();
+                flow.layer_st(l, &zac, &mut s, &mut t);
+                for j in 0..l.b_len {
+                    z[l.b_off + j] = z[l.b_off + j] * s[j].exp() + t[j];
+                }
+            }
+        }
+        let layers = flow
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                if l.a_len != 1 || !(lo[k].is_finite() && hi[k].is_finite()) {
+                    return None;
+                }
+                let span = (hi[k] - lo[k]).max(1e-3);
+                let a = lo[k] - 0.5 * span;
+                let b = hi[k] + 0.5 * span;
+                let h = (b - a) / (TABLE_NODES - 1) as f64;
+                let mut data = Vec::with_capacity(TABLE_NODES * 4 * l.b_len);
+                let mut ds = [0.0; MAX_DIM * MAX_DIM];
+                let mut dt = [0.0; MAX_DIM * MAX_DIM];
+                for n in 0..TABLE_NODES {
+                    let z = [a + n as f64 * h];
+                    flow.layer_st(l, &z, &mut s, &mut t);
+                    flow.layer_st_jacobian(l, &z, &mut ds, &mut dt);
+                    for j in 0..l.b_len {
+                        data.extend_from_slice(&[s[j], ds[j], t[j], dt[j]]);
+                    }
+                }
+                Some(LayerTable {
+                    lo: a,
+                    inv_h: 1.0 / h,
+                    h,
+                    nodes: TABLE_NODES,
+                    b_len: l.b_len,
+                    data,
+                })
+            })
+            .collect();
+        Self { layers }
+    }
+}
+
+impl LayerTable {
+    /// Interpolated `s`, `t` at `z`; `false` if `z` lies outside the table.
+    #[inline]
+    fn eval(&self, z: f64, s: &mut [f64], t: &mut [f64]) -> bool {
+        let u = (z - self.lo) * self.inv_h;
+        if !(u >= 0.0 && u < (self.nodes - 1) as f64) {
+            return false;
+        }
+        let i = u as usize;
+        let f = u - i as f64;
+        let f2 = f * f;
+        let f3 = f2 * f;
+        let h00 = 2.0 * f3 - 3.0 * f2 + 1.0;
+        let h10 = (f3 - 2.0 * f2 + f) * self.h;
+        let h01 = -2.0 * f3 + 3.0 * f2;
+        let h11 = (f3 - f2) * self.h;
+        let stride = 4 * self.b_len;
+        let p = &self.data[i * stride..i * stride + stride];
+        let q = &self.data[(i + 1) * stride..(i + 1) * stride + stride];
+        for j in 0..self.b_len {
+            let (p, q) = (&p[4 * j..4 * j + 4], &q[4 * j..4 * j + 4]);
+            s[j] = h00 * p[0] + h10 * p[1] + h01 * q[0] + h11 * q[1];
+            t[j] = h00 * p[2] + h10 * p[3] + h01 * q[2] + h11 * q[3];
+        }
+        true
+    }
+}
+
+/// The kind of training that produced a model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelKind {
+    /// This project's modified SDS-EF (trajectory / latent losses, hand-written gradients).
+    Sdsef,
+    /// The original SDS-EF: velocity matching through the Jacobian of G.
+    SdsefVelocity,
+}
+
+/// Where the training data came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DataInfo {
+    /// Shape name (file stem for LASA).
+    pub name: String,
+    /// Source file.
+    pub path: String,
+    /// Number of demonstrations used.
+    pub demos: usize,
+    /// Samples per demonstration used for training (after downsampling).
+    pub samples_used: usize,
+    /// Bounding box of the demonstrations in data units: `[min per axis, max per axis]`.
+    pub bbox_min: Vec<f64>,
+    pub bbox_max: Vec<f64>,
+    /// Mean demonstration duration, s.
+    pub duration_s: f64,
+}
+
+/// The JSON sidecar of a saved model: everything besides the tensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelMeta {
+    pub format_version: u32,
+    pub kind: ModelKind,
+    pub flow: FlowConfig,
+    /// Goal in data units; the model works relative to it.
+    pub goal: Vec<f64>,
+    /// Data units per normalised unit.
+    pub scale: f64,
+    /// Latent convergence rate, 1/s.
+    pub alpha: f64,
+    pub data: DataInfo,
+    /// Training settings and outcome (loss name, steps, seconds...), free-form.
+    pub training: serde_json::Value,
+}
+
+/// A trained motion model: `G` plus normalisation and `alpha`, in data units.
+#[derive(Debug, Clone)]
+pub struct MotionModel {
+    pub flow: Flow,
+    pub meta: ModelMeta,
+    fast: Option<FastTables>,
+}
+
+impl MotionModel {
+    /// Wraps a trained flow; builds the inference tables over the data's bounding box
+    /// (plus 50 %) and the demonstrations.
+    pub fn new(flow: Flow, meta: ModelMeta) -> Self {
+        let mut model = Self {
+            flow,
+            meta,
+            fast: None,
+        };
+        model.rebuild_tables();
+        model
+    }
+
+    /// Rebuilds the inference tables (call after changing `flow.theta`).
+    pub fn rebuild_tables(&mut self) {
+        let d = self.flow.dim();
+        if self.flow.layers.iter().all(|l| l.a_len != 1) {
+            self.fast = None;
+            return;
+        }
+        // A 33^d grid (capped) over the bounding box plus 50 %, normalised.
+        let n: usize = if d == 2 { 33 } else { 9 };
+        let mut region = Vec::new();
+        let total = n.pow(d as u32);
+        for idx in 0..total {
+            let mut rem = idx;
+            for a in 0..d {
+                let i = rem % n;
+                rem /= n;
+                let (lo, hi) = (self.meta.data.bbox_min[a], self.meta.data.bbox_max[a]);
+                let span = hi - lo;
+                let v = lo - 0.5 * span + 2.0 * span * i as f64 / (n - 1) as f64;
+                region.push((v - self.meta.goal[a]) / self.meta.scale);
+            }
+        }
+        self.fast = Some(FastTables::build(&self.flow, &region));
+    }
+
+    /// Dimension.
+    pub fn dim(&self) -> usize {
+        self.flow.dim()
+    }
+
+    /// The goal in data units.
+    pub fn goal(&self) -> &[f64] {
+        &self.meta.goal
+    }
+
+    fn st(&self, k: usize, za: &[f64], s: &mut [f64], t: &mut [f64]) {
+        let l = &self.flow.layers[k];
+        if let Some(Some(table)) = self.fast.as_ref().map(|f| &f.layers[k])
+            && table.eval(za[0], s, t)
+        {
+            return;
+        }
+        self.flow.layer_st(l, za, s, t);
+    }
+
+    /// Rolls out from `start` (data units) at `times` (s): `x(t) = G^{-1}(G(x0) e^{-alpha t})`
+    /// (eq. 5), written row-major into `out` (`times.len() x dim`, data units). No allocation.
+    pub fn generate(&self, start: &[f64], times: &[f64], out: &mut [f64]) {
+        let d = self.dim();
+        let mut x = [0.0; MAX_DIM];
+        let mut y0 = [0.0; MAX_DIM];
+        for a in 0..d {
+            x[a] = start[a] - self.meta.goal[a];
+        }
+        self.to_latent(&x[..d], &mut y0[..d]);
+        let mut y = [0.0; MAX_DIM];
+        for (k, &t) in times.iter().enumerate() {
+            let decay = (-self.meta.alpha * t).exp();
+            for a in 0..d {
+                y[a] = y0[a] * decay;
+            }
+            let row = &mut out[k * d..k * d + d];
+            self.from_latent(&y[..d], row);
+            for a in 0..d {
+                row[a] += self.meta.goal[a];
+            }
+        }
+    }
+
+    /// Saves `model.safetensors` and `model.json` into `dir` (created if missing).
+    pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
+        use candle_core::{Device, Tensor};
+        let io = |path: &Path| {
+            let path = path.to_owned();
+            move |source| ModelError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let weights = dir.join(WEIGHTS_FILE);
+        let mut tensors = std::collections::HashMap::new();
+        let dev = Device::Cpu;
+        let m = self.flow.config.features;
+        let tensor = |v: &[f64], shape: &[usize]| {
+            Tensor::from_slice(v, shape, &dev).expect("shape matches length")
+        };
+        for (k, l) in self.flow.layers.iter().enumerate() {
+            let th = &self.flow.theta;
+            tensors.insert(format!("layer{k}.freq"), tensor(&l.freq, &[m, l.a_len]));
+            tensors.insert(format!("layer{k}.phase"), tensor(&l.phase, &[m]));
+            tensors.insert(format!("layer{k}.gate"), tensor(&l.gate, &[m, l.a_len]));
+            tensors.insert(
+                format!("layer{k}.ws"),
+                tensor(&th[l.ws_off..l.ws_off + l.ws_len()], &[m, l.b_len]),
+            );
+            tensors.insert(
+                format!("layer{k}.wt"),
+                tensor(
+                    &th[l.wt_off..l.wt_off + l.wt_len()],
+                    &[l.a_len * m, l.b_len],
+                ),
+            );
+        }
+        let tmp = dir.join(format!(".{WEIGHTS_FILE}.tmp-{}", std::process::id()));
+        candle_core::safetensors::save(&tensors, &tmp).map_err(|source| ModelError::Weights {
+            path: weights.clone(),
+            source,
+        })?;
+        std::fs::rename(&tmp, &weights).map_err(io(&weights))?;
+        let sidecar = dir.join(SIDECAR_FILE);
+        let json = serde_json::to_vec_pretty(&self.meta).map_err(|source| ModelError::Json {
+            path: sidecar.clone(),
+            source,
+        })?;
+        crate::fsutil::write_atomic(&sidecar, &json).map_err(io(&sidecar))
+    }
+
+    /// Loads a model saved by [`MotionModel::save`], checking the format version and that
+    /// every tensor matches the sidecar's architecture.
+    pub fn load(dir: &Path) -> Result<Self, ModelError> {
+        let sidecar = dir.join(SIDECAR_FILE);
+        let text = std::fs::read(&sidecar).map_err(|source| ModelError::Io {
+            path: sidecar.clone(),
+            source,
+        })?;
+        // Check the version before the rest of the schema, so an old or new file says so.
+        let raw: serde_json::Value =
+            serde_json::from_slice(&text).map_err(|source| ModelError::Json {
+                path: sidecar.clone(),
+                source,
+            })?;
+        let found = raw
+            .get("format_version")
+            .and_then(serde_json::Value::as_u64)
+            .unwrap_or(0) as u32;
+        if found != FORMAT_VERSION {
+            return Err(ModelError::FormatVersion {
+                path: sidecar,
+                found,
+                expected: FORMAT_VERSION,
+            });
+        }
+        let meta: ModelMeta = serde_json::from_value(raw).map_err(|source| ModelError::Json {
+            path: sidecar.clone(),
+            source,
+        })?;
+        meta.flow.validate()?;
+        let d = meta.flow.dim;
+        if meta.goal.len() != d || meta.data.bbox_min.len() != d || meta.data.bbox_max.len() != d {
+            return Err(ModelError::Mismatch {
+                path: sidecar,
+                what: "dimension of goal / bounding box",
+                expected: d.to_string(),
+                found: meta.goal.len().to_string(),
+            });
+        }
+        if !(meta.scale.is_finite()
+            && meta.scale > 0.0
+            && meta.alpha.is_finite()
+            && meta.alpha > 0.0)
+        {
+            return Err(ModelError::BadConfig {
+                field: "scale / alpha",
+                value: format!("{} / {}", meta.scale, meta.alpha),
+                reason: "must be finite and positive",
+            });
+        }
+        let weights = dir.join(WEIGHTS_FILE);
+        let tensors = candle_core::safetensors::load(&weights, &candle_core::Device::Cpu).map_err(
+            |source| ModelError::Weights {
+                path: weights.clone(),
+                source,
+            },
+        )?;
+        let mut flow = Flow::new(meta.flow.clone())?;
+        let m = meta.flow.features;
+        let get = |name: String, shape: Vec<usize>| -> Result<Vec<f64>, ModelError> {
+            let t = tensors
+                .get(&name)
+                .ok_or_else(|| ModelError::MissingTensor {
+                    path: weights.clone(),
+                    name: name.clone(),
+                })?;
+            if t.dims() != shape.as_slice() {
+                return Err(ModelError::TensorShape {
+                    path: weights.clone(),
+                    name,
+                    expected: shape,
+                    found: t.dims().to_vec(),
+                });
+            }
+            t.flatten_all()
+                .and_then(|t| t.to_dtype(candle_core::DType::F64))
+                .and_then(|t| t.to_vec1::<f64>())
+                .map_err(|source| ModelError::Weights {
+                    path: weights.clone(),
+                    source,
+                })
+        };
+        let expected_layers = meta.flow.layers;
+        let extra = format!("layer{expected_layers}.ws");
+        if tensors.contains_key(&extra) {
+            return Err(ModelError::Mismatch {
+                path: weights.clone(),
+                what: "number of layers",
+                expected: expected_layers.to_string(),
+                found: format!("more than {expected_layers}"),
+            });
+        }
+        let mut theta = std::mem::take(&mut flow.theta);
+        for (k, l) in flow.layers.iter_mut().enumerate() {
+            l.freq = get(format!("layer{k}.freq"), vec![m, l.a_len])?;
+            l.phase = get(format!("layer{k}.phase"), vec![m])?;
+            l.gate = get(format!("layer{k}.gate"), vec![m, l.a_len])?;
+            let ws = get(format!("layer{k}.ws"), vec![m, l.b_len])?;
+            let wt = get(format!("layer{k}.wt"), vec![l.a_len * m, l.b_len])?;
+            theta[l.ws_off..l.ws_off + ws.len()].copy_from_slice(&ws);
+            theta[l.wt_off..l.wt_off + wt.len()].copy_from_slice(&wt);
+        }
+        if let Some(bad) = theta.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::BadConfig {
+                field: "weights",
+                value: format!("entry {bad} = {}", theta[bad]),
+                reason: "every weight must be finite",
+            });
+        }
+        flow.theta = theta;
+        Ok(Self::new(flow, meta))
+    }
+
+    /// Loads a model and checks it was trained on `shape` (by name) in `dim` dimensions.
+    pub fn load_for(dir: &Path, shape: &str, dim: usize) -> Result<Self, ModelError> {
+        let model = Self::load(dir)?;
+        let path = dir.join(SIDECAR_FILE);
+        if model.dim() != dim {
+            return Err(ModelError::Mismatch {
+                path,
+                what: "dimension",
+                expected: dim.to_string(),
+                found: model.dim().to_string(),
+            });
+        }
+        if !model.meta.data.name.eq_ignore_ascii_case(shape) {
+            return Err(ModelError::Mismatch {
+                path,
+                what: "shape",
+                expected: shape.to_owned(),
+                found: model.meta.data.name.clone(),
+            });
+        }
+        Ok(model)
+    }
+}
+
+impl LatentMotion for MotionModel {
+    fn dim(&self) -> usize {
+        self.flow.dim()
+    }
+
+    fn alpha(&self) -> f64 {
+        self.meta.alpha
+    }
+
+    /// `y = G((x) / scale)`, `x` relative to the goal in data units.
+    fn to_latent(&self, x: &[f64], y: &mut [f64]) {
+        let d = self.dim();
+        let inv = 1.0 / self.meta.scale;
+        for a in 0..d {
+            y[a] = x[a] * inv;
+        }
+        let mut s = [0.0; MAX_DIM];
+        let mut t = [0.0; MAX_DIM];
+        let mut za = [0.0; MAX_DIM];
+        for (k, l) in self.flow.layers.iter().enumerate() {
+            za[..l.a_len].copy_from_slice(&y[l.a_off..l.a_off + l.a_len]);
+            self.st(k, &za[..l.a_len], &mut s, &mut t);
+            for j in 0..l.b_len {
+                let zb = &mut y[l.b_off + j];
+                *zb = *zb * s[j].exp() + t[j];
+            }
+        }
+    }
+
+    /// `x = scale * G^{-1}(y)`, relative to the goal in data units.
+    fn from_latent(&self, y: &[f64], x: &mut [f64]) {
+        let d = self.dim();
+        x[..d].copy_from_slice(&y[..d]);
+        let mut s = [0.0; MAX_DIM];
+        let mut t = [0.0; MAX_DIM];
+        let mut za = [0.0; MAX_DIM];
+        for (k, l) in self.flow.layers.iter().enumerate().rev() {
+            za[..l.a_len].copy_from_slice(&x[l.a_off..l.a_off + l.a_len]);
+            self.st(k, &za[..l.a_len], &mut s, &mut t);
+            for j in 0..l.b_len {
+                let zb = &mut x[l.b_off + j];
+                *zb = (*zb - t[j]) * (-s[j]).exp();
+            }
+        }
+        for v in &mut x[..d] {
+            *v *= self.meta.scale;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// A flow with random (not trained) weights, large enough to bend space visibly.
+    pub(crate) fn random_flow(dim: usize, layers: usize, features: usize, seed: u64) -> Flow {
+        let mut flow = Flow::new(FlowConfig {
+            dim,
+            layers,
+            features,
+            length_scale: 0.5,
+            seed,
+        })
+        .unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed + 100);
+        for w in &mut flow.theta {
+            *w = rng.random_range(-0.3..0.3);
+        }
+        flow
+    }
+
+    fn meta_for(flow: &Flow) -> ModelMeta {
+        let d = flow.dim();
+        ModelMeta {
+            format_version: FORMAT_VERSION,
+            kind: ModelKind::Sdsef,
+            flow: flow.config.clone(),
+            goal: vec![0.0; d],
+            scale: 40.0,
+            alpha: 2.0,
+            data: DataInfo {
+                name: "Angle".into(),
+                path: "Angle.mat".into(),
+                demos: 7,
+                samples_used: 1000,
+                bbox_min: vec![-40.0; d],
+                bbox_max: vec![10.0; d],
+                duration_s: 3.0,
+            },
+            training: serde_json::Value::Null,
+        }
+    }
+
+    #[test]
+    fn inverse_undoes_forward_on_random_points_in_2d_and_3d() {
+        for dim in [2, 3] {
+            let flow = random_flow(dim, 8, 64, dim as u64);
+            let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+            for _ in 0..200 {
+                let x: Vec<f64> = (0..dim).map(|_| rng.random_range(-2.0..2.0)).collect();
+                let mut z = x.clone();
+                flow.forward_point(&mut z);
+                let moved: f64 = z.iter().zip(&x).map(|(a, b)| (a - b).abs()).sum();
+                assert!(moved > 1e-3, "the random flow must not be the identity");
+                flow.inverse_point(&mut z);
+                for (a, b) in z.iter().zip(&x) {
+                    assert!((a - b).abs() < 1e-10, "dim {dim}: {z:?} vs {x:?}");
+                }
+            }
+            // Batched passes agree with the point passes.
+            let xs: Vec<f64> = (0..10 * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut batch = xs.clone();
+            flow.forward_batch(&mut batch);
+            for (k, p) in xs.chunks_exact(dim).enumerate() {
+                let mut z = p.to_vec();
+                flow.forward_point(&mut z);
+                assert_eq!(&batch[k * dim..(k + 1) * dim], &z[..]);
+            }
+            flow.inverse_batch(&mut batch);
+            for (a, b) in batch.iter().zip(&xs) {
+                assert!((a - b).abs() < 1e-10);
+            }
+        }
+    }
+
+    #[test]
+    fn the_goal_maps_to_the_latent_origin() {
+        for dim in [2, 3] {
+            let flow = random_flow(dim, 8, 64, 5);
+            let mut z = vec![0.0; dim];
+            flow.forward_point(&mut z);
+            assert!(z.iter().all(|v| v.abs() < 1e-15), "G(0) = {z:?}");
+        }
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences() {
+        for dim in [2, 3] {
+            let flow = random_flow(dim, 6, 32, 9);
+            let x: Vec<f64> = (0..dim).map(|a| 0.3 - 0.2 * a as f64).collect();
+            let mut jac = vec![0.0; dim * dim];
+            flow.jacobian(&x, &mut jac);
+            let h = 1e-6;
+            for col in 0..dim {
+                let (mut p, mut m) = (x.clone(), x.clone());
+                p[col] += h;
+                m[col] -= h;
+                flow.forward_point(&mut p);
+                flow.forward_point(&mut m);
+                for row in 0..dim {
+                    let fd = (p[row] - m[row]) / (2.0 * h);
+                    assert!((fd - jac[row * dim + col]).abs() < 1e-6, "{fd} vs {jac:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn inference_tables_agree_with_the_exact_flow() {
+        let flow = random_flow(2, 8, 128, 3);
+        let model = MotionModel::new(flow.clone(), meta_for(&flow));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        let mut worst: f64 = 0.0;
+        for _ in 0..2000 {
+            // In and well outside the table region (the latter uses the exact fallback).
+            let x = [
+                rng.random_range(-150.0..80.0),
+                rng.random_range(-150.0..80.0),
+            ];
+            let mut y = [0.0; 2];
+            model.to_latent(&x, &mut y);
+            let mut exact = [x[0] / 40.0, x[1] / 40.0];
+            flow.forward_point(&mut exact);
+            let mut back = [0.0; 2];
+            model.from_latent(&y, &mut back);
+            for a in 0..2 {
+                worst = worst.max((y[a] - exact[a]).abs());
+                assert!((back[a] - x[a]).abs() < 1e-5, "{back:?} vs {x:?}");
+            }
+        }
+        assert!(worst < 1e-7, "table error {worst}");
+    }
+
+    #[test]
+    fn save_and_load_round_trip() {
+        let flow = random_flow(2, 4, 16, 11);
+        let model = MotionModel::new(flow.clone(), meta_for(&flow));
+        let dir = crate::fsutil::scratch_dir("motion-model-save").unwrap();
+        model.save(&dir).unwrap();
+        let back = MotionModel::load(&dir).unwrap();
+        assert_eq!(back.flow, model.flow);
+        assert_eq!(back.meta, model.meta);
+        let back = MotionModel::load_for(&dir, "angle", 2).unwrap();
+        let times: Vec<f64> = (0..50).map(|k| k as f64 * 0.05).collect();
+        let (mut a, mut b) = (vec![0.0; 100], vec![0.0; 100]);
+        model.generate(&[-30.0, 5.0], &times, &mut a);
+        back.generate(&[-30.0, 5.0], &times, &mut b);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn loading_a_mismatched_model_is_a_clear_error() {
+        let flow = random_flow(2, 4, 16, 11);
+        let model = MotionModel::new(flow.clone(), meta_for(&flow));
+        let dir = crate::fsutil::scratch_dir("motion-model-mismatch").unwrap();
+        model.save(&dir).unwrap();
+        let err = MotionModel::load_for(&dir, "Sine", 2).unwrap_err();
+        assert!(
+            matches!(err, ModelError::Mismatch { what: "shape", .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("Angle") && err.to_string().contains("Sine"));
+        let err = MotionModel::load_for(&dir, "Angle", 3).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ModelError::Mismatch {
+                    what: "dimension",
+                    ..
+                }
+            ),
+            "{err}"
+        );
+
+        // Another format version.
+        let sidecar = dir.join(SIDECAR_FILE);
+        let text = std::fs::read_to_string(&sidecar).unwrap();
+        let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+        json["format_version"] = 99.into();
+        std::fs::write(&sidecar, json.to_string()).unwrap();
+        let err = MotionModel::load(&dir).unwrap_err();
+        assert!(
+            matches!(err, ModelError::FormatVersion { found: 99, .. }),
+            "{err}"
+        );
+
+        // A sidecar claiming another architecture than the weights.
+        json["format_version"] = FORMAT_VERSION.into();
+        json["flow"]["features"] = 32.into();
+        std::fs::write(&sidecar, json.to_string()).unwrap();
+        let err = MotionModel::load(&dir).unwrap_err();
+        assert!(matches!(err, ModelError::TensorShape { .. }), "{err}");
+        json["flow"]["features"] = 16.into();
+        json["flow"]["layers"] = 3.into();
+        std::fs::write(&sidecar, json.to_string()).unwrap();
+        let err = MotionModel::load(&dir).unwrap_err();
+        assert!(matches!(err, ModelError::Mismatch { .. }), "{err}");
+
+        // Missing and garbage files.
+        std::fs::write(&sidecar, "{not json").unwrap();
+        assert!(matches!(
+            MotionModel::load(&dir).unwrap_err(),
+            ModelError::Json { .. }
+        ));
+        let empty = crate::fsutil::scratch_dir("motion-model-empty").unwrap();
+        assert!(matches!(
+            MotionModel::load(&empty).unwrap_err(),
+            ModelError::Io { .. }
+        ));
+    }
+}

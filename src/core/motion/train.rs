@@ -1,1 +1,1242 @@
-//! Training the flow on demonstrations with candle (AdamW), and the loss candidates.
+//! Training the flow on demonstrations (AdamW from candle), and the loss candidates.
+//!
+//! The loss is not stated in the paper (METHOD.md section 2, our reading). Selectable:
+//!
+//! - [`LossKind::Trajectory`] (default), eq. (5) rolled out: `x_hat(t_k) =
+//!   G^{-1}(G(x_0) e^{-alpha t_k})` against the demonstration `x_k`, mean squared error in
+//!   normalised units over a random mini-batch of samples.
+//! - [`LossKind::Latent`], latent straightness: `G(x_k)` against `e^{-alpha t_k} G(x_0)`,
+//!   divided by the mean latent start energy `D = mean_n |G(x_0^n)|^2` so that shrinking
+//!   `G` does not lower it, plus the anti-collapse guard `(ln(D / D_id))^2`, `D_id` the
+//!   value of the identity map.
+//! - The original velocity loss through the Jacobian lives in [`super::baseline`].
+//! - Optional start-energy constraint (sec. 4.1, Fig. 7), weight `energy_weight`: the
+//!   spread of the latent start energies `V_n = 1/2 |G(x_0^n)|^2`,
+//!   `mean_n (V_n - mean V)^2 / (mean V)^2`.
+//!
+//! A naive candle graph costs about 71 ms per full-batch step here (FACTS.md), so the
+//! gradients of these losses are written by hand ([`LossEngine`], checked against candle
+//! autograd in the tests) and computed on two threads; candle's `AdamW` updates one flat
+//! parameter tensor. Everything is seeded: the same config gives the same model.
+//!
+//! Why trajectory matching is the default: it optimises the reproduced positions
+//! themselves, which is what DTW / SEA / final error measure; see the README for the
+//! measured comparison.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::model::{DataInfo, Flow, FlowConfig, ModelError, ModelKind, ModelMeta, MotionModel};
+use crate::lasa::LasaShape;
+
+/// A training error.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TrainError {
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error("invalid training option {field} = {value}: {reason}")]
+    BadOption {
+        field: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+    #[error("training data: {0}")]
+    BadData(String),
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("training diverged at step {step}: loss {loss}")]
+    Diverged { step: usize, loss: f64 },
+}
+
+/// Which loss drives training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossKind {
+    Trajectory,
+    Latent,
+}
+
+impl std::str::FromStr for LossKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "trajectory" => Ok(Self::Trajectory),
+            "latent" => Ok(Self::Latent),
+            other => Err(format!(
+                "unknown loss '{other}': expected trajectory or latent"
+            )),
+        }
+    }
+}
+
+/// Training settings. `Default` is the paper's LASA setting (8 layers, 128 features,
+/// lr 1e-3, AdamW) with this project's trajectory loss.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub flow: FlowConfig,
+    pub loss: LossKind,
+    /// Weight of the start-energy constraint (0 = off).
+    pub energy_weight: f64,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Samples per mini-batch.
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Seed of the mini-batch sampling (the features use `flow.seed`).
+    pub seed: u64,
+    /// `alpha` is set so that `e^{-alpha T} = end_ratio`, `T` the mean demo duration.
+    pub end_ratio: f64,
+    /// Use every `stride`-th sample of each demonstration.
+    pub stride: usize,
+    /// Worker threads for the gradient.
+    pub threads: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            flow: FlowConfig::default(),
+            loss: LossKind::Trajectory,
+            energy_weight: 0.0,
+            steps: 1500,
+            batch: 128,
+            lr: 1e-3,
+            weight_decay: 0.01,
+            seed: 0,
+            end_ratio: 1e-3,
+            stride: 1,
+            threads: 2,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), TrainError> {
+        self.flow.validate()?;
+        let bad = |field, value: String, reason| {
+            Err(TrainError::BadOption {
+                field,
+                value,
+                reason,
+            })
+        };
+        if self.steps == 0 {
+            return bad("steps", "0".into(), "must be positive");
+        }
+        if self.batch == 0 {
+            return bad("batch", "0".into(), "must be positive");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr", self.lr.to_string(), "must be finite and positive");
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return bad(
+                "weight_decay",
+                self.weight_decay.to_string(),
+                "must be finite and >= 0",
+            );
+        }
+        if !(self.energy_weight.is_finite() && self.energy_weight >= 0.0) {
+            return bad(
+                "energy_weight",
+                self.energy_weight.to_string(),
+                "must be finite and >= 0",
+            );
+        }
+        if !(self.end_ratio.is_finite() && self.end_ratio > 0.0 && self.end_ratio < 1.0) {
+            return bad(
+                "end_ratio",
+                self.end_ratio.to_string(),
+                "must lie strictly between 0 and 1",
+            );
+        }
+        if self.stride == 0 {
+            return bad("stride", "0".into(), "must be positive");
+        }
+        if self.threads == 0 || self.threads > 64 {
+            return bad(
+                "threads",
+                self.threads.to_string(),
+                "must be between 1 and 64",
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Demonstrations prepared for training: normalised positions and times.
+#[derive(Debug, Clone)]
+pub struct Demos {
+    pub dim: usize,
+    /// Goal in data units (mean of the demonstrations' last samples).
+    pub goal: Vec<f64>,
+    /// Data units per normalised unit: the largest coordinate of `x - goal`.
+    pub scale: f64,
+    /// Per demo: normalised positions (row-major `n x dim`).
+    pub pos: Vec<Vec<f64>>,
+    /// Per demo: normalised velocities, 1/s (row-major `n x dim`).
+    pub vel: Vec<Vec<f64>>,
+    /// Per demo: times, s.
+    pub t: Vec<Vec<f64>>,
+    pub info: DataInfo,
+}
+
+impl Demos {
+    /// Prepares N-D demonstrations given in data units: `pos[n]`, `vel[n]` row-major
+    /// `len x dim`, `t[n]` in s from 0; every `stride`-th sample is kept.
+    pub fn new(
+        dim: usize,
+        pos: &[Vec<f64>],
+        vel: &[Vec<f64>],
+        t: &[Vec<f64>],
+        stride: usize,
+        name: &str,
+        path: &str,
+    ) -> Result<Self, TrainError> {
+        let bad = |s: String| Err(TrainError::BadData(format!("{name}: {s}")));
+        if pos.is_empty() {
+            return bad("no demonstrations".into());
+        }
+        if pos.len() != vel.len() || pos.len() != t.len() {
+            return bad("positions, velocities and times differ in count".into());
+        }
+        let mut goal = vec![0.0; dim];
+        let mut bbox_min = vec![f64::INFINITY; dim];
+        let mut bbox_max = vec![f64::NEG_INFINITY; dim];
+        for (n, p) in pos.iter().enumerate() {
+            let len = t[n].len();
+            if len < 2 || p.len() != len * dim || vel[n].len() != len * dim {
+                return bad(format!(
+                    "demo {n}: needs at least 2 samples of dimension {dim} in pos, vel and t"
+                ));
+            }
+            if let Some(k) = p
+                .iter()
+                .chain(&vel[n])
+                .chain(&t[n])
+                .position(|v| !v.is_finite())
+            {
+                return bad(format!("demo {n}: value {k} is not finite"));
+            }
+            for a in 0..dim {
+                goal[a] += p[(len - 1) * dim + a] / pos.len() as f64;
+            }
+            for row in p.chunks_exact(dim) {
+                for a in 0..dim {
+                    bbox_min[a] = bbox_min[a].min(row[a]);
+                    bbox_max[a] = bbox_max[a].max(row[a]);
+                }
+            }
+        }
+        let scale = pos
+            .iter()
+            .flat_map(|p| p.chunks_exact(dim))
+            .flat_map(|row| row.iter().zip(&goal).map(|(x, g)| (x - g).abs()))
+            .fold(0.0, f64::max);
+        if scale <= 0.0 {
+            return bad("all samples coincide with the goal".into());
+        }
+        let goal_ref = &goal;
+        let mut npos = Vec::new();
+        let mut nvel = Vec::new();
+        let mut nt = Vec::new();
+        for (n, p) in pos.iter().enumerate() {
+            let len = t[n].len();
+            let mut keep: Vec<usize> = (0..len).step_by(stride).collect();
+            if *keep.last().unwrap() != len - 1 {
+                keep.push(len - 1);
+            }
+            npos.push(
+                keep.iter()
+                    .flat_map(|&k| (0..dim).map(move |a| (p[k * dim + a] - goal_ref[a]) / scale))
+                    .collect(),
+            );
+            nvel.push(
+                keep.iter()
+                    .flat_map(|&k| (0..dim).map(move |a| vel[n][k * dim + a] / scale))
+                    .collect(),
+            );
+            nt.push(keep.iter().map(|&k| t[n][k]).collect());
+        }
+        let duration_s = t.iter().map(|t| t[t.len() - 1]).sum::<f64>() / t.len() as f64;
+        if duration_s <= 0.0 {
+            return bad("demonstrations have zero duration".into());
+        }
+        let samples_used = nt.iter().map(Vec::len).max().unwrap_or(0);
+        Ok(Self {
+            dim,
+            goal,
+            scale,
+            pos: npos,
+            vel: nvel,
+            t: nt,
+            info: DataInfo {
+                name: name.to_owned(),
+                path: path.to_owned(),
+                demos: pos.len(),
+                samples_used,
+                bbox_min,
+                bbox_max,
+                duration_s,
+            },
+        })
+    }
+
+    /// The demonstrations of a LASA shape.
+    pub fn from_lasa(shape: &LasaShape, stride: usize) -> Result<Self, TrainError> {
+        let pos: Vec<Vec<f64>> = shape
+            .demos
+            .iter()
+            .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
+            .collect();
+        let vel: Vec<Vec<f64>> = shape
+            .demos
+            .iter()
+            .map(|d| d.vel.iter().flat_map(|p| [p.x, p.y]).collect())
+            .collect();
+        let t: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.t.clone()).collect();
+        Self::new(
+            2,
+            &pos,
+            &vel,
+            &t,
+            stride,
+            &shape.name,
+            &shape.path.display().to_string(),
+        )
+    }
+
+    /// `alpha` with `e^{-alpha T} = end_ratio`.
+    pub fn alpha_for(&self, end_ratio: f64) -> f64 {
+        -end_ratio.ln() / self.info.duration_s
+    }
+
+    /// Normalised start points, row-major `demos x dim`.
+    pub fn starts(&self) -> Vec<f64> {
+        self.pos
+            .iter()
+            .flat_map(|p| p[..self.dim].to_vec())
+            .collect()
+    }
+}
+
+/// One training sample: demo index and sample index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sample {
+    pub demo: usize,
+    pub k: usize,
+}
+
+/// Per-point record of one pass through the layers, for the backward pass.
+struct Tape {
+    /// Per layer (in the order applied): `z` entering it (`dim`), then `s` (`b_len`),
+    /// then `cos`, `sin`, `sigmoid` of the features (`3 m`).
+    buf: Vec<f64>,
+    stride: usize,
+    /// The pass output.
+    out: [f64; super::model::MAX_DIM],
+}
+
+impl Tape {
+    fn new(flow: &Flow) -> Self {
+        let m = flow.config.features;
+        let d = flow.dim();
+        let stride = 2 * d + 3 * m;
+        Self {
+            buf: vec![0.0; stride * flow.layers.len()],
+            stride,
+            out: [0.0; super::model::MAX_DIM],
+        }
+    }
+}
+
+/// Runs layer `l` on `z` in place (forward or inverse), recording into `rec`.
+#[inline]
+fn layer_recorded(flow: &Flow, k: usize, z: &mut [f64], rec: &mut [f64], inverse: bool) {
+    let l = &flow.layers[k];
+    let d = flow.dim();
+    let m = l.phase.len();
+    let (al, bl) = (l.a_len, l.b_len);
+    let c = flow.feature_scale();
+    rec[..d].copy_from_slice(&z[..d]);
+    let (head, feats) = rec.split_at_mut(2 * d);
+    let (cs, rest) = feats.split_at_mut(m);
+    let (sn, sg) = rest.split_at_mut(m);
+    let za = &z[l.a_off..l.a_off + al];
+    let ws = &flow.theta[l.ws_off..l.ws_off + m * bl];
+    let wt = &flow.theta[l.wt_off..l.wt_off + m * al * bl];
+    let mut s = [0.0; super::model::MAX_DIM];
+    let mut t = [0.0; super::model::MAX_DIM];
+    if al == 1 && bl == 1 {
+        let z0 = za[0];
+        let (mut ss, mut tt) = (0.0, 0.0);
+        for i in 0..m {
+            let (si, ci) = (l.freq[i] * z0 + l.phase[i]).sin_cos();
+            let g = 1.0 / (1.0 + (-l.gate[i] * z0).exp());
+            cs[i] = ci;
+            sn[i] = si;
+            sg[i] = g;
+            ss += ci * ws[i];
+            tt += g * wt[i];
+        }
+        s[0] = c * ss;
+        t[0] = c * tt * z0;
+    } else {
+        for i in 0..m {
+            let mut arg = l.phase[i];
+            let mut garg = 0.0;
+            for q in 0..al {
+                arg += l.freq[i * al + q] * za[q];
+                garg += l.gate[i * al + q] * za[q];
+            }
+            let (si, ci) = arg.sin_cos();
+            let g = 1.0 / (1.0 + (-garg).exp());
+            cs[i] = ci;
+            sn[i] = si;
+            sg[i] = g;
+            for j in 0..bl {
+                s[j] += c * ci * ws[i * bl + j];
+            }
+            for q in 0..al {
+                let zeta = c * g * za[q];
+                for j in 0..bl {
+                    t[j] += zeta * wt[(q * m + i) * bl + j];
+                }
+            }
+        }
+    }
+    head[d..d + bl].copy_from_slice(&s[..bl]);
+    for j in 0..bl {
+        let zb = &mut z[l.b_off + j];
+        *zb = if inverse {
+            (*zb - t[j]) * (-s[j]).exp()
+        } else {
+            *zb * s[j].exp() + t[j]
+        };
+    }
+}
+
+/// Backward through layer `k`: `gz` holds dL/d(layer output) on entry and dL/d(layer input)
+/// on exit; `zout` is the layer output; parameter gradients are added to `grad`.
+#[inline]
+fn layer_backward(
+    flow: &Flow,
+    k: usize,
+    rec: &[f64],
+    zout: &[f64],
+    gz: &mut [f64],
+    grad: &mut [f64],
+    inverse: bool,
+) {
+    let l = &flow.layers[k];
+    let d = flow.dim();
+    let m = l.phase.len();
+    let (al, bl) = (l.a_len, l.b_len);
+    let c = flow.feature_scale();
+    let zin = &rec[..d];
+    let s = &rec[d..d + bl];
+    let cs = &rec[2 * d..2 * d + m];
+    let sn = &rec[2 * d + m..2 * d + 2 * m];
+    let sg = &rec[2 * d + 2 * m..2 * d + 3 * m];
+    let za = &zin[l.a_off..l.a_off + al];
+    let mut gs = [0.0; super::model::MAX_DIM];
+    let mut gt = [0.0; super::model::MAX_DIM];
+    for j in 0..bl {
+        let g = gz[l.b_off + j];
+        if inverse {
+            // z' = (z - t) e^{-s}
+            let e = (-s[j]).exp();
+            gs[j] = -g * zout[l.b_off + j];
+            gt[j] = -g * e;
+            gz[l.b_off + j] = g * e;
+        } else {
+            // z' = z e^{s} + t
+            let e = s[j].exp();
+            gs[j] = g * zin[l.b_off + j] * e;
+            gt[j] = g;
+            gz[l.b_off + j] = g * e;
+        }
+    }
+    let (ws_off, wt_off) = (l.ws_off, l.wt_off);
+    let mut gza = [0.0; super::model::MAX_DIM];
+    if al == 1 && bl == 1 {
+        let z0 = za[0];
+        let (gs0, gt0) = (gs[0], gt[0]);
+        let mut acc = 0.0;
+        for i in 0..m {
+            let ws = flow.theta[ws_off + i];
+            let wt = flow.theta[wt_off + i];
+            grad[ws_off + i] += c * cs[i] * gs0;
+            grad[wt_off + i] += c * sg[i] * z0 * gt0;
+            let g = sg[i];
+            acc += -sn[i] * l.freq[i] * ws * gs0 + wt * gt0 * (g * (1.0 - g) * l.gate[i] * z0 + g);
+        }
+        gza[0] = c * acc;
+    } else {
+        for i in 0..m {
+            let mut gsi = 0.0;
+            for j in 0..bl {
+                grad[ws_off + i * bl + j] += c * cs[i] * gs[j];
+                gsi += gs[j] * flow.theta[ws_off + i * bl + j];
+            }
+            let g = sg[i];
+            let dg = g * (1.0 - g);
+            let mut gate_dot = 0.0; // sum_cc gti_cc * za_cc
+            let mut gti = [0.0; super::model::MAX_DIM];
+            for cc in 0..al {
+                let row = wt_off + (cc * m + i) * bl;
+                for j in 0..bl {
+                    grad[row + j] += c * g * za[cc] * gt[j];
+                    gti[cc] += gt[j] * flow.theta[row + j];
+                }
+                gate_dot += gti[cc] * za[cc];
+            }
+            for q in 0..al {
+                gza[q] += c
+                    * (-sn[i] * l.freq[i * al + q] * gsi
+                        + dg * l.gate[i * al + q] * gate_dot
+                        + g * gti[q]);
+            }
+        }
+    }
+    for q in 0..al {
+        gz[l.a_off + q] += gza[q];
+    }
+}
+
+/// A recorded pass through all layers of `flow` (forward `G` or inverse `G^{-1}`).
+fn pass_recorded(flow: &Flow, input: &[f64], tape: &mut Tape, inverse: bool) {
+    let d = flow.dim();
+    let mut z = [0.0; super::model::MAX_DIM];
+    z[..d].copy_from_slice(input);
+    let stride = tape.stride;
+    let n = flow.layers.len();
+    for step in 0..n {
+        let k = if inverse { n - 1 - step } else { step };
+        let rec = &mut tape.buf[step * stride..(step + 1) * stride];
+        layer_recorded(flow, k, &mut z[..d], rec, inverse);
+    }
+    tape.out[..d].copy_from_slice(&z[..d]);
+}
+
+/// Backward through a recorded pass: `g` is dL/d(output) on entry, dL/d(input) on exit.
+fn pass_backward(flow: &Flow, tape: &Tape, g: &mut [f64], grad: &mut [f64], inverse: bool) {
+    let d = flow.dim();
+    let n = flow.layers.len();
+    let stride = tape.stride;
+    for step in (0..n).rev() {
+        let k = if inverse { n - 1 - step } else { step };
+        let rec = &tape.buf[step * stride..(step + 1) * stride];
+        let zout: &[f64] = if step + 1 < n {
+            &tape.buf[(step + 1) * stride..(step + 1) * stride + d]
+        } else {
+            &tape.out[..d]
+        };
+        layer_backward(flow, k, rec, zout, g, grad, inverse);
+    }
+}
+
+/// The hand-written loss and gradient of the losses of this module.
+pub struct LossEngine<'a> {
+    pub flow: &'a Flow,
+    pub demos: &'a Demos,
+    pub alpha: f64,
+    pub loss: LossKind,
+    pub energy_weight: f64,
+    pub threads: usize,
+}
+
+/// Loss value and its parts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct LossParts {
+    pub total: f64,
+    pub fit: f64,
+    pub energy: f64,
+}
+
+impl LossEngine<'_> {
+    /// Loss on `batch` and its gradient with respect to `flow.theta` (written to `grad`).
+    pub fn loss_and_grad(&self, batch: &[Sample], grad: &mut [f64]) -> LossParts {
+        let flow = self.flow;
+        let d = flow.dim();
+        let nd = self.demos.pos.len();
+        grad.fill(0.0);
+        // Latent starts with tapes.
+        let mut start_tapes: Vec<Tape> = (0..nd).map(|_| Tape::new(flow)).collect();
+        let mut y0 = vec![0.0; nd * d];
+        for n in 0..nd {
+            pass_recorded(flow, &self.demos.pos[n][..d], &mut start_tapes[n], false);
+            y0[n * d..n * d + d].copy_from_slice(&start_tapes[n].out[..d]);
+        }
+        let b = batch.len() as f64;
+        let chunk = batch.len().div_ceil(self.threads).max(1);
+        let results: Vec<(f64, Vec<f64>, Vec<f64>)> = std::thread::scope(|scope| {
+            let handles: Vec<_> = batch
+                .chunks(chunk)
+                .map(|part| {
+                    let y0 = &y0;
+                    scope.spawn(move || self.chunk_grad(part, y0, b))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("gradient worker"))
+                .collect()
+        });
+        let mut fit = 0.0;
+        let mut gy0 = vec![0.0; nd * d];
+        for (l, g, gy) in &results {
+            fit += l;
+            for (a, b) in grad.iter_mut().zip(g) {
+                *a += b;
+            }
+            for (a, b) in gy0.iter_mut().zip(gy) {
+                *a += b;
+            }
+        }
+        // Latent loss: fit = N / D plus the guard, N accumulated above (unscaled).
+        let norms: Vec<f64> = (0..nd)
+            .map(|n| y0[n * d..n * d + d].iter().map(|v| v * v).sum())
+            .collect();
+        let dmean = norms.iter().sum::<f64>() / nd as f64;
+        if self.loss == LossKind::Latent {
+            let d_id = (0..nd)
+                .map(|n| self.demos.pos[n][..d].iter().map(|v| v * v).sum::<f64>())
+                .sum::<f64>()
+                / nd as f64;
+            let numerator = fit;
+            fit = numerator / dmean;
+            for g in grad.iter_mut() {
+                *g /= dmean;
+            }
+            let log_ratio = (dmean / d_id).ln();
+            fit += log_ratio * log_ratio;
+            // dL/dD = -N/D^2 + 2 ln(D/D_id)/D; dD/dy0_n = 2 y0_n / nd.
+            let dl_dd = -numerator / (dmean * dmean) + 2.0 * log_ratio / dmean;
+            for n in 0..nd {
+                for a in 0..d {
+                    gy0[n * d + a] =
+                        gy0[n * d + a] / dmean + dl_dd * 2.0 * y0[n * d + a] / nd as f64;
+                }
+            }
+        }
+        // Start-energy constraint: mean (V_n - Vbar)^2 / Vbar^2.
+        let mut energy = 0.0;
+        if self.energy_weight > 0.0 && nd > 1 {
+            let v: Vec<f64> = norms.iter().map(|q| 0.5 * q).collect();
+            let vbar = v.iter().sum::<f64>() / nd as f64;
+            let spread = v.iter().map(|x| (x - vbar).powi(2)).sum::<f64>() / nd as f64;
+            energy = spread / (vbar * vbar);
+            for n in 0..nd {
+                let dl_dv = 2.0 * (v[n] - vbar) / nd as f64 / (vbar * vbar)
+                    - 2.0 * spread / (vbar * vbar * vbar) / nd as f64;
+                for a in 0..d {
+                    // dV_n/dy0_n = y0_n
+                    gy0[n * d + a] += self.energy_weight * dl_dv * y0[n * d + a];
+                }
+            }
+        }
+        // Back through G at the starts.
+        for n in 0..nd {
+            let mut g = [0.0; super::model::MAX_DIM];
+            g[..d].copy_from_slice(&gy0[n * d..n * d + d]);
+            pass_backward(flow, &start_tapes[n], &mut g[..d], grad, false);
+        }
+        LossParts {
+            total: fit + self.energy_weight * energy,
+            fit,
+            energy,
+        }
+    }
+
+    /// Fit loss and gradients of one share of the batch: (loss, d/dtheta, d/dy0).
+    fn chunk_grad(&self, part: &[Sample], y0: &[f64], b: f64) -> (f64, Vec<f64>, Vec<f64>) {
+        let flow = self.flow;
+        let d = flow.dim();
+        let mut grad = vec![0.0; flow.theta.len()];
+        let mut gy0 = vec![0.0; y0.len()];
+        let mut tape = Tape::new(flow);
+        let mut loss = 0.0;
+        for s in part {
+            let x = &self.demos.pos[s.demo][s.k * d..s.k * d + d];
+            let t = self.demos.t[s.demo][s.k];
+            let decay = (-self.alpha * t).exp();
+            let y0n = &y0[s.demo * d..s.demo * d + d];
+            let mut g = [0.0; super::model::MAX_DIM];
+            match self.loss {
+                LossKind::Trajectory => {
+                    let mut y = [0.0; super::model::MAX_DIM];
+                    for a in 0..d {
+                        y[a] = y0n[a] * decay;
+                    }
+                    pass_recorded(flow, &y[..d], &mut tape, true);
+                    for a in 0..d {
+                        let r = tape.out[a] - x[a];
+                        loss += r * r / b;
+                        g[a] = 2.0 * r / b;
+                    }
+                    pass_backward(flow, &tape, &mut g[..d], &mut grad, true);
+                    for a in 0..d {
+                        gy0[s.demo * d + a] += decay * g[a];
+                    }
+                }
+                LossKind::Latent => {
+                    pass_recorded(flow, x, &mut tape, false);
+                    for a in 0..d {
+                        let r = tape.out[a] - decay * y0n[a];
+                        loss += r * r / b;
+                        g[a] = 2.0 * r / b;
+                        gy0[s.demo * d + a] -= decay * g[a];
+                    }
+                    pass_backward(flow, &tape, &mut g[..d], &mut grad, false);
+                }
+            }
+        }
+        (loss, grad, gy0)
+    }
+}
+
+/// Outcome of a training run.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    pub steps: usize,
+    pub final_loss: f64,
+    pub seconds: f64,
+    /// `trajectory`, `latent` or `velocity`.
+    pub loss: String,
+}
+
+/// Draws the mini-batch of step `step` (uniform over all samples of all demos).
+pub fn sample_batch(demos: &Demos, batch: usize, rng: &mut impl Rng) -> Vec<Sample> {
+    (0..batch)
+        .map(|_| {
+            let demo = rng.random_range(0..demos.pos.len());
+            let k = rng.random_range(0..demos.t[demo].len());
+            Sample { demo, k }
+        })
+        .collect()
+}
+
+/// Trains the modified SDS-EF on `demos`. `progress(step, loss)` is called after every step.
+pub fn train(
+    demos: &Demos,
+    config: &TrainConfig,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<(MotionModel, TrainReport), TrainError> {
+    config.validate()?;
+    if config.flow.dim != demos.dim {
+        return Err(TrainError::BadOption {
+            field: "dim",
+            value: config.flow.dim.to_string(),
+            reason: "differs from the dimension of the demonstrations",
+        });
+    }
+    let started = Instant::now();
+    let mut flow = Flow::new(config.flow.clone())?;
+    let alpha = demos.alpha_for(config.end_ratio);
+    let dev = Device::Cpu;
+    let var = Var::from_slice(&flow.theta, flow.theta.len(), &dev)?;
+    let mut opt = AdamW::new(
+        vec![var.clone()],
+        ParamsAdamW {
+            lr: config.lr,
+            weight_decay: config.weight_decay,
+            ..ParamsAdamW::default()
+        },
+    )?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
+    let mut grad = vec![0.0; flow.theta.len()];
+    let mut last = f64::NAN;
+    for step in 0..config.steps {
+        let batch = sample_batch(demos, config.batch, &mut rng);
+        let engine = LossEngine {
+            flow: &flow,
+            demos,
+            alpha,
+            loss: config.loss,
+            energy_weight: config.energy_weight,
+            threads: config.threads,
+        };
+        let parts = engine.loss_and_grad(&batch, &mut grad);
+        if !parts.total.is_finite() || grad.iter().any(|g| !g.is_finite()) {
+            return Err(TrainError::Diverged {
+                step,
+                loss: parts.total,
+            });
+        }
+        last = parts.total;
+        let mut store = candle_core::backprop::GradStore::default();
+        store.insert(
+            var.as_tensor(),
+            Tensor::from_slice(&grad, grad.len(), &dev)?,
+        );
+        opt.step(&store)?;
+        flow.theta = var.as_tensor().to_dtype(DType::F64)?.to_vec1()?;
+        progress(step, last);
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let report = TrainReport {
+        steps: config.steps,
+        final_loss: last,
+        seconds,
+        loss: serde_json::to_value(config.loss)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default(),
+    };
+    let meta = ModelMeta {
+        format_version: super::model::FORMAT_VERSION,
+        kind: ModelKind::Sdsef,
+        flow: config.flow.clone(),
+        goal: demos.goal.clone(),
+        scale: demos.scale,
+        alpha,
+        data: demos.info.clone(),
+        training: serde_json::json!({
+            "config": config,
+            "final_loss": last,
+            "seconds": seconds,
+        }),
+    };
+    Ok((MotionModel::new(flow, meta), report))
+}
+
+/// Rollouts of the convergence grid run for this many mean demonstration durations.
+pub const CONVERGENCE_HORIZON_FACTOR: f64 = 2.0;
+/// Side of the convergence grid (16 x 16 starts in 2-D).
+pub const CONVERGENCE_GRID: usize = 16;
+/// A grid rollout converged if it ends this close to the goal, data units (mm).
+pub const CONVERGENCE_TOL: f64 = 1.0;
+
+/// Every metric of [`crate::metrics`] for `model` on the demonstrations of `shape`:
+/// reproductions from each demo's start at its sample times, and the 16x16 grid rolled out
+/// to [`CONVERGENCE_HORIZON_FACTOR`] x the mean demo duration.
+pub fn score_lasa(
+    model: &MotionModel,
+    shape: &LasaShape,
+) -> Result<crate::metrics::ShapeScores, crate::metrics::MetricError> {
+    let pos: Vec<Vec<f64>> = shape
+        .demos
+        .iter()
+        .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
+        .collect();
+    let vel: Vec<Vec<f64>> = shape
+        .demos
+        .iter()
+        .map(|d| d.vel.iter().flat_map(|p| [p.x, p.y]).collect())
+        .collect();
+    let demos: Vec<crate::metrics::ScoredDemo<'_>> = shape
+        .demos
+        .iter()
+        .enumerate()
+        .map(|(n, d)| crate::metrics::ScoredDemo {
+            pos: &pos[n],
+            vel: &vel[n],
+            t: &d.t,
+        })
+        .collect();
+    let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
+    crate::metrics::score(
+        &demos,
+        model.goal(),
+        CONVERGENCE_GRID,
+        horizon,
+        CONVERGENCE_TOL,
+        |start, times, out| model.generate(start, times, out),
+    )
+}
+
+/// candle versions of `G`, `G^{-1}` and the trajectory loss: the autograd reference for the
+/// hand-written gradients (tests) and the building blocks of the velocity baseline.
+pub mod reference {
+    use candle_core::{D, Result, Tensor};
+
+    use super::super::model::{Coupling, Flow};
+
+    /// `s(z^a)`, `t(z^a)` of layer `l` with weights taken from the flat `theta` tensor.
+    pub fn layer_st(
+        flow: &Flow,
+        l: &Coupling,
+        theta: &Tensor,
+        za: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let dev = za.device();
+        let m = l.phase.len();
+        let (al, bl) = (l.a_len, l.b_len);
+        let c = flow.feature_scale();
+        let freq = Tensor::from_slice(&l.freq, (m, al), dev)?;
+        let phase = Tensor::from_slice(&l.phase, (1, m), dev)?;
+        let gate = Tensor::from_slice(&l.gate, (m, al), dev)?;
+        let ws = theta.narrow(0, l.ws_off, m * bl)?.reshape((m, bl))?;
+        let wt = theta
+            .narrow(0, l.wt_off, m * al * bl)?
+            .reshape((al * m, bl))?;
+        let phi = (za.matmul(&freq.t()?)?.broadcast_add(&phase)?.cos()? * c)?;
+        let s = phi.matmul(&ws)?;
+        let sig = candle_nn::ops::sigmoid(&za.matmul(&gate.t()?)?)?;
+        let parts: Vec<Tensor> = (0..al)
+            .map(|q| sig.broadcast_mul(&za.narrow(D::Minus1, q, 1)?))
+            .collect::<Result<_>>()?;
+        let zeta = (Tensor::cat(&parts, 1)? * c)?;
+        let t = zeta.matmul(&wt)?;
+        Ok((s, t))
+    }
+
+    fn join(l: &Coupling, za: Tensor, zb: Tensor) -> Result<Tensor> {
+        if l.a_off == 0 {
+            Tensor::cat(&[za, zb], 1)
+        } else {
+            Tensor::cat(&[zb, za], 1)
+        }
+    }
+
+    /// `G` on a batch `n x dim`.
+    pub fn forward(flow: &Flow, theta: &Tensor, x: &Tensor) -> Result<Tensor> {
+        let mut z = x.clone();
+        for l in &flow.layers {
+            let za = z.narrow(1, l.a_off, l.a_len)?;
+            let zb = z.narrow(1, l.b_off, l.b_len)?;
+            let (s, t) = layer_st(flow, l, theta, &za)?;
+            let zb = ((zb * s.exp()?)? + t)?;
+            z = join(l, za, zb)?;
+        }
+        Ok(z)
+    }
+
+    /// `G^{-1}` on a batch `n x dim`.
+    pub fn inverse(flow: &Flow, theta: &Tensor, y: &Tensor) -> Result<Tensor> {
+        let mut z = y.clone();
+        for l in flow.layers.iter().rev() {
+            let za = z.narrow(1, l.a_off, l.a_len)?;
+            let zb = z.narrow(1, l.b_off, l.b_len)?;
+            let (s, t) = layer_st(flow, l, theta, &za)?;
+            let zb = ((zb - t)? * s.neg()?.exp()?)?;
+            z = join(l, za, zb)?;
+        }
+        Ok(z)
+    }
+
+    /// The trajectory loss of [`super::LossKind::Trajectory`] on a batch: `starts`
+    /// (`demos x dim`), per sample its demo index, decay `e^{-alpha t}` and target.
+    pub fn trajectory_loss(
+        flow: &Flow,
+        theta: &Tensor,
+        starts: &Tensor,
+        demo_index: &Tensor,
+        decay: &Tensor,
+        target: &Tensor,
+    ) -> Result<Tensor> {
+        let y0 = forward(flow, theta, starts)?;
+        let y = y0.index_select(demo_index, 0)?.broadcast_mul(decay)?;
+        let x = inverse(flow, theta, &y)?;
+        let n = target.dim(0)? as f64;
+        (x - target)?.sqr()?.sum_all()? / n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::motion::LatentMotion;
+    use rand::Rng;
+
+    fn lasa(name: &str) -> LasaShape {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa");
+        crate::lasa::load_shape(name, &dir).unwrap()
+    }
+
+    /// Synthetic N-D demos: two curved paths ending at the origin.
+    fn synthetic(dim: usize) -> Demos {
+        let n = 40;
+        let mut pos = Vec::new();
+        let mut vel = Vec::new();
+        let mut t = Vec::new();
+        for demo in 0..2 {
+            let ts: Vec<f64> = (0..n).map(|k| k as f64 * 0.05).collect();
+            let mut p = Vec::new();
+            for &tk in &ts {
+                let s = 1.0 - tk / ts[n - 1];
+                for a in 0..dim {
+                    let phase = (a + demo) as f64;
+                    p.push(30.0 * s * (1.0 + 0.5 * (3.0 * s + phase).sin()));
+                }
+            }
+            vel.push(vec![0.0; p.len()]);
+            pos.push(p);
+            t.push(ts);
+        }
+        Demos::new(dim, &pos, &vel, &t, 1, "synthetic", "-").unwrap()
+    }
+
+    fn random_theta(flow: &mut Flow, seed: u64) {
+        let mut rng = <rand::rngs::StdRng as SeedableRng>::seed_from_u64(seed);
+        for w in &mut flow.theta {
+            *w = rng.random_range(-0.2..0.2);
+        }
+    }
+
+    #[test]
+    fn trajectory_gradient_matches_candle_autograd() {
+        for dim in [2, 3] {
+            let demos = synthetic(dim);
+            let mut flow = Flow::new(FlowConfig {
+                dim,
+                layers: 4,
+                features: 24,
+                length_scale: 0.5,
+                seed: 3,
+            })
+            .unwrap();
+            random_theta(&mut flow, 4);
+            let alpha = demos.alpha_for(1e-2);
+            let mut rng = <rand::rngs::StdRng as SeedableRng>::seed_from_u64(5);
+            let batch = sample_batch(&demos, 33, &mut rng);
+            let engine = LossEngine {
+                flow: &flow,
+                demos: &demos,
+                alpha,
+                loss: LossKind::Trajectory,
+                energy_weight: 0.0,
+                threads: 2,
+            };
+            let mut grad = vec![0.0; flow.theta.len()];
+            let parts = engine.loss_and_grad(&batch, &mut grad);
+
+            let dev = Device::Cpu;
+            let theta = Var::from_slice(&flow.theta, flow.theta.len(), &dev).unwrap();
+            let starts = Tensor::from_vec(demos.starts(), (demos.pos.len(), dim), &dev).unwrap();
+            let idx: Vec<u32> = batch.iter().map(|s| s.demo as u32).collect();
+            let idx = Tensor::from_vec(idx, batch.len(), &dev).unwrap();
+            let decay: Vec<f64> = batch
+                .iter()
+                .map(|s| (-alpha * demos.t[s.demo][s.k]).exp())
+                .collect();
+            let decay = Tensor::from_vec(decay, (batch.len(), 1), &dev).unwrap();
+            let target: Vec<f64> = batch
+                .iter()
+                .flat_map(|s| demos.pos[s.demo][s.k * dim..(s.k + 1) * dim].to_vec())
+                .collect();
+            let target = Tensor::from_vec(target, (batch.len(), dim), &dev).unwrap();
+            let loss = reference::trajectory_loss(
+                &flow,
+                theta.as_tensor(),
+                &starts,
+                &idx,
+                &decay,
+                &target,
+            )
+            .unwrap();
+            let reference_loss = loss.to_scalar::<f64>().unwrap();
+            assert!((reference_loss - parts.total).abs() < 1e-12 * (1.0 + reference_loss));
+            let grads = loss.backward().unwrap();
+            let g: Vec<f64> = grads.get(theta.as_tensor()).unwrap().to_vec1().unwrap();
+            let scale = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 1e-6);
+            for (i, (a, b)) in grad.iter().zip(&g).enumerate() {
+                assert!(
+                    (a - b).abs() < 1e-9 * (1.0 + scale),
+                    "dim {dim} theta[{i}]: {a} vs {b}"
+                );
+            }
+        }
+    }
+
+    /// The latent loss with its guard and the energy constraint have no candle twin here;
+    /// central finite differences are the reference.
+    #[test]
+    fn latent_and_energy_gradients_match_finite_differences() {
+        let demos = synthetic(2);
+        let mut flow = Flow::new(FlowConfig {
+            dim: 2,
+            layers: 3,
+            features: 12,
+            length_scale: 0.5,
+            seed: 8,
+        })
+        .unwrap();
+        random_theta(&mut flow, 9);
+        let mut rng = <rand::rngs::StdRng as SeedableRng>::seed_from_u64(5);
+        let batch = sample_batch(&demos, 20, &mut rng);
+        for (loss, energy_weight) in [
+            (LossKind::Latent, 0.0),
+            (LossKind::Trajectory, 0.7),
+            (LossKind::Latent, 0.3),
+        ] {
+            let eval = |flow: &Flow, grad: &mut [f64]| {
+                LossEngine {
+                    flow,
+                    demos: &demos,
+                    alpha: 3.0,
+                    loss,
+                    energy_weight,
+                    threads: 1,
+                }
+                .loss_and_grad(&batch, grad)
+                .total
+            };
+            let mut grad = vec![0.0; flow.theta.len()];
+            eval(&flow, &mut grad);
+            let mut scratch = grad.clone();
+            let h = 1e-6;
+            for i in (0..flow.theta.len()).step_by(5) {
+                let mut f = flow.clone();
+                f.theta[i] += h;
+                let up = eval(&f, &mut scratch);
+                f.theta[i] -= 2.0 * h;
+                let down = eval(&f, &mut scratch);
+                let fd = (up - down) / (2.0 * h);
+                assert!(
+                    (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{loss:?} {energy_weight} theta[{i}]: {fd} vs {}",
+                    grad[i]
+                );
+            }
+        }
+    }
+
+    fn small_config() -> TrainConfig {
+        TrainConfig {
+            flow: FlowConfig {
+                dim: 2,
+                layers: 4,
+                features: 32,
+                length_scale: 0.45,
+                seed: 1,
+            },
+            steps: 150,
+            batch: 64,
+            ..TrainConfig::default()
+        }
+    }
+
+    #[test]
+    fn training_is_deterministic_and_lowers_the_loss() {
+        let demos = Demos::from_lasa(&lasa("Angle"), 1).unwrap();
+        let config = small_config();
+        let mut losses = Vec::new();
+        let (a, _) = train(&demos, &config, |_, l| losses.push(l)).unwrap();
+        let (b, _) = train(&demos, &config, |_, _| {}).unwrap();
+        assert_eq!(a.flow.theta, b.flow.theta);
+        let head: f64 = losses[..10].iter().sum::<f64>() / 10.0;
+        let tail: f64 = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+        assert!(tail < 0.5 * head, "loss {head} -> {tail}");
+    }
+
+    #[test]
+    fn every_grid_start_of_a_trained_model_converges_to_the_goal() {
+        let shape = lasa("Sine");
+        let demos = Demos::from_lasa(&shape, 1).unwrap();
+        let (model, _) = train(&demos, &small_config(), |_, _| {}).unwrap();
+        let scores = score_lasa(&model, &shape).unwrap();
+        assert_eq!(scores.converged_fraction, 1.0, "{scores:?}");
+        assert!(
+            scores.dtw_mm.is_finite() && scores.dtw_mm < 20.0,
+            "{scores:?}"
+        );
+        // The latent energy falls monotonically along a rollout (eq. 11).
+        let times: Vec<f64> = (0..200).map(|k| k as f64 * 0.05).collect();
+        let mut out = vec![0.0; 400];
+        model.generate(&[-60.0, 30.0], &times, &mut out);
+        let mut last = f64::INFINITY;
+        for p in out.chunks_exact(2) {
+            let mut y = [0.0; 2];
+            model.to_latent(p, &mut y);
+            let v = 0.5 * (y[0] * y[0] + y[1] * y[1]);
+            assert!(v <= last * (1.0 + 1e-9), "{v} after {last}");
+            last = v;
+        }
+    }
+
+    #[test]
+    fn bad_options_and_data_are_errors() {
+        let demos = synthetic(2);
+        let mut config = small_config();
+        config.lr = f64::NAN;
+        assert!(matches!(
+            train(&demos, &config, |_, _| {}),
+            Err(TrainError::BadOption { field: "lr", .. })
+        ));
+        let mut config = small_config();
+        config.flow.dim = 3;
+        assert!(matches!(
+            train(&demos, &config, |_, _| {}),
+            Err(TrainError::BadOption { field: "dim", .. })
+        ));
+        let nan = vec![vec![f64::NAN, 0.0, 0.0, 0.0]];
+        let err = Demos::new(2, &nan, &[vec![0.0; 4]], &[vec![0.0, 0.1]], 1, "x", "-").unwrap_err();
+        assert!(err.to_string().contains("not finite"), "{err}");
+    }
+}
+
+/// Experiments behind the defaults (run by hand, `--ignored --nocapture`); `MOTION_EXP`
+/// selects configurations, `MOTION_EXP_SHAPES` the shapes.
+#[cfg(test)]
+mod experiments {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn compare_configurations() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa");
+        let shapes = std::env::var("MOTION_EXP_SHAPES")
+            .unwrap_or_else(|_| "Angle,Sine,GShape,Multi_Models_1".into());
+        let spec = std::env::var("MOTION_EXP").unwrap_or_default();
+        for item in spec.split(';').filter(|s| !s.is_empty()) {
+            let mut c = TrainConfig::default();
+            for kv in item.split(',') {
+                let (k, v) = kv.split_once('=').unwrap();
+                match k {
+                    "steps" => c.steps = v.parse().unwrap(),
+                    "batch" => c.batch = v.parse().unwrap(),
+                    "lr" => c.lr = v.parse().unwrap(),
+                    "l" => c.flow.length_scale = v.parse().unwrap(),
+                    "loss" => c.loss = v.parse().unwrap(),
+                    "energy" => c.energy_weight = v.parse().unwrap(),
+                    "end" => c.end_ratio = v.parse().unwrap(),
+                    "layers" => c.flow.layers = v.parse().unwrap(),
+                    "features" => c.flow.features = v.parse().unwrap(),
+                    "threads" => c.threads = v.parse().unwrap(),
+                    "wd" => c.weight_decay = v.parse().unwrap(),
+                    other => panic!("{other}"),
+                }
+            }
+            let mut all = Vec::new();
+            let mut secs = 0.0;
+            for name in shapes.split(',') {
+                let shape = crate::lasa::load_shape(name, &dir).unwrap();
+                let t = Instant::now();
+                let demos = Demos::from_lasa(&shape, c.stride).unwrap();
+                let (model, rep) = train(&demos, &c, |_, _| {}).unwrap();
+                let s = t.elapsed().as_secs_f64();
+                secs += s;
+                let sc = score_lasa(&model, &shape).unwrap();
+                println!(
+                    "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} loss {:.2e} {s:.2}s",
+                    sc.dtw_mm,
+                    sc.sea_mm2,
+                    sc.vel_rmse_mm_s,
+                    sc.final_error_mm,
+                    sc.converged_fraction,
+                    rep.final_loss
+                );
+                all.push(sc);
+            }
+            let m = crate::metrics::ShapeScores::mean(&all);
+            println!(
+                "{item}: MEAN dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} time {:.2}s",
+                m.dtw_mm,
+                m.sea_mm2,
+                m.vel_rmse_mm_s,
+                m.final_error_mm,
+                m.converged_fraction,
+                secs / all.len() as f64
+            );
+        }
+    }
+}
