@@ -4,6 +4,7 @@
 //! Everything that shapes a motion without retraining works through [`LatentMotion`], so
 //! it can be tested with a hand-made diffeomorphism as well as a trained network.
 
+pub mod analytic;
 pub mod baseline;
 pub mod figures;
 pub mod kmp;
