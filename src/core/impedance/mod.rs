@@ -11,17 +11,7 @@
 //! - [`realtime`]: an allocation-free evaluator of a trained encoder-decoder, save/load.
 //! - [`benchmark`]: Table 2 (control-force MSE per method) and [`figures`]: Figure 9.
 
-pub mod benchmark;
 pub mod demo;
-pub mod figures;
-pub mod gmr;
-pub mod labels;
-pub mod network;
-pub mod realtime;
 pub mod spd;
-pub mod synthetic;
 
 pub use demo::{DemoError, Demonstration};
-pub use labels::{LabelError, LabelOptions, StiffnessLabels};
-pub use network::{EncoderDecoder, NetworkError, StiffnessEncoder, TrainOptions};
-pub use realtime::{RealtimeError, RealtimeStiffness};
