@@ -15,8 +15,10 @@ fn count_fixed_steps(mut steps: ResMut<FixedSteps>) {
 struct Probe;
 
 /// Each `update()` of the primed headless app runs exactly `steps_per_update` physics
-/// steps, and a free body falls the distance rapier's semi-implicit Euler integration
-/// predicts: after n steps of dt, `drop = g dt^2 n (n + 1) / 2` (v_k = g k dt, x += v dt).
+/// steps, and a free body falls the distance rapier's integration predicts. Rapier's TGS
+/// solver splits each step into `s = num_solver_iterations` substeps of `h = dt / s`, each
+/// a semi-implicit Euler step (v += g h, then x += v h), so after n steps, m = n s
+/// substeps: `drop = g h^2 m (m + 1) / 2`.
 #[test]
 fn a_dropped_ball_falls_the_distance_physics_predicts() {
     for steps_per_update in [1u32, 10] {
@@ -55,14 +57,24 @@ fn a_dropped_ball_falls_the_distance_physics_predicts() {
             .unwrap()
             .translation
             .y;
+        let substeps = app
+            .world_mut()
+            .query::<&RapierContextSimulation>()
+            .single(app.world())
+            .unwrap()
+            .integration_parameters
+            .num_solver_iterations as f64;
         let dt = physics::PHYSICS_DT as f64;
-        let n = n as f64;
-        let predicted = physics::GRAVITY as f64 * dt * dt * n * (n + 1.0) / 2.0;
+        let h = dt / substeps;
+        let m = n as f64 * substeps;
+        let predicted = physics::GRAVITY as f64 * h * h * m * (m + 1.0) / 2.0;
         let fallen = (start.y - y) as f64;
+        // f32 positions: each of the m additions rounds by up to 2^-23 * 2 m.
         assert!(
-            (fallen - predicted).abs() < 1e-4,
-            "fell {fallen} m in {n} steps, semi-implicit Euler predicts {predicted} m"
+            (fallen - predicted).abs() < 2e-5,
+            "fell {fallen} m in {n} steps of {substeps} substeps, rapier's integration predicts {predicted} m"
         );
+        let n = n as f64;
         // Sanity: close to the continuous 1/2 g t^2 as well (differs by g dt t / 2).
         let t = n * dt;
         assert!((fallen - 0.5 * 9.81 * t * t).abs() < 0.01);

@@ -158,6 +158,18 @@ pub fn parse_mat(bytes: &[u8], path: &Path) -> Result<Vec<MatVariable>, MatError
             });
         }
     };
+    // The version word before the endian indicator is 0x0100, written in the file's order.
+    let version = if little_endian {
+        u16::from_le_bytes([bytes[124], bytes[125]])
+    } else {
+        u16::from_be_bytes([bytes[124], bytes[125]])
+    };
+    if version != 0x0100 {
+        return Err(MatError::NotMat5 {
+            path: path.to_owned(),
+            reason: format!("header version is {version:#06x}, expected 0x0100"),
+        });
+    }
     let top = Reader {
         bytes,
         base: 0,
