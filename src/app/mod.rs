@@ -56,10 +56,7 @@ pub fn plugin(app: &mut App) {
 pub fn headless_app(steps_per_update: u32) -> App {
     let mut app = App::new();
     app.add_plugins(MinimalPlugins)
-        .add_plugins((
-            bevy::transform::TransformPlugin,
-            bevy::input::InputPlugin,
-        ))
+        .add_plugins((bevy::transform::TransformPlugin, bevy::input::InputPlugin))
         .insert_resource(TimeUpdateStrategy::FixedTimesteps(steps_per_update))
         .add_plugins(plugin);
     app

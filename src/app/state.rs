@@ -1,0 +1,190 @@
+//! Resources shared between the plugins: the human's intent, the arm's end-effector
+//! state, the task scene and the controller mode. Each has one writer and any number of
+//! readers, so the plugins never reach into each other.
+//!
+//! Frames: the app's world is Y-up with the table top at `y = 0`; the robot base frame
+//! (URDF, core, recordings) is Z-up. [`world_from_base`] and [`base_from_world`] are the
+//! one place where the two meet.
+
+use bevy::prelude::*;
+use impedance_lfd_core::recording::TaskScene;
+use impedance_lfd_core::robot::control::ControllerKind;
+
+/// Where the robot base sits in the world (on the table top, m).
+pub const ROBOT_BASE_IN_WORLD: Vec3 = Vec3::new(0.0, 0.0, 0.0);
+
+/// Maps a point of the robot base frame (Z up, m) to the world (Y up): base x -> world x,
+/// base y -> world -z, base z -> world y.
+pub fn world_from_base(p: [f64; 3]) -> Vec3 {
+    ROBOT_BASE_IN_WORLD + Vec3::new(p[0] as f32, p[2] as f32, -p[1] as f32)
+}
+
+/// The inverse of [`world_from_base`].
+pub fn base_from_world(p: Vec3) -> [f64; 3] {
+    let d = p - ROBOT_BASE_IN_WORLD;
+    [d.x as f64, -d.z as f64, d.y as f64]
+}
+
+/// Maps a free vector (a force, a velocity) from the world to the base frame.
+pub fn base_vector_from_world(v: Vec3) -> [f64; 3] {
+    [v.x as f64, -v.z as f64, v.y as f64]
+}
+
+/// Maps a free vector from the base frame to the world.
+pub fn world_vector_from_base(v: [f64; 3]) -> Vec3 {
+    Vec3::new(v[0] as f32, v[2] as f32, -v[1] as f32)
+}
+
+/// Which of the two human channels an input drives (section 5 of the paper: one person
+/// guides the arm, another holds the object).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]
+pub enum HumanChannel {
+    /// Kinesthetic guidance of the end effector: the motion being taught.
+    #[default]
+    Teacher,
+    /// A push or pull on the carried object, read as `f_e` by the wrist sensor.
+    Partner,
+}
+
+/// Where the current human force comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]
+pub enum ForceSource {
+    #[default]
+    None,
+    Mouse,
+    Keyboard,
+    Script,
+    Replay,
+}
+
+impl ForceSource {
+    /// The name used in recordings' sidecars.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Mouse => "mouse",
+            Self::Keyboard => "keyboard",
+            Self::Script => "script",
+            Self::Replay => "replay",
+        }
+    }
+}
+
+/// The human's intent for the next physics step: one force per channel, world frame, N.
+/// Every source (mouse, keyboard, script, replay) writes this and only this; the robot
+/// plugin applies it and never knows which source wrote it.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct HumanIntent {
+    /// Force on the end effector (teacher channel), N, world frame.
+    pub teacher_force: Vec3,
+    /// Force on the carried object (partner channel), N, world frame.
+    pub partner_force: Vec3,
+    /// The source that wrote this step's forces.
+    pub source: ForceSource,
+    /// The channel keyboard and mouse currently drive.
+    pub active_channel: HumanChannel,
+    /// How many times a requested force was above [`HumanIntent::MAX_FORCE_N`] and was
+    /// clipped to it.
+    pub clipped_count: u64,
+    /// The largest force magnitude requested so far, N (before clipping).
+    pub max_requested_n: f32,
+}
+
+impl HumanIntent {
+    /// Forces above this magnitude are clipped and counted (N). A person pushing a
+    /// co-manipulated object rarely exceeds 50 N; 150 N is "absurd".
+    pub const MAX_FORCE_N: f32 = 150.0;
+
+    /// Clips `force` to [`Self::MAX_FORCE_N`], counting the clip; returns the force to use.
+    pub fn clip(&mut self, force: Vec3) -> Vec3 {
+        let magnitude = force.length();
+        if !magnitude.is_finite() {
+            self.clipped_count += 1;
+            return Vec3::ZERO;
+        }
+        self.max_requested_n = self.max_requested_n.max(magnitude);
+        if magnitude > Self::MAX_FORCE_N {
+            self.clipped_count += 1;
+            force * (Self::MAX_FORCE_N / magnitude)
+        } else {
+            force
+        }
+    }
+}
+
+/// The end effector as the app sees it after each physics step, written by the robot
+/// plugin. World frame (m, m/s, m/s^2) plus the base-frame values that go into
+/// recordings and the learning code.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct EndEffectorState {
+    pub position: Vec3,
+    pub rotation: Quat,
+    pub velocity: Vec3,
+    /// Measured interaction force on the carried object (wrist sensor), N, world frame.
+    pub f_e: Vec3,
+    /// Commanded Cartesian control force `f_c`, N, world frame.
+    pub f_c: Vec3,
+    /// The stiffness in use, N/m, base frame, row-major.
+    pub stiffness: [[f64; 3]; 3],
+}
+
+/// The task scene the motion is planned in (base frame, m): start, goal, obstacles and via
+/// points. Scene editing writes it; the planner and the recorder read it.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct SceneLayout {
+    pub scene: TaskScene,
+    /// Bumped on every edit, so readers can tell that they must re-plan.
+    pub revision: u64,
+}
+
+/// The controller the arm runs, switchable live.
+#[derive(Resource, Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ControlMode(pub ControllerKind);
+
+impl Default for ControlMode {
+    fn default() -> Self {
+        Self(ControllerKind::ZeroGravity)
+    }
+}
+
+pub(super) fn plugin(app: &mut App) {
+    app.init_resource::<HumanIntent>()
+        .init_resource::<EndEffectorState>()
+        .init_resource::<SceneLayout>()
+        .init_resource::<ControlMode>();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_round_trip_and_base_z_is_world_up() {
+        let p = [0.4, -0.2, 0.7];
+        let w = world_from_base(p);
+        assert_eq!(w.y, 0.7);
+        let back = base_from_world(w);
+        for i in 0..3 {
+            assert!((back[i] - p[i]).abs() < 1e-6);
+        }
+        let v = [1.0, 2.0, 3.0];
+        let bv = base_vector_from_world(world_vector_from_base(v));
+        assert_eq!(bv, v);
+    }
+
+    #[test]
+    fn absurd_forces_are_clipped_and_counted() {
+        let mut intent = HumanIntent::default();
+        assert_eq!(
+            intent.clip(Vec3::new(10.0, 0.0, 0.0)),
+            Vec3::new(10.0, 0.0, 0.0)
+        );
+        assert_eq!(intent.clipped_count, 0);
+        let clipped = intent.clip(Vec3::new(0.0, 1000.0, 0.0));
+        assert!((clipped.length() - HumanIntent::MAX_FORCE_N).abs() < 1e-3);
+        assert_eq!(intent.clipped_count, 1);
+        assert_eq!(intent.max_requested_n, 1000.0);
+        assert_eq!(intent.clip(Vec3::new(f32::NAN, 0.0, 0.0)), Vec3::ZERO);
+        assert_eq!(intent.clipped_count, 2);
+    }
+}
