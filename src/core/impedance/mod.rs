@@ -11,7 +11,12 @@
 //! - [`realtime`]: an allocation-free evaluator of a trained encoder-decoder, save/load.
 //! - [`benchmark`]: Table 2 (control-force MSE per method) and [`figures`]: Figure 9.
 
+pub mod benchmark;
 pub mod demo;
+pub mod gmr;
+pub mod labels;
+pub mod network;
 pub mod spd;
+pub mod synthetic;
 
 pub use demo::{DemoError, Demonstration};

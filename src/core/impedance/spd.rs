@@ -1,7 +1,7 @@
 //! Small SPD-matrix helpers: vectorisations, matrix square root (2-D closed form, 3-D
 //! Newton-Schulz, eigen reference), log/exp maps and stiffness ellipses.
 
-use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, SymmetricEigen};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, SMatrix, SymmetricEigen};
 
 /// Newton-Schulz iterations used for `sqrtm` in 3-D, by training and inference alike.
 /// With the trace normalisation an eigenvalue ratio `lambda_min / tr K` of 1e-5 still
@@ -102,11 +102,84 @@ pub fn sqrtm3(k: &Matrix3<f64>) -> Matrix3<f64> {
     let mut y = k / c;
     let mut z = Matrix3::identity();
     for _ in 0..NEWTON_SCHULZ_ITERATIONS {
-        let t = (Matrix3::identity() * 3.0 - z * y) * 0.5;
+        let t: Matrix3<f64> = (Matrix3::identity() * 3.0 - z * y) * 0.5;
         y *= t;
         z = t * z;
     }
     y * c.sqrt()
+}
+
+/// Principal square root of a fixed-size 2x2 or 3x3 SPD matrix, allocation-free: the
+/// closed form of [`sqrtm2`] in 2-D, the Newton-Schulz iteration of [`sqrtm3`] in 3-D.
+/// Other sizes use Newton-Schulz as well.
+pub fn sqrtm_fixed<const D: usize>(k: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
+    let eye = SMatrix::<f64, D, D>::identity();
+    if D == 2 {
+        let det = k[(0, 0)] * k[(1, 1)] - k[(0, 1)] * k[(1, 0)];
+        let s = det.max(0.0).sqrt();
+        let t = (k.trace() + 2.0 * s).sqrt();
+        return (k + eye * s) / t;
+    }
+    let c = k.trace();
+    if c <= 0.0 {
+        return SMatrix::zeros();
+    }
+    let mut y = k / c;
+    let mut z = eye;
+    for _ in 0..NEWTON_SCHULZ_ITERATIONS {
+        let t: SMatrix<f64, D, D> = (eye * 3.0 - z * y) * 0.5;
+        y *= t;
+        z = t * z;
+    }
+    y * c.sqrt()
+}
+
+/// Adjoint of the matrix square root: for `S = sqrtm(K)` and an upstream gradient `G`
+/// of a scalar loss with respect to `S`, returns the gradient with respect to `K`, the
+/// solution `X` of the Lyapunov equation `S X + X S = G` (from `dK = S dS + dS S`; the
+/// operator is self-adjoint for symmetric `S`). Solved as a `D^2` linear system by
+/// Gaussian elimination with partial pivoting, allocation-free (`D <= 3`). Returns zeros
+/// if `S` is singular.
+pub fn sqrtm_backward<const D: usize>(s: &SMatrix<f64, D, D>, g: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
+    const MAX: usize = 9;
+    let n = D * D;
+    assert!(n <= MAX, "sqrtm_backward supports D <= 3");
+    let mut a = [[0.0f64; MAX + 1]; MAX];
+    // Unknown X_ij at index i * D + j; equation (i, j): sum_k S_ik X_kj + X_ik S_kj = G_ij.
+    for i in 0..D {
+        for j in 0..D {
+            let row = i * D + j;
+            for k in 0..D {
+                a[row][k * D + j] += s[(i, k)];
+                a[row][i * D + k] += s[(k, j)];
+            }
+            a[row][n] = g[(i, j)];
+        }
+    }
+    for col in 0..n {
+        let pivot = (col..n).max_by(|&p, &q| a[p][col].abs().total_cmp(&a[q][col].abs())).unwrap_or(col);
+        if a[pivot][col].abs() < 1e-300 {
+            return SMatrix::zeros();
+        }
+        a.swap(col, pivot);
+        for row in col + 1..n {
+            let f = a[row][col] / a[col][col];
+            if f != 0.0 {
+                for c in col..=n {
+                    a[row][c] -= f * a[col][c];
+                }
+            }
+        }
+    }
+    let mut x = [0.0f64; MAX];
+    for row in (0..n).rev() {
+        let mut acc = a[row][n];
+        for c in row + 1..n {
+            acc -= a[row][c] * x[c];
+        }
+        x[row] = acc / a[row][row];
+    }
+    SMatrix::from_fn(|i, j| x[i * D + j])
 }
 
 /// Rotation by `angle` (rad, counter-clockwise) in the plane.
@@ -170,5 +243,34 @@ mod tests {
         assert!((sym_exp(&spd_log(&k)) - &k).amax() < 1e-12);
         let c = clamp_spd(&DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]), 0.1);
         assert!(SymmetricEigen::new(c).eigenvalues.min() >= 0.1 - 1e-12);
+    }
+
+    #[test]
+    fn fixed_size_square_root_and_its_adjoint_match_references() {
+        let k2 = Matrix2::new(5.0, 2.0, 2.0, 1.5);
+        assert!((sqrtm_fixed(&k2) - sqrtm2(&k2)).amax() < 1e-14);
+        let q = nalgebra::Rotation3::from_euler_angles(0.3, -0.7, 1.1).into_inner();
+        let k3 = q * Matrix3::from_diagonal(&nalgebra::Vector3::new(30.0, 10.0, 0.5)) * q.transpose();
+        assert!((sqrtm_fixed(&k3) - sqrtm3(&k3)).amax() < 1e-14);
+        // Adjoint against central finite differences of <G, sqrtm(K)> over symmetric
+        // perturbations E_ij + E_ji (the gradient is symmetric for symmetric G).
+        let g3 = Matrix3::new(0.3, -1.0, 0.2, -1.0, 0.5, 0.7, 0.2, 0.7, -0.4);
+        let x = sqrtm_backward(&sqrtm_fixed(&k3), &g3);
+        let h = 1e-6;
+        for i in 0..3 {
+            for j in 0..=i {
+                let mut e = Matrix3::zeros();
+                e[(i, j)] += 1.0;
+                e[(j, i)] += 1.0;
+                let f = |m: Matrix3<f64>| sqrtm_fixed(&m).component_mul(&g3).sum();
+                let fd = (f(k3 + e * h) - f(k3 - e * h)) / (2.0 * h);
+                let analytic = (x.component_mul(&e)).sum();
+                assert!((fd - analytic).abs() < 1e-7, "({i},{j}): {fd} vs {analytic}");
+            }
+        }
+        let g2 = Matrix2::new(1.0, 0.5, 0.5, -2.0);
+        let x2 = sqrtm_backward(&sqrtm_fixed(&k2), &g2);
+        let s2 = sqrtm_fixed(&k2);
+        assert!((s2 * x2 + x2 * s2 - g2).amax() < 1e-12);
     }
 }
