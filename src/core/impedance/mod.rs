@@ -12,10 +12,12 @@
 //! - [`benchmark`]: Table 2 (control-force MSE per method) and [`figures`]: Figure 9.
 
 pub mod benchmark;
+pub mod candle_model;
 pub mod demo;
 pub mod gmr;
 pub mod labels;
 pub mod network;
+pub mod realtime;
 pub mod spd;
 pub mod synthetic;
 

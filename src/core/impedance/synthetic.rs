@@ -148,16 +148,21 @@ impl SyntheticSet {
         let dim = config.dim;
         let mut rng = StdRng::seed_from_u64(config.seed);
         let phases: Vec<f64> = (0..3).map(|_| rng.random_range(0.0..std::f64::consts::TAU)).collect();
-        // Ten groups; per axis, the factors are a shuffled even grid over the range so the
-        // test groups interleave the training ones.
+        // Ten groups; per axis an even grid of ten factors over the range. The training
+        // groups take grid positions 0, 2, 4, 6, 9 (both extremes) and the test groups
+        // 1, 3, 5, 7, 8, each set shuffled per axis: test forces lie inside the range
+        // of the training forces on every axis, in new combinations.
         let mut factors = vec![vec![0.0; dim]; 10];
         for axis in 0..dim {
-            let mut grid: Vec<f64> = (0..10).map(|i| lo + (hi - lo) * i as f64 / 9.0).collect();
-            for i in (1..grid.len()).rev() {
-                grid.swap(i, rng.random_range(0..=i));
-            }
-            for (g, f) in factors.iter_mut().enumerate() {
-                f[axis] = grid[g];
+            let grid = |i: usize| lo + (hi - lo) * i as f64 / 9.0;
+            for (groups, positions) in [([0, 2, 4, 6, 8], [0, 2, 4, 6, 9]), ([1, 3, 5, 7, 9], [1, 3, 5, 7, 8])] {
+                let mut positions = positions;
+                for i in (1..positions.len()).rev() {
+                    positions.swap(i, rng.random_range(0..=i));
+                }
+                for (g, p) in groups.iter().zip(positions) {
+                    factors[*g][axis] = grid(p);
+                }
             }
         }
         let duration = config.dt * (config.steps - 1) as f64;
