@@ -1,3 +1,67 @@
-//! Benchmark harness: stiffness figures of merit.
+//! Benchmark harness: stiffness figures of merit. Trains a 3-D encoder-decoder on the
+//! 3-DoF synthetic set and times the allocation-free real-time evaluator per call
+//! (`RealtimeStiffness3::control_force`), the path the 1 kHz controller uses; also the
+//! 2-D evaluator and the batch (allocating) path for comparison.
+//!
+//! Run: `cargo bench --bench stiffness`.
 
-fn main() {}
+use std::hint::black_box;
+use std::time::Instant;
+
+use impedance_lfd::core_lib::impedance::network::{TrainOptions, train_encoder_decoder};
+use impedance_lfd::core_lib::impedance::realtime::{RealtimeStiffness2, RealtimeStiffness3};
+use impedance_lfd::core_lib::impedance::synthetic::{SyntheticConfig, SyntheticSet};
+use nalgebra::{SVector, Vector2, Vector3};
+
+/// Median and minimum of per-call times (µs) over `rounds` rounds of `calls` calls.
+fn time_per_call(rounds: usize, calls: usize, mut f: impl FnMut(usize)) -> (f64, f64) {
+    let mut samples = Vec::with_capacity(rounds);
+    for _ in 0..rounds {
+        let start = Instant::now();
+        for i in 0..calls {
+            f(i);
+        }
+        samples.push(start.elapsed().as_secs_f64() * 1e6 / calls as f64);
+    }
+    samples.sort_by(f64::total_cmp);
+    (samples[rounds / 2], samples[0])
+}
+
+fn main() {
+    let mut rows = Vec::new();
+    for dim in [3usize, 2] {
+        let set = SyntheticSet::generate(&SyntheticConfig { dim, ..Default::default() }).expect("synthetic set");
+        let start = Instant::now();
+        let (net, report) = train_encoder_decoder(&set.train, &TrainOptions { steps: 1500, ..Default::default() }).expect("training");
+        let train_s = start.elapsed().as_secs_f64();
+        let demo = &set.test[0];
+        let n = demo.len();
+        let (median, min) = if dim == 3 {
+            let rt = RealtimeStiffness3::from_net(&net).expect("3-D evaluator");
+            let v = |a: &nalgebra::DVector<f64>| Vector3::from_column_slice(a.as_slice());
+            let states: Vec<[SVector<f64, 3>; 4]> = (0..n).map(|k| [v(&demo.x[k]), v(&demo.xd[k]), v(&demo.f_e[k]), v(&demo.x_r[k])]).collect();
+            time_per_call(21, 20_000, |i| {
+                let s = &states[i % n];
+                black_box(rt.control_force(black_box(&s[0]), &s[1], &s[2], &s[3]));
+            })
+        } else {
+            let rt = RealtimeStiffness2::from_net(&net).expect("2-D evaluator");
+            let v = |a: &nalgebra::DVector<f64>| Vector2::from_column_slice(a.as_slice());
+            let states: Vec<[SVector<f64, 2>; 4]> = (0..n).map(|k| [v(&demo.x[k]), v(&demo.xd[k]), v(&demo.f_e[k]), v(&demo.x_r[k])]).collect();
+            time_per_call(21, 20_000, |i| {
+                let s = &states[i % n];
+                black_box(rt.control_force(black_box(&s[0]), &s[1], &s[2], &s[3]));
+            })
+        };
+        let (batch_median, _) = time_per_call(5, 2_000, |i| {
+            black_box(net.control_force(demo, i % n));
+        });
+        rows.push((dim, median, min, batch_median, train_s, report.final_loss));
+    }
+    println!("stiffness inference per call (encoder-decoder, 32 hidden units, f64)");
+    println!("{:<5} {:>22} {:>16} {:>26} {:>14} {:>16}", "dim", "realtime median (us)", "realtime min (us)", "batch path median (us)", "train (s)", "train NMSE loss");
+    for (dim, median, min, batch, train_s, loss) in rows {
+        println!("{dim:<5} {median:>22.3} {min:>16.3} {batch:>26.3} {train_s:>14.2} {loss:>16.2e}");
+    }
+    println!("target: <= 5 us per call in 3-D (1 kHz controller)");
+}

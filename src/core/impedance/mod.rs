@@ -14,6 +14,7 @@
 pub mod benchmark;
 pub mod candle_model;
 pub mod demo;
+pub mod figures;
 pub mod gmr;
 pub mod labels;
 pub mod network;
