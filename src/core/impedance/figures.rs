@@ -95,8 +95,8 @@ fn draw_ellipses(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &Benchma
     }
     let span = (x1 - x0).max(y1 - y0).max(1e-9);
     let k_max = set.stiffness.iter().map(|k| k.amax()).fold(1e-9, f64::max);
-    // The major semi-axis of the true ellipse is 4 % of the plot span.
-    let scale = 0.04 * span / k_max;
+    // The largest true semi-axis is 6 % of the plot span.
+    let scale = 0.06 * span / k_max;
     let margin = 0.12 * span;
     let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
     let half = 0.5 * span + margin;
