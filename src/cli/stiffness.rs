@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 
-use impedance_lfd::core_lib::impedance::benchmark::{BenchmarkOptions, BenchmarkOutcome, run_benchmark};
+use impedance_lfd::core_lib::impedance::benchmark::{
+    BenchmarkOptions, BenchmarkOutcome, run_benchmark,
+};
 use impedance_lfd::core_lib::impedance::figures::write_figures;
 use impedance_lfd::core_lib::impedance::realtime::save_net;
 
@@ -76,7 +78,11 @@ impl RunArgs {
 
 pub fn run(command: StiffnessCommand) -> anyhow::Result<()> {
     match command {
-        StiffnessCommand::Bench { run, json, save_model } => {
+        StiffnessCommand::Bench {
+            run,
+            json,
+            save_model,
+        } => {
             let outcome = run.run()?;
             if let Some(path) = &save_model {
                 save_net(&outcome.encoder_decoder, path).context("saving the encoder-decoder")?;
@@ -92,7 +98,10 @@ pub fn run(command: StiffnessCommand) -> anyhow::Result<()> {
         }
         StiffnessCommand::Figures { run, out } => {
             if run.dim != 2 {
-                anyhow::bail!("stiffness figures: only the 2-D set is drawn (got --dim {})", run.dim);
+                anyhow::bail!(
+                    "stiffness figures: only the 2-D set is drawn (got --dim {})",
+                    run.dim
+                );
             }
             let outcome = run.run()?;
             for path in write_figures(&outcome, &out).context("writing the stiffness figures")? {
@@ -106,13 +115,23 @@ pub fn run(command: StiffnessCommand) -> anyhow::Result<()> {
 fn print_table(outcome: &BenchmarkOutcome) {
     let table2 = &outcome.table;
     let dims = table2.dim;
-    let cell = |v: &[f64]| v.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" / ");
+    let cell = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.3}"))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
     let mut header = vec!["trajectory".to_owned()];
     header.extend(table2.methods.iter().map(|m| m.name.to_owned()));
     let mut table = Table::new(header);
     for t in 0..table2.test_trajectories {
         let mut row = vec![format!("test {}", t + 1)];
-        row.extend(table2.methods.iter().map(|m| cell(&m.mse_per_trajectory[t])));
+        row.extend(
+            table2
+                .methods
+                .iter()
+                .map(|m| cell(&m.mse_per_trajectory[t])),
+        );
         table.row(row);
     }
     let mut row = vec!["mean MSE".to_owned()];
@@ -123,13 +142,28 @@ fn print_table(outcome: &BenchmarkOutcome) {
     table.row(row);
     if dims == 2 {
         let paper = &table2.paper_mean_mse;
-        table.row(["paper mean MSE".to_owned(), cell(&paper.gmr), cell(&paper.convex_encoder), cell(&paper.encoder_decoder)]);
+        table.row([
+            "paper mean MSE".to_owned(),
+            cell(&paper.gmr),
+            cell(&paper.convex_encoder),
+            cell(&paper.encoder_decoder),
+        ]);
     }
     let mut row = vec!["train seconds".to_owned()];
-    row.extend(table2.methods.iter().map(|m| format!("{:.2}", m.train_seconds)));
+    row.extend(
+        table2
+            .methods
+            .iter()
+            .map(|m| format!("{:.2}", m.train_seconds)),
+    );
     table.row(row);
     let mut row = vec!["mean |K - K_true|_F".to_owned()];
-    row.extend(table2.methods.iter().map(|m| format!("{:.2}", m.mean_stiffness_error)));
+    row.extend(
+        table2
+            .methods
+            .iter()
+            .map(|m| format!("{:.2}", m.mean_stiffness_error)),
+    );
     table.row(row);
     println!(
         "Table 2: control-force MSE per dimension ({dims}-D, seed {}, {} test trajectories x {} samples)",

@@ -15,7 +15,10 @@ fn bench_json_has_table_2_fields() {
     args.extend(QUICK);
     let json = run_json(&args);
     let methods = json["methods"].as_array().expect("methods array");
-    let names: Vec<&str> = methods.iter().map(|m| m["name"].as_str().unwrap()).collect();
+    let names: Vec<&str> = methods
+        .iter()
+        .map(|m| m["name"].as_str().unwrap())
+        .collect();
     assert_eq!(names, ["gmr", "convex_encoder", "encoder_decoder"]);
     for m in methods {
         let per = m["mse_per_trajectory"].as_array().unwrap();
@@ -42,8 +45,16 @@ fn bench_json_has_table_2_fields() {
     let mut args = vec!["stiffness", "figures", "--out", out.to_str().unwrap()];
     args.extend(QUICK);
     let output = crate::common::run(&args);
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
-    for name in ["stiffness_ellipses.png", "training_loss.png", "force_error.png"] {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    for name in [
+        "stiffness_ellipses.png",
+        "training_loss.png",
+        "force_error.png",
+    ] {
         assert!(out.join(name).metadata().unwrap().len() > 1000, "{name}");
     }
     let _ = std::fs::remove_dir_all(dir);
@@ -55,8 +66,22 @@ fn bad_input_fails_cleanly() {
     assert!(err.contains("steps") && err.contains("at least 3"), "{err}");
     let err = run_failing(&["stiffness", "bench", "--dim", "4", "--samples", "10"]);
     assert!(err.contains("dim") && err.contains("2 or 3"), "{err}");
-    let err = run_failing(&["stiffness", "bench", "--train-steps", "0", "--samples", "10"]);
+    let err = run_failing(&[
+        "stiffness",
+        "bench",
+        "--train-steps",
+        "0",
+        "--samples",
+        "10",
+    ]);
     assert!(err.contains("steps"), "{err}");
-    let err = run_failing(&["stiffness", "figures", "--dim", "3", "--out", "/tmp/unused-stiffness-figures"]);
+    let err = run_failing(&[
+        "stiffness",
+        "figures",
+        "--dim",
+        "3",
+        "--out",
+        "/tmp/unused-stiffness-figures",
+    ]);
     assert!(err.contains("2-D"), "{err}");
 }

@@ -26,7 +26,11 @@ pub struct CandleStiffnessNet {
 
 fn matrix(m: &nalgebra::DMatrix<f64>) -> Result<Tensor> {
     // nalgebra is column-major; candle row-major.
-    Tensor::from_slice(m.transpose().as_slice(), (m.nrows(), m.ncols()), &Device::Cpu)
+    Tensor::from_slice(
+        m.transpose().as_slice(),
+        (m.nrows(), m.ncols()),
+        &Device::Cpu,
+    )
 }
 
 /// `(N, D)` rows of a flat row-major buffer.
@@ -38,7 +42,8 @@ impl CandleStiffnessNet {
     /// Copies a trained network into candle variables.
     pub fn from_net(net: &StiffnessNet) -> Result<Self> {
         let mlp = &net.mlp;
-        let vector = |v: &nalgebra::DVector<f64>| Tensor::from_slice(v.as_slice(), v.len(), &Device::Cpu);
+        let vector =
+            |v: &nalgebra::DVector<f64>| Tensor::from_slice(v.as_slice(), v.len(), &Device::Cpu);
         let vars = vec![
             Var::from_tensor(&matrix(&mlp.w1)?)?,
             Var::from_tensor(&vector(&mlp.b1)?)?,
@@ -62,7 +67,9 @@ impl CandleStiffnessNet {
     /// Stiffness `(N, D, D)` for raw inputs `(N, 3D)`.
     pub fn stiffness(&self, inputs: &Tensor) -> Result<Tensor> {
         let v = &self.vars;
-        let u = inputs.broadcast_sub(&self.mean)?.broadcast_div(&self.scale)?;
+        let u = inputs
+            .broadcast_sub(&self.mean)?
+            .broadcast_div(&self.scale)?;
         let h1 = u.matmul(&v[0].t()?)?.broadcast_add(&v[1])?.relu()?;
         let h2 = h1.matmul(&v[2].t()?)?.broadcast_add(&v[3])?.relu()?;
         let o = h2.matmul(&v[4].t()?)?.broadcast_add(&v[5])?;
@@ -74,14 +81,18 @@ impl CandleStiffnessNet {
         for i in 0..d {
             for j in 0..=i {
                 let col = o.narrow(1, p, 1)?;
-                entries[i * d + j] =
-                    if i == j { (col.exp()?.affine(1.0, 1.0)?.log()? * self.c)? } else { (col * self.c)? };
+                entries[i * d + j] = if i == j {
+                    (col.exp()?.affine(1.0, 1.0)?.log()? * self.c)?
+                } else {
+                    (col * self.c)?
+                };
                 p += 1;
             }
         }
         let l = Tensor::cat(&entries, 1)?.reshape((n, d, d))?;
         let eye = Tensor::eye(d, DType::F64, &Device::Cpu)?.unsqueeze(0)?;
-        l.matmul(&l.transpose(1, 2)?)?.broadcast_add(&(eye * self.eps)?)
+        l.matmul(&l.transpose(1, 2)?)?
+            .broadcast_add(&(eye * self.eps)?)
     }
 
     /// `sqrtm` of a batch `(N, D, D)` of SPD matrices.
@@ -112,7 +123,12 @@ impl CandleStiffnessNet {
     }
 
     /// `(K, f_c)` for raw inputs `(N, 3D)`, displacements `x_r - x` and velocities `(N, D)`.
-    pub fn forward(&self, inputs: &Tensor, displacement: &Tensor, velocity: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub fn forward(
+        &self,
+        inputs: &Tensor,
+        displacement: &Tensor,
+        velocity: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         let k = self.stiffness(inputs)?;
         let s = self.sqrtm(&k)?;
         let n = inputs.dim(0)?;
@@ -125,10 +141,20 @@ impl CandleStiffnessNet {
 
     /// The encoder-decoder's training loss: per-dimension MSE over `variance`, averaged
     /// over dimensions.
-    pub fn force_loss(&self, inputs: &Tensor, displacement: &Tensor, velocity: &Tensor, target: &Tensor, variance: &[f64]) -> Result<Tensor> {
+    pub fn force_loss(
+        &self,
+        inputs: &Tensor,
+        displacement: &Tensor,
+        velocity: &Tensor,
+        target: &Tensor,
+        variance: &[f64],
+    ) -> Result<Tensor> {
         let (_, f) = self.forward(inputs, displacement, velocity)?;
         let n = inputs.dim(0)?;
-        let w: Vec<f64> = variance.iter().map(|v| 1.0 / (v * self.dim as f64 * n as f64)).collect();
+        let w: Vec<f64> = variance
+            .iter()
+            .map(|v| 1.0 / (v * self.dim as f64 * n as f64))
+            .collect();
         let w = Tensor::from_slice(&w, (1, self.dim), &Device::Cpu)?;
         (f - target)?.sqr()?.broadcast_mul(&w)?.sum_all()
     }
@@ -150,8 +176,15 @@ mod tests {
     use crate::impedance::network::tests::{loss_and_gradient_for, random_net, small_set};
     use nalgebra::DMatrix;
 
-    fn stack(demos: &[Demonstration], f: impl Fn(&Demonstration, usize) -> Vec<f64>, cols: usize) -> Tensor {
-        let flat: Vec<f64> = demos.iter().flat_map(|demo| (0..demo.len()).flat_map(|k| f(demo, k)).collect::<Vec<_>>()).collect();
+    fn stack(
+        demos: &[Demonstration],
+        f: impl Fn(&Demonstration, usize) -> Vec<f64>,
+        cols: usize,
+    ) -> Tensor {
+        let flat: Vec<f64> = demos
+            .iter()
+            .flat_map(|demo| (0..demo.len()).flat_map(|k| f(demo, k)).collect::<Vec<_>>())
+            .collect();
         rows(&flat, cols).unwrap()
     }
 
@@ -159,7 +192,9 @@ mod tests {
     fn hand_written_gradients_match_candle_autograd() {
         for dim in [2, 3] {
             let demos = small_set(dim);
-            let labels: Vec<DMatrix<f64>> = (0..12).map(|t| DMatrix::identity(dim, dim) * (3.0 + t as f64 * 0.1)).collect();
+            let labels: Vec<DMatrix<f64>> = (0..12)
+                .map(|t| DMatrix::identity(dim, dim) * (3.0 + t as f64 * 0.1))
+                .collect();
             let net = random_net(NetworkKind::EncoderDecoder, dim, &demos, 11);
             let model = CandleStiffnessNet::from_net(&net).unwrap();
             let inputs = stack(&demos, |d, k| d.input(k), 3 * dim);
@@ -167,37 +202,70 @@ mod tests {
             let vel = stack(&demos, |d, k| d.xd[k].as_slice().to_vec(), dim);
             let target = stack(&demos, |d, k| d.control_force(k).as_slice().to_vec(), dim);
             let variance: Vec<f64> = (0..dim).map(|i| 1.0 + i as f64).collect();
-            let label_rows: Vec<f64> =
-                demos.iter().flat_map(|d| labels.iter().take(d.len()).flat_map(|k| k.transpose().as_slice().to_vec()).collect::<Vec<_>>()).collect();
-            let label_tensor = Tensor::from_slice(&label_rows, (label_rows.len() / (dim * dim), dim, dim), &Device::Cpu).unwrap();
+            let label_rows: Vec<f64> = demos
+                .iter()
+                .flat_map(|d| {
+                    labels
+                        .iter()
+                        .take(d.len())
+                        .flat_map(|k| k.transpose().as_slice().to_vec())
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            let label_tensor = Tensor::from_slice(
+                &label_rows,
+                (label_rows.len() / (dim * dim), dim, dim),
+                &Device::Cpu,
+            )
+            .unwrap();
             for use_labels in [false, true] {
                 let loss = if use_labels {
                     model.label_loss(&inputs, &label_tensor).unwrap()
                 } else {
-                    model.force_loss(&inputs, &disp, &vel, &target, &variance).unwrap()
+                    model
+                        .force_loss(&inputs, &disp, &vel, &target, &variance)
+                        .unwrap()
                 };
                 let grads = loss.backward().unwrap();
-                let (ours, our_grad) = loss_and_gradient_for(&net, &demos, use_labels.then_some(labels.as_slice()));
+                let (ours, our_grad) =
+                    loss_and_gradient_for(&net, &demos, use_labels.then_some(labels.as_slice()));
                 let theirs = loss.to_scalar::<f64>().unwrap();
-                assert!((ours - theirs).abs() < 1e-10 * (1.0 + theirs.abs()), "dim {dim}: loss {ours} vs {theirs}");
+                assert!(
+                    (ours - theirs).abs() < 1e-10 * (1.0 + theirs.abs()),
+                    "dim {dim}: loss {ours} vs {theirs}"
+                );
                 let mut our_grad = our_grad;
                 let blocks = [
                     (our_grad.w1.clone(), 0),
-                    (DMatrix::from_column_slice(our_grad.b1.len(), 1, our_grad.b1.as_slice()), 1),
+                    (
+                        DMatrix::from_column_slice(our_grad.b1.len(), 1, our_grad.b1.as_slice()),
+                        1,
+                    ),
                     (our_grad.w2.clone(), 2),
-                    (DMatrix::from_column_slice(our_grad.b2.len(), 1, our_grad.b2.as_slice()), 3),
+                    (
+                        DMatrix::from_column_slice(our_grad.b2.len(), 1, our_grad.b2.as_slice()),
+                        3,
+                    ),
                     (our_grad.w3.clone(), 4),
-                    (DMatrix::from_column_slice(our_grad.b3.len(), 1, our_grad.b3.as_slice()), 5),
+                    (
+                        DMatrix::from_column_slice(our_grad.b3.len(), 1, our_grad.b3.as_slice()),
+                        5,
+                    ),
                 ];
                 let _ = &mut our_grad;
                 for (ours, index) in blocks {
-                    let g = grads.get(model.vars[index].as_tensor()).expect("gradient present");
+                    let g = grads
+                        .get(model.vars[index].as_tensor())
+                        .expect("gradient present");
                     let flat: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
                     // candle is row-major (out, in): compare via the transpose.
                     let ours_row_major: Vec<f64> = ours.transpose().as_slice().to_vec();
                     let scale = flat.iter().fold(0.0f64, |a, v| a.max(v.abs())) + 1e-12;
                     for (a, b) in ours_row_major.iter().zip(&flat) {
-                        assert!((a - b).abs() < 1e-8 * scale, "dim {dim} labels {use_labels} block {index}: {a} vs {b}");
+                        assert!(
+                            (a - b).abs() < 1e-8 * scale,
+                            "dim {dim} labels {use_labels} block {index}: {a} vs {b}"
+                        );
                     }
                 }
             }

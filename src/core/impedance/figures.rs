@@ -31,12 +31,17 @@ pub enum StiffnessFigureError {
 }
 
 type DrawResult = Result<(), Box<dyn Error>>;
-type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
 const TRUE_GREEN: RGBColor = RGBColor(30, 160, 60);
 const ESTIMATE_RED: RGBColor = RGBColor(220, 30, 40);
 const PATH_GREY: RGBColor = RGBColor(110, 110, 110);
-const METHOD_COLOURS: [RGBColor; 3] = [RGBColor(40, 90, 220), RGBColor(240, 140, 20), RGBColor(220, 30, 40)];
+const METHOD_COLOURS: [RGBColor; 3] = [
+    RGBColor(40, 90, 220),
+    RGBColor(240, 140, 20),
+    RGBColor(220, 30, 40),
+];
 
 /// Samples between two ellipses along a path.
 const ELLIPSE_EVERY: usize = 20;
@@ -70,21 +75,41 @@ fn axes<'a, 'b>(
 }
 
 /// Writes the three figures into `dir` (created if missing); returns their paths.
-pub fn write_figures(outcome: &BenchmarkOutcome, dir: &Path) -> Result<Vec<PathBuf>, StiffnessFigureError> {
+pub fn write_figures(
+    outcome: &BenchmarkOutcome,
+    dir: &Path,
+) -> Result<Vec<PathBuf>, StiffnessFigureError> {
     if outcome.set.config.dim != 2 {
-        return Err(StiffnessFigureError::Dimension { dim: outcome.set.config.dim });
+        return Err(StiffnessFigureError::Dimension {
+            dim: outcome.set.config.dim,
+        });
     }
-    std::fs::create_dir_all(dir).map_err(|e| StiffnessFigureError::Io { path: dir.to_owned(), reason: e.to_string() })?;
-    let paths = [dir.join("stiffness_ellipses.png"), dir.join("training_loss.png"), dir.join("force_error.png")];
+    std::fs::create_dir_all(dir).map_err(|e| StiffnessFigureError::Io {
+        path: dir.to_owned(),
+        reason: e.to_string(),
+    })?;
+    let paths = [
+        dir.join("stiffness_ellipses.png"),
+        dir.join("training_loss.png"),
+        dir.join("force_error.png"),
+    ];
     render_png(&paths[0], 1400, 1100, |root| draw_ellipses(root, outcome))?;
     render_png(&paths[1], 900, 500, |root| draw_losses(root, outcome))?;
     render_png(&paths[2], 1400, 500, |root| draw_force_error(root, outcome))?;
     Ok(paths.to_vec())
 }
 
-fn draw_ellipses(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &BenchmarkOutcome) -> DrawResult {
+fn draw_ellipses(
+    root: &DrawingArea<BitMapBackend<'_>, Shift>,
+    outcome: &BenchmarkOutcome,
+) -> DrawResult {
     let set = &outcome.set;
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     for demo in &set.test {
         for p in &demo.x {
             x0 = x0.min(p[0]);
@@ -103,41 +128,86 @@ fn draw_ellipses(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &Benchma
     let x = (cx - half * 1.1, cx + half * 1.1);
     let y = (cy - half, cy + half);
     let panels = root.split_evenly((2, 2));
-    let titles = ["(a) true stiffness", "(b) GMR [25]", "(c) convex optimisation + encoder", "(d) encoder-decoder"];
+    let titles = [
+        "(a) true stiffness",
+        "(b) GMR [25]",
+        "(c) convex optimisation + encoder",
+        "(d) encoder-decoder",
+    ];
     for (p, area) in panels.iter().enumerate() {
         let title = match p {
             0 => titles[0].to_owned(),
             _ => {
                 let m = &outcome.table.methods[p - 1];
-                format!("{}: MSE {:.3} / {:.3}", titles[p], m.mean_mse[0], m.mean_mse[1])
+                format!(
+                    "{}: MSE {:.3} / {:.3}",
+                    titles[p], m.mean_mse[0], m.mean_mse[1]
+                )
             }
         };
         let mut chart = axes(area, &title, x, y, ("x1 (m)", "x2 (m)"))?;
         for (t, demo) in set.test.iter().enumerate() {
-            chart.draw_series(LineSeries::new(demo.x.iter().map(|p| (p[0], p[1])), PATH_GREY.stroke_width(1)))?;
+            chart.draw_series(LineSeries::new(
+                demo.x.iter().map(|p| (p[0], p[1])),
+                PATH_GREY.stroke_width(1),
+            ))?;
             for k in (ELLIPSE_EVERY / 2..demo.len()).step_by(ELLIPSE_EVERY) {
                 let centre = (demo.x[k][0], demo.x[k][1]);
                 let truth = stiffness_ellipse(&matrix2(&set.stiffness[k]), centre, scale, 48);
-                chart.draw_series(std::iter::once(PathElement::new(truth, TRUE_GREEN.stroke_width(2))))?;
+                chart.draw_series(std::iter::once(PathElement::new(
+                    truth,
+                    TRUE_GREEN.stroke_width(2),
+                )))?;
                 if p > 0 {
-                    let estimate = stiffness_ellipse(&matrix2(&outcome.predictions[p - 1].stiffness[t][k]), centre, scale, 48);
-                    chart.draw_series(std::iter::once(PathElement::new(estimate, ESTIMATE_RED.stroke_width(1))))?;
+                    let estimate = stiffness_ellipse(
+                        &matrix2(&outcome.predictions[p - 1].stiffness[t][k]),
+                        centre,
+                        scale,
+                        48,
+                    );
+                    chart.draw_series(std::iter::once(PathElement::new(
+                        estimate,
+                        ESTIMATE_RED.stroke_width(1),
+                    )))?;
                 }
             }
         }
-        let legend = if p == 0 { "green: true K along the 5 test paths" } else { "green: true K, red: estimated K" };
-        area.draw(&Text::new(legend, (70, 40), (FONT_FAMILY, 13).into_font().color(&BLACK)))?;
+        let legend = if p == 0 {
+            "green: true K along the 5 test paths"
+        } else {
+            "green: true K, red: estimated K"
+        };
+        area.draw(&Text::new(
+            legend,
+            (70, 40),
+            (FONT_FAMILY, 13).into_font().color(&BLACK),
+        ))?;
     }
     Ok(())
 }
 
-fn draw_losses(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &BenchmarkOutcome) -> DrawResult {
+fn draw_losses(
+    root: &DrawingArea<BitMapBackend<'_>, Shift>,
+    outcome: &BenchmarkOutcome,
+) -> DrawResult {
     let curves = [
-        ("convex_encoder (label loss)", &outcome.encoder_report.loss_curve, METHOD_COLOURS[1]),
-        ("encoder_decoder (force NMSE)", &outcome.encoder_decoder_report.loss_curve, METHOD_COLOURS[2]),
+        (
+            "convex_encoder (label loss)",
+            &outcome.encoder_report.loss_curve,
+            METHOD_COLOURS[1],
+        ),
+        (
+            "encoder_decoder (force NMSE)",
+            &outcome.encoder_decoder_report.loss_curve,
+            METHOD_COLOURS[2],
+        ),
     ];
     let log = |v: f64| v.max(1e-12).log10();
-    let steps = curves.iter().flat_map(|c| c.1.iter().map(|p| p.0)).max().unwrap_or(1) as f64;
+    let steps = curves
+        .iter()
+        .flat_map(|c| c.1.iter().map(|p| p.0))
+        .max()
+        .unwrap_or(1) as f64;
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for (_, curve, _) in &curves {
         for (_, l) in curve.iter() {
@@ -145,18 +215,37 @@ fn draw_losses(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &Benchmark
             hi = hi.max(log(*l));
         }
     }
-    let mut chart = axes(root, "training loss", (0.0, steps), (lo - 0.2, hi + 0.2), ("AdamW step", "log10 loss"))?;
+    let mut chart = axes(
+        root,
+        "training loss",
+        (0.0, steps),
+        (lo - 0.2, hi + 0.2),
+        ("AdamW step", "log10 loss"),
+    )?;
     for (name, curve, colour) in curves {
         chart
-            .draw_series(LineSeries::new(curve.iter().map(|(s, l)| (*s as f64, log(*l))), colour.stroke_width(2)))?
+            .draw_series(LineSeries::new(
+                curve.iter().map(|(s, l)| (*s as f64, log(*l))),
+                colour.stroke_width(2),
+            ))?
             .label(name)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
     }
-    chart.configure_series_labels().background_style(WHITE).border_style(BLACK).label_font((FONT_FAMILY, 13)).draw()?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE)
+        .border_style(BLACK)
+        .label_font((FONT_FAMILY, 13))
+        .draw()?;
     Ok(())
 }
 
-fn draw_force_error(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &BenchmarkOutcome) -> DrawResult {
+fn draw_force_error(
+    root: &DrawingArea<BitMapBackend<'_>, Shift>,
+    outcome: &BenchmarkOutcome,
+) -> DrawResult {
     let set = &outcome.set;
     let dt = set.config.dt;
     let steps = set.config.steps;
@@ -169,7 +258,13 @@ fn draw_force_error(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &Benc
             .map(|p| {
                 (0..steps)
                     .map(|k| {
-                        set.test.iter().enumerate().map(|(t, demo)| (p.force[t][k][dim] - set.true_control_force(demo, k)[dim]).abs()).sum::<f64>()
+                        set.test
+                            .iter()
+                            .enumerate()
+                            .map(|(t, demo)| {
+                                (p.force[t][k][dim] - set.true_control_force(demo, k)[dim]).abs()
+                            })
+                            .sum::<f64>()
                             / set.test.len() as f64
                     })
                     .collect()
@@ -185,11 +280,21 @@ fn draw_force_error(root: &DrawingArea<BitMapBackend<'_>, Shift>, outcome: &Benc
         )?;
         for ((p, e), colour) in outcome.predictions.iter().zip(&errors).zip(METHOD_COLOURS) {
             chart
-                .draw_series(LineSeries::new(e.iter().enumerate().map(|(k, v)| (k as f64 * dt, *v)), colour.stroke_width(2)))?
+                .draw_series(LineSeries::new(
+                    e.iter().enumerate().map(|(k, v)| (k as f64 * dt, *v)),
+                    colour.stroke_width(2),
+                ))?
                 .label(p.name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
         }
-        chart.configure_series_labels().background_style(WHITE).border_style(BLACK).label_font((FONT_FAMILY, 13)).draw()?;
+        chart
+            .configure_series_labels()
+            .background_style(WHITE)
+            .border_style(BLACK)
+            .label_font((FONT_FAMILY, 13))
+            .draw()?;
     }
     Ok(())
 }
@@ -211,11 +316,27 @@ mod tests {
         assert_eq!(paths.len(), 3);
         let (w, h, pixels) = crate::plot::read_png_rgb(&paths[0]).unwrap();
         assert_eq!((w, h), (1400, 1100));
-        let count = |c: RGBColor| pixels.chunks_exact(3).filter(|p| p[0] == c.0 && p[1] == c.1 && p[2] == c.2).count();
-        assert!(count(TRUE_GREEN) > 500 && count(ESTIMATE_RED) > 500, "{} {}", count(TRUE_GREEN), count(ESTIMATE_RED));
+        let count = |c: RGBColor| {
+            pixels
+                .chunks_exact(3)
+                .filter(|p| p[0] == c.0 && p[1] == c.1 && p[2] == c.2)
+                .count()
+        };
+        assert!(
+            count(TRUE_GREEN) > 500 && count(ESTIMATE_RED) > 500,
+            "{} {}",
+            count(TRUE_GREEN),
+            count(ESTIMATE_RED)
+        );
         for path in &paths[1..] {
             let (_, _, pixels) = crate::plot::read_png_rgb(path).unwrap();
-            assert!(pixels.chunks_exact(3).filter(|p| p[0] == 220 && p[1] == 30 && p[2] == 40).count() > 100);
+            assert!(
+                pixels
+                    .chunks_exact(3)
+                    .filter(|p| p[0] == 220 && p[1] == 30 && p[2] == 40)
+                    .count()
+                    > 100
+            );
         }
         let _ = std::fs::remove_dir_all(dir);
     }

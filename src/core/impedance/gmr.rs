@@ -40,24 +40,40 @@ pub struct GmrOptions {
 
 impl Default for GmrOptions {
     fn default() -> Self {
-        Self { components: 6, gmm: GmmOptions { regularization: 1e-4, ..GmmOptions::default() } }
+        Self {
+            components: 6,
+            gmm: GmmOptions {
+                regularization: 1e-4,
+                ..GmmOptions::default()
+            },
+        }
     }
 }
 
 impl GmrStiffness {
     /// Fits the mixture on `(f_e_t, mandel(log K_t))` over every training sample, with
     /// `labels[t]` the stiffness label of step `t` (shared by all demonstrations).
-    pub fn fit(demos: &[Demonstration], labels: &[DMatrix<f64>], options: &GmrOptions) -> Result<Self, GmrError> {
+    pub fn fit(
+        demos: &[Demonstration],
+        labels: &[DMatrix<f64>],
+        options: &GmrOptions,
+    ) -> Result<Self, GmrError> {
         let dim = validate(demos, 2)?;
         let steps = demos.iter().map(Demonstration::len).max().unwrap_or(0);
         if labels.len() < steps || labels.iter().any(|k| k.nrows() != dim || k.ncols() != dim) {
-            return Err(GmrError::LabelCount { labels: labels.len(), steps });
+            return Err(GmrError::LabelCount {
+                labels: labels.len(),
+                steps,
+            });
         }
         let log_labels: Vec<Vec<f64>> = labels.iter().map(|k| mandel(&spd_log(k))).collect();
         let mut data = Vec::new();
         for demo in demos {
             for (t, f) in demo.f_e.iter().enumerate() {
-                data.push(DVector::from_iterator(dim + log_labels[t].len(), f.iter().chain(&log_labels[t]).copied()));
+                data.push(DVector::from_iterator(
+                    dim + log_labels[t].len(),
+                    f.iter().chain(&log_labels[t]).copied(),
+                ));
             }
         }
         let gmm = Gmm::fit(&data, options.components, &options.gmm)?;
@@ -106,8 +122,18 @@ mod tests {
             Err(GmrError::LabelCount { labels: 10, .. })
         ));
         let model = GmrStiffness::fit(&set.train, &labels, &GmrOptions::default()).unwrap();
-        assert!(model.stiffness(&DVector::from_vec(vec![f64::NAN, 0.0])).is_err());
-        let options = GmrOptions { components: 0, ..Default::default() };
-        assert!(matches!(GmrStiffness::fit(&set.train, &labels, &options), Err(GmrError::Gmm(_))));
+        assert!(
+            model
+                .stiffness(&DVector::from_vec(vec![f64::NAN, 0.0]))
+                .is_err()
+        );
+        let options = GmrOptions {
+            components: 0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            GmrStiffness::fit(&set.train, &labels, &options),
+            Err(GmrError::Gmm(_))
+        ));
     }
 }

@@ -24,11 +24,24 @@ pub enum LabelError {
     #[error(transparent)]
     Demo(#[from] DemoError),
     #[error("label fit: {field} {reason}")]
-    BadOption { field: &'static str, reason: &'static str },
+    BadOption {
+        field: &'static str,
+        reason: &'static str,
+    },
     #[error("label fit: damping is {rows}x{cols}, the demonstrations are {dim}-D")]
-    DampingShape { rows: usize, cols: usize, dim: usize },
-    #[error("label fit at time step {step}: {found} displacement/target pairs with dimensions {dims:?}")]
-    BadPairs { step: usize, found: usize, dims: (usize, usize) },
+    DampingShape {
+        rows: usize,
+        cols: usize,
+        dim: usize,
+    },
+    #[error(
+        "label fit at time step {step}: {found} displacement/target pairs with dimensions {dims:?}"
+    )]
+    BadPairs {
+        step: usize,
+        found: usize,
+        dims: (usize, usize),
+    },
     #[error("label SDP at time step {step} failed: {status}")]
     Solver { step: usize, status: String },
 }
@@ -44,7 +57,10 @@ pub struct LabelOptions {
 
 impl Default for LabelOptions {
     fn default() -> Self {
-        Self { eps: 1e-3, relative_ridge: 1e-9 }
+        Self {
+            eps: 1e-3,
+            relative_ridge: 1e-9,
+        }
     }
 }
 
@@ -58,10 +74,16 @@ pub fn fit_spd_least_squares(
     step: usize,
 ) -> Result<DMatrix<f64>, LabelError> {
     if !(options.eps >= 0.0 && options.eps.is_finite()) {
-        return Err(LabelError::BadOption { field: "eps", reason: "must be finite and >= 0" });
+        return Err(LabelError::BadOption {
+            field: "eps",
+            reason: "must be finite and >= 0",
+        });
     }
     if !(options.relative_ridge >= 0.0 && options.relative_ridge.is_finite()) {
-        return Err(LabelError::BadOption { field: "relative_ridge", reason: "must be finite and >= 0" });
+        return Err(LabelError::BadOption {
+            field: "relative_ridge",
+            reason: "must be finite and >= 0",
+        });
     }
     let dim = displacements.first().map(|d| d.len()).unwrap_or(0);
     let bad_pairs = || LabelError::BadPairs {
@@ -71,7 +93,10 @@ pub fn fit_spd_least_squares(
     };
     if dim == 0
         || displacements.len() != targets.len()
-        || displacements.iter().chain(targets).any(|v| v.len() != dim || v.iter().any(|c| !c.is_finite()))
+        || displacements
+            .iter()
+            .chain(targets)
+            .any(|v| v.len() != dim || v.iter().any(|c| !c.is_finite()))
     {
         return Err(bad_pairs());
     }
@@ -89,7 +114,11 @@ pub fn fit_spd_least_squares(
             let row = n * dim + i;
             b[row] = t[i];
             for j in 0..dim {
-                let w = if i == j { 1.0 } else { std::f64::consts::FRAC_1_SQRT_2 };
+                let w = if i == j {
+                    1.0
+                } else {
+                    std::f64::consts::FRAC_1_SQRT_2
+                };
                 a[(row, mandel_index(i, j))] += w * d[j];
             }
         }
@@ -111,21 +140,36 @@ pub fn fit_spd_least_squares(
     }
     let p_csc = CscMatrix::new_from_triplets(m, m, pi, pj, pv);
     // Cone: s = b_c - A_c z = z - eps svec(I) in the PSD triangle.
-    let a_csc = CscMatrix::new_from_triplets(m, m, (0..m).collect(), (0..m).collect(), vec![-1.0; m]);
+    let a_csc =
+        CscMatrix::new_from_triplets(m, m, (0..m).collect(), (0..m).collect(), vec![-1.0; m]);
     let eye = mandel(&DMatrix::identity(dim, dim));
     let b_c: Vec<f64> = eye.iter().map(|v| -options.eps * v).collect();
     let cones = [SupportedConeT::PSDTriangleConeT(dim)];
-    let settings = DefaultSettings { verbose: false, ..DefaultSettings::default() };
-    let mut solver = DefaultSolver::new(&p_csc, &q, &a_csc, &b_c, &cones, settings)
-        .map_err(|e| LabelError::Solver { step, status: e.to_string() })?;
+    let settings = DefaultSettings {
+        verbose: false,
+        ..DefaultSettings::default()
+    };
+    let mut solver =
+        DefaultSolver::new(&p_csc, &q, &a_csc, &b_c, &cones, settings).map_err(|e| {
+            LabelError::Solver {
+                step,
+                status: e.to_string(),
+            }
+        })?;
     solver.solve();
     let status = solver.solution.status;
     if !matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
-        return Err(LabelError::Solver { step, status: format!("{status:?}") });
+        return Err(LabelError::Solver {
+            step,
+            status: format!("{status:?}"),
+        });
     }
     let z = &solver.solution.x;
     if z.iter().any(|v| !v.is_finite()) {
-        return Err(LabelError::Solver { step, status: "non-finite solution".into() });
+        return Err(LabelError::Solver {
+            step,
+            status: "non-finite solution".into(),
+        });
     }
     Ok(from_mandel(z, dim))
 }
@@ -140,7 +184,11 @@ pub fn fit_labels(
 ) -> Result<Vec<DMatrix<f64>>, LabelError> {
     let dim = validate(demos, 2)?;
     if damping.nrows() != dim || damping.ncols() != dim || damping.iter().any(|v| !v.is_finite()) {
-        return Err(LabelError::DampingShape { rows: damping.nrows(), cols: damping.ncols(), dim });
+        return Err(LabelError::DampingShape {
+            rows: damping.nrows(),
+            cols: damping.ncols(),
+            dim,
+        });
     }
     let steps = demos.iter().map(Demonstration::len).max().unwrap_or(0);
     (0..steps)
@@ -162,7 +210,10 @@ mod tests {
     use crate::impedance::synthetic::{SyntheticConfig, SyntheticSet};
 
     fn objective(k: &DMatrix<f64>, d: &[DVector<f64>], y: &[DVector<f64>]) -> f64 {
-        d.iter().zip(y).map(|(d, y)| (k * d - y).norm_squared()).sum()
+        d.iter()
+            .zip(y)
+            .map(|(d, y)| (k * d - y).norm_squared())
+            .sum()
     }
 
     fn v(a: &[f64]) -> DVector<f64> {
@@ -173,10 +224,19 @@ mod tests {
     fn unconstrained_case_matches_the_closed_form() {
         // Exact data from an SPD K well above eps: the LS solution is K itself, and in
         // general the normal-equation solution in Mandel coordinates.
-        let k_true = DMatrix::from_row_slice(3, 3, &[5.0, 1.0, -0.5, 1.0, 3.0, 0.2, -0.5, 0.2, 2.0]);
-        let d = vec![v(&[1.0, 0.2, 0.0]), v(&[0.1, 1.0, 0.3]), v(&[0.0, -0.4, 1.0]), v(&[0.5, 0.5, 0.5])];
+        let k_true =
+            DMatrix::from_row_slice(3, 3, &[5.0, 1.0, -0.5, 1.0, 3.0, 0.2, -0.5, 0.2, 2.0]);
+        let d = vec![
+            v(&[1.0, 0.2, 0.0]),
+            v(&[0.1, 1.0, 0.3]),
+            v(&[0.0, -0.4, 1.0]),
+            v(&[0.5, 0.5, 0.5]),
+        ];
         let mut y: Vec<_> = d.iter().map(|d| &k_true * d).collect();
-        let options = LabelOptions { eps: 1e-3, relative_ridge: 0.0 };
+        let options = LabelOptions {
+            eps: 1e-3,
+            relative_ridge: 0.0,
+        };
         let k = fit_spd_least_squares(&d, &y, &options, 0).unwrap();
         assert!((&k - &k_true).amax() < 1e-6, "{k}");
         // With noise the answer is the least-squares solution (closed form via a grid-free
@@ -212,7 +272,10 @@ mod tests {
         let k_bad = DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, -1.0]);
         let d = vec![v(&[1.0, 0.3]), v(&[-0.2, 1.0]), v(&[0.7, 0.7])];
         let y: Vec<_> = d.iter().map(|d| &k_bad * d).collect();
-        let options = LabelOptions { eps: 0.5, relative_ridge: 0.0 };
+        let options = LabelOptions {
+            eps: 0.5,
+            relative_ridge: 0.0,
+        };
         let k = fit_spd_least_squares(&d, &y, &options, 0).unwrap();
         let eig = k.clone().symmetric_eigen().eigenvalues;
         assert!(eig.min() > 0.5 - 1e-6, "{eig}");
@@ -225,7 +288,16 @@ mod tests {
                 for bb in 0..=n {
                     for c in 0..=n {
                         let g = |i: usize, c0: f64| c0 + width * (2.0 * i as f64 / n as f64 - 1.0);
-                        let m = DMatrix::from_row_slice(2, 2, &[g(a, centre[0]), g(bb, centre[1]), g(bb, centre[1]), g(c, centre[2])]);
+                        let m = DMatrix::from_row_slice(
+                            2,
+                            2,
+                            &[
+                                g(a, centre[0]),
+                                g(bb, centre[1]),
+                                g(bb, centre[1]),
+                                g(c, centre[2]),
+                            ],
+                        );
                         if m.clone().symmetric_eigen().eigenvalues.min() < 0.5 {
                             continue;
                         }
@@ -240,7 +312,11 @@ mod tests {
             width /= 8.0;
         }
         let f_sdp = objective(&k, &d, &y);
-        assert!(f_sdp <= best.0 + 1e-6, "SDP {f_sdp} vs brute force {}", best.0);
+        assert!(
+            f_sdp <= best.0 + 1e-6,
+            "SDP {f_sdp} vs brute force {}",
+            best.0
+        );
         assert!((&k - &best.1).amax() < 1e-2, "{k} vs {}", best.1);
     }
 
@@ -248,7 +324,10 @@ mod tests {
     fn one_dimensional_case_is_clamped_least_squares() {
         let d = vec![v(&[1.0]), v(&[2.0])];
         let y = vec![v(&[-1.0]), v(&[-3.0])];
-        let options = LabelOptions { eps: 0.25, relative_ridge: 0.0 };
+        let options = LabelOptions {
+            eps: 0.25,
+            relative_ridge: 0.0,
+        };
         let k = fit_spd_least_squares(&d, &y, &options, 0).unwrap();
         assert!((k[(0, 0)] - 0.25).abs() < 1e-6);
         let y = vec![v(&[1.0]), v(&[3.0])];
@@ -263,7 +342,10 @@ mod tests {
         assert_eq!(labels.len(), set.stiffness.len());
         // Exact data: away from the start (all trajectories at rest) the labels are exact.
         for (t, (k, k_true)) in labels.iter().zip(&set.stiffness).enumerate().skip(5) {
-            assert!((k - k_true).amax() < 1e-3 * set.config.k_major, "step {t}: {k} vs {k_true}");
+            assert!(
+                (k - k_true).amax() < 1e-3 * set.config.k_major,
+                "step {t}: {k} vs {k_true}"
+            );
         }
         assert!(labels[0].clone().symmetric_eigen().eigenvalues.min() >= 1e-3 - 1e-7);
     }
@@ -272,15 +354,31 @@ mod tests {
     fn bad_input_is_an_error() {
         let set = SyntheticSet::generate(&SyntheticConfig::default()).unwrap();
         let options = LabelOptions::default();
-        assert!(matches!(fit_labels(&set.train, &DMatrix::zeros(3, 3), &options), Err(LabelError::DampingShape { .. })));
+        assert!(matches!(
+            fit_labels(&set.train, &DMatrix::zeros(3, 3), &options),
+            Err(LabelError::DampingShape { .. })
+        ));
         let mut demos = set.train.clone();
         demos[2].xdd[7][1] = f64::NAN;
         assert!(matches!(
             fit_labels(&demos, &set.damping, &options),
-            Err(LabelError::Demo(DemoError::NonFinite { demo: 2, sample: 7, field: "xdd" }))
+            Err(LabelError::Demo(DemoError::NonFinite {
+                demo: 2,
+                sample: 7,
+                field: "xdd"
+            }))
         ));
-        let bad = LabelOptions { eps: -1.0, ..Default::default() };
-        assert!(matches!(fit_labels(&set.train, &set.damping, &bad), Err(LabelError::BadOption { .. })));
-        assert!(matches!(fit_spd_least_squares(&[v(&[1.0])], &[], &options, 3), Err(LabelError::BadPairs { step: 3, .. })));
+        let bad = LabelOptions {
+            eps: -1.0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            fit_labels(&set.train, &set.damping, &bad),
+            Err(LabelError::BadOption { .. })
+        ));
+        assert!(matches!(
+            fit_spd_least_squares(&[v(&[1.0])], &[], &options, 3),
+            Err(LabelError::BadPairs { step: 3, .. })
+        ));
     }
 }

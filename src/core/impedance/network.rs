@@ -37,7 +37,10 @@ pub enum NetworkError {
     #[error(transparent)]
     Demo(#[from] DemoError),
     #[error("training option `{field}`: {reason}")]
-    BadOption { field: &'static str, reason: &'static str },
+    BadOption {
+        field: &'static str,
+        reason: &'static str,
+    },
     #[error("{labels} stiffness labels given for demonstrations of up to {steps} samples")]
     LabelCount { labels: usize, steps: usize },
     #[error("singular data: {what} has zero variance in dimension {dim}")]
@@ -78,7 +81,14 @@ impl MlpWeights {
                 b3[p] = (std::f64::consts::E - 1.0).ln();
             }
         }
-        Self { w1, b1, w2, b2, w3, b3 }
+        Self {
+            w1,
+            b1,
+            w2,
+            b2,
+            w3,
+            b3,
+        }
     }
 
     fn slices_mut(&mut self) -> [&mut [f64]; 6] {
@@ -149,7 +159,11 @@ pub struct StiffnessNet {
 }
 
 /// Forward pass of the head for one sample: raw outputs `o` to `(L, K)`.
-pub fn head_forward<const D: usize>(o: &[f64], c: f64, eps: f64) -> (SMatrix<f64, D, D>, SMatrix<f64, D, D>) {
+pub fn head_forward<const D: usize>(
+    o: &[f64],
+    c: f64,
+    eps: f64,
+) -> (SMatrix<f64, D, D>, SMatrix<f64, D, D>) {
     let mut l = SMatrix::<f64, D, D>::zeros();
     let mut p = 0;
     for i in 0..D {
@@ -174,12 +188,22 @@ pub fn decoder_forward<const D: usize>(
 }
 
 /// Backward pass of the head: gradient with respect to `K` to gradient with respect to `o`.
-fn head_backward<const D: usize>(o: &[f64], c: f64, l: &SMatrix<f64, D, D>, gk: &SMatrix<f64, D, D>, go: &mut [f64]) {
+fn head_backward<const D: usize>(
+    o: &[f64],
+    c: f64,
+    l: &SMatrix<f64, D, D>,
+    gk: &SMatrix<f64, D, D>,
+    go: &mut [f64],
+) {
     let gl = (gk + gk.transpose()) * l;
     let mut p = 0;
     for i in 0..D {
         for j in 0..=i {
-            go[p] = if i == j { gl[(i, j)] * c * sigmoid(o[p]) } else { gl[(i, j)] * c };
+            go[p] = if i == j {
+                gl[(i, j)] * c * sigmoid(o[p])
+            } else {
+                gl[(i, j)] * c
+            };
             p += 1;
         }
     }
@@ -192,7 +216,12 @@ enum Targets {
     Labels(Vec<f64>),
     /// Displacement `x_r - x`, velocity and control force per sample (each `D` values)
     /// and the per-dimension variance of the control force.
-    ControlForce { d: Vec<f64>, xd: Vec<f64>, f_c: Vec<f64>, variance: Vec<f64> },
+    ControlForce {
+        d: Vec<f64>,
+        xd: Vec<f64>,
+        f_c: Vec<f64>,
+        variance: Vec<f64>,
+    },
 }
 
 /// Options of training.
@@ -267,7 +296,12 @@ impl StiffnessNet {
 
     /// Standardised input of one raw `(x, xd, f_e)` row.
     pub fn standardise(&self, input: &[f64]) -> Vec<f64> {
-        input.iter().zip(&self.input_mean).zip(&self.input_scale).map(|((v, m), s)| (v - m) / s).collect()
+        input
+            .iter()
+            .zip(&self.input_mean)
+            .zip(&self.input_scale)
+            .map(|((v, m), s)| (v - m) / s)
+            .collect()
     }
 
     /// Stiffness for one raw input `(x, xd, f_e)` (allocating; for batch evaluation).
@@ -276,8 +310,16 @@ impl StiffnessNet {
         let (_, _, o) = self.forward_batch(&u);
         let c = self.stiffness_scale.sqrt();
         match self.dim {
-            2 => DMatrix::from_column_slice(2, 2, head_forward::<2>(o.as_slice(), c, self.eps).1.as_slice()),
-            _ => DMatrix::from_column_slice(3, 3, head_forward::<3>(o.as_slice(), c, self.eps).1.as_slice()),
+            2 => DMatrix::from_column_slice(
+                2,
+                2,
+                head_forward::<2>(o.as_slice(), c, self.eps).1.as_slice(),
+            ),
+            _ => DMatrix::from_column_slice(
+                3,
+                3,
+                head_forward::<3>(o.as_slice(), c, self.eps).1.as_slice(),
+            ),
         }
     }
 
@@ -289,12 +331,22 @@ impl StiffnessNet {
         let f = match self.dim {
             2 => {
                 let kk = SMatrix::<f64, 2, 2>::from_column_slice(stiffness.as_slice());
-                let (f, _) = decoder_forward(&kk, &SVector::<f64, 2>::from_column_slice(d.as_slice()), &SVector::<f64, 2>::from_column_slice(demo.xd[k].as_slice()), self.zeta);
+                let (f, _) = decoder_forward(
+                    &kk,
+                    &SVector::<f64, 2>::from_column_slice(d.as_slice()),
+                    &SVector::<f64, 2>::from_column_slice(demo.xd[k].as_slice()),
+                    self.zeta,
+                );
                 DVector::from_column_slice(f.as_slice())
             }
             _ => {
                 let kk = SMatrix::<f64, 3, 3>::from_column_slice(stiffness.as_slice());
-                let (f, _) = decoder_forward(&kk, &SVector::<f64, 3>::from_column_slice(d.as_slice()), &SVector::<f64, 3>::from_column_slice(demo.xd[k].as_slice()), self.zeta);
+                let (f, _) = decoder_forward(
+                    &kk,
+                    &SVector::<f64, 3>::from_column_slice(d.as_slice()),
+                    &SVector::<f64, 3>::from_column_slice(demo.xd[k].as_slice()),
+                    self.zeta,
+                );
                 DVector::from_column_slice(f.as_slice())
             }
         };
@@ -309,7 +361,11 @@ impl StiffnessNet {
         }
     }
 
-    fn loss_and_gradient_dim<const D: usize>(&self, batch: &Batch, want_gradient: bool) -> (f64, Option<MlpWeights>) {
+    fn loss_and_gradient_dim<const D: usize>(
+        &self,
+        batch: &Batch,
+        want_gradient: bool,
+    ) -> (f64, Option<MlpWeights>) {
         let u = &batch.inputs;
         let n = u.ncols();
         let (h1, h2, o) = self.forward_batch(u);
@@ -323,13 +379,20 @@ impl StiffnessNet {
             let (l, k) = head_forward::<D>(os, c, self.eps);
             let gk = match &batch.targets {
                 Targets::Labels(labels) => {
-                    let target = SMatrix::<f64, D, D>::from_column_slice(&labels[s * D * D..(s + 1) * D * D]);
+                    let target = SMatrix::<f64, D, D>::from_column_slice(
+                        &labels[s * D * D..(s + 1) * D * D],
+                    );
                     let norm = 1.0 / (self.stiffness_scale * self.stiffness_scale * n as f64);
                     let e = k - target;
                     loss += e.norm_squared() * norm;
                     e * (2.0 * norm)
                 }
-                Targets::ControlForce { d, xd, f_c, variance } => {
+                Targets::ControlForce {
+                    d,
+                    xd,
+                    f_c,
+                    variance,
+                } => {
                     let ds = SVector::<f64, D>::from_column_slice(&d[s * D..(s + 1) * D]);
                     let vs = SVector::<f64, D>::from_column_slice(&xd[s * D..(s + 1) * D]);
                     let fs = SVector::<f64, D>::from_column_slice(&f_c[s * D..(s + 1) * D]);
@@ -430,7 +493,11 @@ fn check_options(options: &TrainOptions) -> Result<(), NetworkError> {
 
 /// Full-batch AdamW (`beta = (0.9, 0.999)`, decoupled decay on weight matrices) with a
 /// cosine learning-rate decay.
-fn train(mut net: StiffnessNet, batch: &Batch, options: &TrainOptions) -> Result<(StiffnessNet, TrainReport), NetworkError> {
+fn train(
+    mut net: StiffnessNet,
+    batch: &Batch,
+    options: &TrainOptions,
+) -> Result<(StiffnessNet, TrainReport), NetworkError> {
     let start = Instant::now();
     let (beta1, beta2, adam_eps): (f64, f64, f64) = (0.9, 0.999, 1e-8);
     let mut m = net.mlp.zeros_like();
@@ -446,15 +513,23 @@ fn train(mut net: StiffnessNet, batch: &Batch, options: &TrainOptions) -> Result
         if step % options.log_every.max(1) == 0 {
             curve.push((step, l));
         }
-        let Some(mut grad) = grad else { unreachable!("gradient requested") };
+        let Some(mut grad) = grad else {
+            unreachable!("gradient requested")
+        };
         let progress = step as f64 / options.steps as f64;
         let floor = options.final_lr_fraction;
-        let lr = options.learning_rate * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()));
+        let lr = options.learning_rate
+            * (floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()));
         let t = (step + 1) as i32;
         let (c1, c2) = (1.0 - beta1.powi(t), 1.0 - beta2.powi(t));
         let decays = [true, false, true, false, true, false];
-        for (((w, g), (mm, vv)), decay) in
-            net.mlp.slices_mut().into_iter().zip(grad.slices_mut()).zip(m.slices_mut().into_iter().zip(v.slices_mut())).zip(decays)
+        for (((w, g), (mm, vv)), decay) in net
+            .mlp
+            .slices_mut()
+            .into_iter()
+            .zip(grad.slices_mut())
+            .zip(m.slices_mut().into_iter().zip(v.slices_mut()))
+            .zip(decays)
         {
             for i in 0..w.len() {
                 mm[i] = beta1 * mm[i] + (1.0 - beta1) * g[i];
@@ -468,15 +543,29 @@ fn train(mut net: StiffnessNet, batch: &Batch, options: &TrainOptions) -> Result
     }
     let (final_loss, _) = net.loss_and_gradient(batch, false);
     if !final_loss.is_finite() {
-        return Err(NetworkError::Diverged { step: options.steps });
+        return Err(NetworkError::Diverged {
+            step: options.steps,
+        });
     }
     let _ = loss;
     curve.push((options.steps, final_loss));
-    let report = TrainReport { loss_curve: curve, final_loss, seconds: start.elapsed().as_secs_f64(), samples: batch.inputs.ncols() };
+    let report = TrainReport {
+        loss_curve: curve,
+        final_loss,
+        seconds: start.elapsed().as_secs_f64(),
+        samples: batch.inputs.ncols(),
+    };
     Ok((net, report))
 }
 
-fn new_net(kind: NetworkKind, dim: usize, mean: Vec<f64>, scale: Vec<f64>, stiffness_scale: f64, options: &TrainOptions) -> StiffnessNet {
+fn new_net(
+    kind: NetworkKind,
+    dim: usize,
+    mean: Vec<f64>,
+    scale: Vec<f64>,
+    stiffness_scale: f64,
+    options: &TrainOptions,
+) -> StiffnessNet {
     let outputs = dim * (dim + 1) / 2;
     StiffnessNet {
         kind,
@@ -502,8 +591,15 @@ pub fn train_encoder(
     let dim = validate(demos, 2)?;
     require_2d_or_3d(dim)?;
     let steps = demos.iter().map(Demonstration::len).max().unwrap_or(0);
-    if labels.len() < steps || labels.iter().any(|k| k.nrows() != dim || k.ncols() != dim || k.iter().any(|v| !v.is_finite())) {
-        return Err(NetworkError::LabelCount { labels: labels.len(), steps });
+    if labels.len() < steps
+        || labels
+            .iter()
+            .any(|k| k.nrows() != dim || k.ncols() != dim || k.iter().any(|v| !v.is_finite()))
+    {
+        return Err(NetworkError::LabelCount {
+            labels: labels.len(),
+            steps,
+        });
     }
     let (inputs, mean, scale) = standardised_inputs(demos, dim);
     let mut flat = Vec::with_capacity(inputs.ncols() * dim * dim);
@@ -515,8 +611,22 @@ pub fn train_encoder(
         }
     }
     let stiffness_scale = (trace / (inputs.ncols() * dim) as f64).max(options.eps.max(1e-9));
-    let net = new_net(NetworkKind::Encoder, dim, mean, scale, stiffness_scale, options);
-    train(net, &Batch { inputs, targets: Targets::Labels(flat) }, options)
+    let net = new_net(
+        NetworkKind::Encoder,
+        dim,
+        mean,
+        scale,
+        stiffness_scale,
+        options,
+    );
+    train(
+        net,
+        &Batch {
+            inputs,
+            targets: Targets::Labels(flat),
+        },
+        options,
+    )
 }
 
 /// The best isotropic stiffness `k I` for the decoder, `f_c ~ k d - zeta sqrt(k) xd`, by
@@ -525,10 +635,20 @@ pub fn train_encoder(
 fn isotropic_stiffness(d: &[f64], xd: &[f64], f_c: &[f64], zeta: f64) -> f64 {
     let cost = |log_k: f64| {
         let k = log_k.exp();
-        d.iter().zip(xd).zip(f_c).map(|((d, v), f)| (k * d - zeta * k.sqrt() * v - f).powi(2)).sum::<f64>()
+        d.iter()
+            .zip(xd)
+            .zip(f_c)
+            .map(|((d, v), f)| (k * d - zeta * k.sqrt() * v - f).powi(2))
+            .sum::<f64>()
     };
-    let grid: Vec<f64> = (0..=120).map(|i| (1e-3f64).ln() + (1e9f64).ln() * i as f64 / 120.0).collect();
-    let best = grid.iter().copied().min_by(|a, b| cost(*a).total_cmp(&cost(*b))).unwrap_or(0.0);
+    let grid: Vec<f64> = (0..=120)
+        .map(|i| (1e-3f64).ln() + (1e9f64).ln() * i as f64 / 120.0)
+        .collect();
+    let best = grid
+        .iter()
+        .copied()
+        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+        .unwrap_or(0.0);
     let step = grid[1] - grid[0];
     let (mut a, mut b) = (best - step, best + step);
     let g = 0.5 * (5f64.sqrt() - 1.0);
@@ -541,13 +661,20 @@ fn isotropic_stiffness(d: &[f64], xd: &[f64], f_c: &[f64], zeta: f64) -> f64 {
 
 /// The encoder-decoder: trains the encoder end to end through the decoder on the control
 /// force `f_c = xdd - f_e`, with no stiffness labels.
-pub fn train_encoder_decoder(demos: &[Demonstration], options: &TrainOptions) -> Result<(StiffnessNet, TrainReport), NetworkError> {
+pub fn train_encoder_decoder(
+    demos: &[Demonstration],
+    options: &TrainOptions,
+) -> Result<(StiffnessNet, TrainReport), NetworkError> {
     check_options(options)?;
     let dim = validate(demos, 2)?;
     require_2d_or_3d(dim)?;
     let (inputs, mean, scale) = standardised_inputs(demos, dim);
     let n = inputs.ncols();
-    let (mut d, mut xd, mut f_c) = (Vec::with_capacity(n * dim), Vec::with_capacity(n * dim), Vec::with_capacity(n * dim));
+    let (mut d, mut xd, mut f_c) = (
+        Vec::with_capacity(n * dim),
+        Vec::with_capacity(n * dim),
+        Vec::with_capacity(n * dim),
+    );
     for demo in demos {
         for k in 0..demo.len() {
             d.extend_from_slice(demo.displacement(k).as_slice());
@@ -558,18 +685,50 @@ pub fn train_encoder_decoder(demos: &[Demonstration], options: &TrainOptions) ->
     let mut variance = vec![0.0; dim];
     for (i, var) in variance.iter_mut().enumerate() {
         let mean = f_c.iter().skip(i).step_by(dim).sum::<f64>() / n as f64;
-        *var = f_c.iter().skip(i).step_by(dim).map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+        *var = f_c
+            .iter()
+            .skip(i)
+            .step_by(dim)
+            .map(|v| (v - mean).powi(2))
+            .sum::<f64>()
+            / n as f64;
         if !(*var > 1e-12) {
-            return Err(NetworkError::Singular { what: "the control force xdd - f_e", dim: i });
+            return Err(NetworkError::Singular {
+                what: "the control force xdd - f_e",
+                dim: i,
+            });
         }
         let spread = d.iter().skip(i).step_by(dim).map(|v| v * v).sum::<f64>();
         if !(spread > 1e-24) {
-            return Err(NetworkError::Singular { what: "the displacement x_r - x", dim: i });
+            return Err(NetworkError::Singular {
+                what: "the displacement x_r - x",
+                dim: i,
+            });
         }
     }
-    let stiffness_scale = isotropic_stiffness(&d, &xd, &f_c, options.zeta).max(options.eps.max(1e-9));
-    let net = new_net(NetworkKind::EncoderDecoder, dim, mean, scale, stiffness_scale, options);
-    train(net, &Batch { inputs, targets: Targets::ControlForce { d, xd, f_c, variance } }, options)
+    let stiffness_scale =
+        isotropic_stiffness(&d, &xd, &f_c, options.zeta).max(options.eps.max(1e-9));
+    let net = new_net(
+        NetworkKind::EncoderDecoder,
+        dim,
+        mean,
+        scale,
+        stiffness_scale,
+        options,
+    );
+    train(
+        net,
+        &Batch {
+            inputs,
+            targets: Targets::ControlForce {
+                d,
+                xd,
+                f_c,
+                variance,
+            },
+        },
+        options,
+    )
 }
 
 #[cfg(test)]
@@ -579,20 +738,46 @@ pub(crate) mod tests {
 
     /// A small set for gradient checks: a few samples of the synthetic data.
     pub(crate) fn small_set(dim: usize) -> Vec<Demonstration> {
-        let set = SyntheticSet::generate(&SyntheticConfig { dim, steps: 12, ..Default::default() }).unwrap();
+        let set = SyntheticSet::generate(&SyntheticConfig {
+            dim,
+            steps: 12,
+            ..Default::default()
+        })
+        .unwrap();
         set.train[..2].to_vec()
     }
 
     /// Loss and gradient of a freshly initialised network on a small batch, for both
     /// objectives (used by the candle cross-check too).
-    pub(crate) fn loss_and_gradient_for(net: &StiffnessNet, demos: &[Demonstration], labels: Option<&[DMatrix<f64>]>) -> (f64, MlpWeights) {
+    pub(crate) fn loss_and_gradient_for(
+        net: &StiffnessNet,
+        demos: &[Demonstration],
+        labels: Option<&[DMatrix<f64>]>,
+    ) -> (f64, MlpWeights) {
         let dim = net.dim;
         let (inputs, _, _) = standardised_inputs(demos, dim);
         let targets = match labels {
-            Some(labels) => Targets::Labels(demos.iter().flat_map(|d| labels.iter().take(d.len()).flat_map(|k| k.as_slice().to_vec())).collect()),
+            Some(labels) => Targets::Labels(
+                demos
+                    .iter()
+                    .flat_map(|d| {
+                        labels
+                            .iter()
+                            .take(d.len())
+                            .flat_map(|k| k.as_slice().to_vec())
+                    })
+                    .collect(),
+            ),
             None => {
                 let collect = |f: &dyn Fn(&Demonstration, usize) -> DVector<f64>| -> Vec<f64> {
-                    demos.iter().flat_map(|demo| (0..demo.len()).flat_map(|k| f(demo, k).as_slice().to_vec()).collect::<Vec<_>>()).collect()
+                    demos
+                        .iter()
+                        .flat_map(|demo| {
+                            (0..demo.len())
+                                .flat_map(|k| f(demo, k).as_slice().to_vec())
+                                .collect::<Vec<_>>()
+                        })
+                        .collect()
                 };
                 let f_c = collect(&|demo, k| demo.control_force(k));
                 Targets::ControlForce {
@@ -607,9 +792,19 @@ pub(crate) mod tests {
         (loss, grad.unwrap())
     }
 
-    pub(crate) fn random_net(kind: NetworkKind, dim: usize, demos: &[Demonstration], seed: u64) -> StiffnessNet {
+    pub(crate) fn random_net(
+        kind: NetworkKind,
+        dim: usize,
+        demos: &[Demonstration],
+        seed: u64,
+    ) -> StiffnessNet {
         let (_, mean, scale) = standardised_inputs(demos, dim);
-        let options = TrainOptions { seed, zeta: 1.3, eps: 0.01, ..Default::default() };
+        let options = TrainOptions {
+            seed,
+            zeta: 1.3,
+            eps: 0.01,
+            ..Default::default()
+        };
         let mut net = new_net(kind, dim, mean, scale, 4.0, &options);
         // Full-size output layer so the head's off-diagonals matter.
         net.mlp = MlpWeights::init(3 * dim, dim * (dim + 1) / 2, dim, seed, 1.0);
@@ -620,7 +815,9 @@ pub(crate) mod tests {
     fn gradient_matches_finite_differences() {
         for dim in [2, 3] {
             let demos = small_set(dim);
-            let labels: Vec<DMatrix<f64>> = (0..12).map(|t| DMatrix::identity(dim, dim) * (3.0 + t as f64 * 0.1)).collect();
+            let labels: Vec<DMatrix<f64>> = (0..12)
+                .map(|t| DMatrix::identity(dim, dim) * (3.0 + t as f64 * 0.1))
+                .collect();
             for use_labels in [true, false] {
                 let net = random_net(NetworkKind::Encoder, dim, &demos, 7);
                 let labels_opt = use_labels.then_some(labels.as_slice());
@@ -637,7 +834,11 @@ pub(crate) mod tests {
                         let (lm, _) = loss_and_gradient_for(&probe, &demos, labels_opt);
                         probe.mlp.slices_mut()[b][i] = original;
                         let fd = (lp - lm) / (2.0 * h);
-                        assert!((fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()), "dim {dim} labels {use_labels} block {b}[{i}]: fd {fd} vs {}", g[i]);
+                        assert!(
+                            (fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                            "dim {dim} labels {use_labels} block {b}[{i}]: fd {fd} vs {}",
+                            g[i]
+                        );
                     }
                 }
             }
@@ -646,8 +847,15 @@ pub(crate) mod tests {
 
     #[test]
     fn training_is_seeded_and_fits() {
-        let set = SyntheticSet::generate(&SyntheticConfig { steps: 60, ..Default::default() }).unwrap();
-        let options = TrainOptions { steps: 300, ..Default::default() };
+        let set = SyntheticSet::generate(&SyntheticConfig {
+            steps: 60,
+            ..Default::default()
+        })
+        .unwrap();
+        let options = TrainOptions {
+            steps: 300,
+            ..Default::default()
+        };
         let (a, ra) = train_encoder_decoder(&set.train, &options).unwrap();
         let (b, rb) = train_encoder_decoder(&set.train, &options).unwrap();
         assert_eq!(a, b);
@@ -662,22 +870,60 @@ pub(crate) mod tests {
 
     #[test]
     fn bad_input_is_an_error() {
-        let set = SyntheticSet::generate(&SyntheticConfig { steps: 20, ..Default::default() }).unwrap();
-        let options = TrainOptions { steps: 5, ..Default::default() };
+        let set = SyntheticSet::generate(&SyntheticConfig {
+            steps: 20,
+            ..Default::default()
+        })
+        .unwrap();
+        let options = TrainOptions {
+            steps: 5,
+            ..Default::default()
+        };
         let mut zero = set.train.clone();
         for demo in &mut zero {
             for k in 0..demo.len() {
                 demo.xdd[k] = demo.f_e[k].clone();
             }
         }
-        assert!(matches!(train_encoder_decoder(&zero, &options), Err(NetworkError::Singular { .. })));
+        assert!(matches!(
+            train_encoder_decoder(&zero, &options),
+            Err(NetworkError::Singular { .. })
+        ));
         let mut nan = set.train.clone();
         nan[1].x[3][0] = f64::INFINITY;
-        assert!(matches!(train_encoder_decoder(&nan, &options), Err(NetworkError::Demo(DemoError::NonFinite { .. }))));
-        assert!(matches!(train_encoder(&set.train, &[], &options), Err(NetworkError::LabelCount { .. })));
-        let short: Vec<_> = set.train.iter().map(|d| Demonstration { x: d.x[..1].to_vec(), xd: d.xd[..1].to_vec(), xdd: d.xdd[..1].to_vec(), f_e: d.f_e[..1].to_vec(), x_r: d.x_r[..1].to_vec() }).collect();
-        assert!(matches!(train_encoder_decoder(&short, &options), Err(NetworkError::Demo(DemoError::TooFewSamples { .. }))));
-        let bad = TrainOptions { learning_rate: -1.0, ..options };
-        assert!(matches!(train_encoder_decoder(&set.train, &bad), Err(NetworkError::BadOption { field: "learning_rate", .. })));
+        assert!(matches!(
+            train_encoder_decoder(&nan, &options),
+            Err(NetworkError::Demo(DemoError::NonFinite { .. }))
+        ));
+        assert!(matches!(
+            train_encoder(&set.train, &[], &options),
+            Err(NetworkError::LabelCount { .. })
+        ));
+        let short: Vec<_> = set
+            .train
+            .iter()
+            .map(|d| Demonstration {
+                x: d.x[..1].to_vec(),
+                xd: d.xd[..1].to_vec(),
+                xdd: d.xdd[..1].to_vec(),
+                f_e: d.f_e[..1].to_vec(),
+                x_r: d.x_r[..1].to_vec(),
+            })
+            .collect();
+        assert!(matches!(
+            train_encoder_decoder(&short, &options),
+            Err(NetworkError::Demo(DemoError::TooFewSamples { .. }))
+        ));
+        let bad = TrainOptions {
+            learning_rate: -1.0,
+            ..options
+        };
+        assert!(matches!(
+            train_encoder_decoder(&set.train, &bad),
+            Err(NetworkError::BadOption {
+                field: "learning_rate",
+                ..
+            })
+        ));
     }
 }

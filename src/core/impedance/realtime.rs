@@ -19,11 +19,26 @@ pub enum RealtimeError {
     #[error("{path}: {reason}")]
     Io { path: PathBuf, reason: String },
     #[error("{path}: line {line}, column {column}: not a stiffness model: {reason}")]
-    Parse { path: PathBuf, line: usize, column: usize, reason: String },
-    #[error("{path}: format `{found}` version {version}, expected `{FORMAT}` version {FORMAT_VERSION}")]
-    Version { path: PathBuf, found: String, version: u32 },
+    Parse {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        reason: String,
+    },
+    #[error(
+        "{path}: format `{found}` version {version}, expected `{FORMAT}` version {FORMAT_VERSION}"
+    )]
+    Version {
+        path: PathBuf,
+        found: String,
+        version: u32,
+    },
     #[error("stiffness model: field `{field}` is {found}, expected {expected}")]
-    Shape { field: &'static str, expected: String, found: String },
+    Shape {
+        field: &'static str,
+        expected: String,
+        found: String,
+    },
     #[error("stiffness model: field `{field}` has a non-finite value")]
     NonFinite { field: &'static str },
 }
@@ -44,7 +59,11 @@ struct ModelFile {
 pub fn check_net(net: &StiffnessNet) -> Result<(), RealtimeError> {
     let d = net.dim;
     if d != 2 && d != 3 {
-        return Err(RealtimeError::Shape { field: "dim", expected: "2 or 3".into(), found: d.to_string() });
+        return Err(RealtimeError::Shape {
+            field: "dim",
+            expected: "2 or 3".into(),
+            found: d.to_string(),
+        });
     }
     let (inputs, outputs) = (3 * d, d * (d + 1) / 2);
     let mlp = &net.mlp;
@@ -58,12 +77,23 @@ pub fn check_net(net: &StiffnessNet) -> Result<(), RealtimeError> {
     ];
     for (field, found, expected) in shapes {
         if found != expected {
-            return Err(RealtimeError::Shape { field, expected: format!("{expected:?}"), found: format!("{found:?}") });
+            return Err(RealtimeError::Shape {
+                field,
+                expected: format!("{expected:?}"),
+                found: format!("{found:?}"),
+            });
         }
     }
-    for (field, len) in [("input_mean", net.input_mean.len()), ("input_scale", net.input_scale.len())] {
+    for (field, len) in [
+        ("input_mean", net.input_mean.len()),
+        ("input_scale", net.input_scale.len()),
+    ] {
         if len != inputs {
-            return Err(RealtimeError::Shape { field, expected: format!("{inputs} values"), found: format!("{len} values") });
+            return Err(RealtimeError::Shape {
+                field,
+                expected: format!("{inputs} values"),
+                found: format!("{len} values"),
+            });
         }
     }
     let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
@@ -75,8 +105,16 @@ pub fn check_net(net: &StiffnessNet) -> Result<(), RealtimeError> {
         ("mlp.w3", finite(mlp.w3.as_slice())),
         ("mlp.b3", finite(mlp.b3.as_slice())),
         ("input_mean", finite(&net.input_mean)),
-        ("input_scale", finite(&net.input_scale) && net.input_scale.iter().all(|s| *s > 0.0)),
-        ("stiffness_scale/eps/zeta", net.stiffness_scale > 0.0 && finite(&[net.stiffness_scale, net.eps, net.zeta]) && net.eps >= 0.0),
+        (
+            "input_scale",
+            finite(&net.input_scale) && net.input_scale.iter().all(|s| *s > 0.0),
+        ),
+        (
+            "stiffness_scale/eps/zeta",
+            net.stiffness_scale > 0.0
+                && finite(&[net.stiffness_scale, net.eps, net.zeta])
+                && net.eps >= 0.0,
+        ),
     ];
     match checks.iter().find(|(_, ok)| !ok) {
         Some((field, _)) => Err(RealtimeError::NonFinite { field }),
@@ -87,15 +125,25 @@ pub fn check_net(net: &StiffnessNet) -> Result<(), RealtimeError> {
 /// Checks and saves a network as JSON (atomically).
 pub fn save_net(net: &StiffnessNet, path: &Path) -> Result<(), RealtimeError> {
     check_net(net)?;
-    let io = |reason: String| RealtimeError::Io { path: path.to_owned(), reason };
-    let file = ModelFile { format: FORMAT.into(), version: FORMAT_VERSION, net: net.clone() };
+    let io = |reason: String| RealtimeError::Io {
+        path: path.to_owned(),
+        reason,
+    };
+    let file = ModelFile {
+        format: FORMAT.into(),
+        version: FORMAT_VERSION,
+        net: net.clone(),
+    };
     let text = serde_json::to_string(&file).map_err(|e| io(e.to_string()))?;
     crate::fsutil::write_atomic(path, text.as_bytes()).map_err(|e| io(e.to_string()))
 }
 
 /// Loads and checks a network saved by [`save_net`].
 pub fn load_net(path: &Path) -> Result<StiffnessNet, RealtimeError> {
-    let text = std::fs::read_to_string(path).map_err(|e| RealtimeError::Io { path: path.to_owned(), reason: e.to_string() })?;
+    let text = std::fs::read_to_string(path).map_err(|e| RealtimeError::Io {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })?;
     let file: ModelFile = serde_json::from_str(&text).map_err(|e| RealtimeError::Parse {
         path: path.to_owned(),
         line: e.line(),
@@ -103,7 +151,11 @@ pub fn load_net(path: &Path) -> Result<StiffnessNet, RealtimeError> {
         reason: e.to_string(),
     })?;
     if file.format != FORMAT || file.version != FORMAT_VERSION {
-        return Err(RealtimeError::Version { path: path.to_owned(), found: file.format, version: file.version });
+        return Err(RealtimeError::Version {
+            path: path.to_owned(),
+            found: file.format,
+            version: file.version,
+        });
     }
     check_net(&file.net)?;
     Ok(file.net)
@@ -137,7 +189,11 @@ impl<const D: usize, const IN: usize, const M: usize> RealtimeStiffness<D, IN, M
     pub fn from_net(net: &StiffnessNet) -> Result<Self, RealtimeError> {
         check_net(net)?;
         if net.dim != D || IN != 3 * D || M != D * (D + 1) / 2 {
-            return Err(RealtimeError::Shape { field: "dim", expected: D.to_string(), found: net.dim.to_string() });
+            return Err(RealtimeError::Shape {
+                field: "dim",
+                expected: D.to_string(),
+                found: net.dim.to_string(),
+            });
         }
         let mlp = &net.mlp;
         Ok(Self {
@@ -161,7 +217,12 @@ impl<const D: usize, const IN: usize, const M: usize> RealtimeStiffness<D, IN, M
     }
 
     /// The stiffness `K(x, xd, f_e)` (SPD, `>= eps I`).
-    pub fn stiffness(&self, x: &SVector<f64, D>, xd: &SVector<f64, D>, f_e: &SVector<f64, D>) -> SMatrix<f64, D, D> {
+    pub fn stiffness(
+        &self,
+        x: &SVector<f64, D>,
+        xd: &SVector<f64, D>,
+        f_e: &SVector<f64, D>,
+    ) -> SMatrix<f64, D, D> {
         let mut u = SVector::<f64, IN>::zeros();
         for i in 0..D {
             u[i] = x[i];
@@ -197,12 +258,27 @@ mod tests {
     use crate::impedance::synthetic::{SyntheticConfig, SyntheticSet};
 
     fn trained(dim: usize) -> (StiffnessNet, SyntheticSet) {
-        let set = SyntheticSet::generate(&SyntheticConfig { dim, steps: 40, ..Default::default() }).unwrap();
-        let (net, _) = train_encoder_decoder(&set.train, &TrainOptions { steps: 100, ..Default::default() }).unwrap();
+        let set = SyntheticSet::generate(&SyntheticConfig {
+            dim,
+            steps: 40,
+            ..Default::default()
+        })
+        .unwrap();
+        let (net, _) = train_encoder_decoder(
+            &set.train,
+            &TrainOptions {
+                steps: 100,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         (net, set)
     }
 
-    fn agree<const D: usize, const IN: usize, const M: usize>(net: &StiffnessNet, set: &SyntheticSet) {
+    fn agree<const D: usize, const IN: usize, const M: usize>(
+        net: &StiffnessNet,
+        set: &SyntheticSet,
+    ) {
         let rt = RealtimeStiffness::<D, IN, M>::from_net(net).unwrap();
         let model = CandleStiffnessNet::from_net(net).unwrap();
         let demo = &set.test[2];
@@ -217,7 +293,12 @@ mod tests {
         let v = |a: &nalgebra::DVector<f64>| SVector::<f64, D>::from_column_slice(a.as_slice());
         let mut worst: f64 = 0.0;
         for k in 0..n {
-            let (f, kk) = rt.control_force(&v(&demo.x[k]), &v(&demo.xd[k]), &v(&demo.f_e[k]), &v(&demo.x_r[k]));
+            let (f, kk) = rt.control_force(
+                &v(&demo.x[k]),
+                &v(&demo.xd[k]),
+                &v(&demo.f_e[k]),
+                &v(&demo.x_r[k]),
+            );
             for i in 0..D {
                 worst = worst.max((f[i] - f_ref[k][i]).abs());
                 for j in 0..D {
@@ -237,7 +318,10 @@ mod tests {
         agree::<2, 6, 3>(&net, &set);
         let (net, set) = trained(3);
         agree::<3, 9, 6>(&net, &set);
-        assert!(matches!(RealtimeStiffness2::from_net(&net), Err(RealtimeError::Shape { field: "dim", .. })));
+        assert!(matches!(
+            RealtimeStiffness2::from_net(&net),
+            Err(RealtimeError::Shape { field: "dim", .. })
+        ));
     }
 
     #[test]
@@ -248,18 +332,34 @@ mod tests {
         save_net(&net, &path).unwrap();
         assert_eq!(load_net(&path).unwrap(), net);
         RealtimeStiffness3::load(&path).unwrap();
-        assert!(matches!(load_net(&dir.join("missing.json")), Err(RealtimeError::Io { .. })));
-        std::fs::write(&path, "{\"format\": \"impedance-lfd-stiffness\",\n \"version\": 1, \"net\": 3}").unwrap();
+        assert!(matches!(
+            load_net(&dir.join("missing.json")),
+            Err(RealtimeError::Io { .. })
+        ));
+        std::fs::write(
+            &path,
+            "{\"format\": \"impedance-lfd-stiffness\",\n \"version\": 1, \"net\": 3}",
+        )
+        .unwrap();
         match load_net(&path) {
             Err(RealtimeError::Parse { line: 2, .. }) => {}
             other => panic!("{other:?}"),
         }
         let mut bad = net.clone();
         bad.mlp.w2[(3, 4)] = f64::NAN;
-        assert!(matches!(save_net(&bad, &path), Err(RealtimeError::NonFinite { field: "mlp.w2" })));
+        assert!(matches!(
+            save_net(&bad, &path),
+            Err(RealtimeError::NonFinite { field: "mlp.w2" })
+        ));
         bad = net.clone();
         bad.input_mean.pop();
-        assert!(matches!(check_net(&bad), Err(RealtimeError::Shape { field: "input_mean", .. })));
+        assert!(matches!(
+            check_net(&bad),
+            Err(RealtimeError::Shape {
+                field: "input_mean",
+                ..
+            })
+        ));
         let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -42,7 +42,11 @@ pub fn mandel(k: &DMatrix<f64>) -> Vec<f64> {
     let mut out = Vec::with_capacity(d * (d + 1) / 2);
     for j in 0..d {
         for i in 0..=j {
-            out.push(if i == j { k[(i, j)] } else { std::f64::consts::SQRT_2 * k[(i, j)] });
+            out.push(if i == j {
+                k[(i, j)]
+            } else {
+                std::f64::consts::SQRT_2 * k[(i, j)]
+            });
         }
     }
     out
@@ -140,7 +144,10 @@ pub fn sqrtm_fixed<const D: usize>(k: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D>
 /// operator is self-adjoint for symmetric `S`). Solved as a `D^2` linear system by
 /// Gaussian elimination with partial pivoting, allocation-free (`D <= 3`). Returns zeros
 /// if `S` is singular.
-pub fn sqrtm_backward<const D: usize>(s: &SMatrix<f64, D, D>, g: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
+pub fn sqrtm_backward<const D: usize>(
+    s: &SMatrix<f64, D, D>,
+    g: &SMatrix<f64, D, D>,
+) -> SMatrix<f64, D, D> {
     const MAX: usize = 9;
     let n = D * D;
     assert!(n <= MAX, "sqrtm_backward supports D <= 3");
@@ -157,7 +164,9 @@ pub fn sqrtm_backward<const D: usize>(s: &SMatrix<f64, D, D>, g: &SMatrix<f64, D
         }
     }
     for col in 0..n {
-        let pivot = (col..n).max_by(|&p, &q| a[p][col].abs().total_cmp(&a[q][col].abs())).unwrap_or(col);
+        let pivot = (col..n)
+            .max_by(|&p, &q| a[p][col].abs().total_cmp(&a[q][col].abs()))
+            .unwrap_or(col);
         if a[pivot][col].abs() < 1e-300 {
             return SMatrix::zeros();
         }
@@ -191,7 +200,12 @@ pub fn rotation2(angle: f64) -> Matrix2<f64> {
 /// Boundary of the stiffness ellipse of a 2x2 SPD `K`: the image `K u` of the unit
 /// circle (Mussa-Ivaldi et al. 1985, ref. [33]), `n` points, scaled by `scale`, centred
 /// at `centre`.
-pub fn stiffness_ellipse(k: &Matrix2<f64>, centre: (f64, f64), scale: f64, n: usize) -> Vec<(f64, f64)> {
+pub fn stiffness_ellipse(
+    k: &Matrix2<f64>,
+    centre: (f64, f64),
+    scale: f64,
+    n: usize,
+) -> Vec<(f64, f64)> {
     (0..=n)
         .map(|i| {
             let a = std::f64::consts::TAU * i as f64 / n as f64;
@@ -230,10 +244,14 @@ mod tests {
         assert!((DMatrix::from_column_slice(2, 2, r2.as_slice()) - e2).amax() < 1e-12);
         // An ill-conditioned 3x3 (eigenvalues 300, 10, 0.01), rotated.
         let q = nalgebra::Rotation3::from_euler_angles(0.3, -0.7, 1.1).into_inner();
-        let k3 = q * Matrix3::from_diagonal(&nalgebra::Vector3::new(300.0, 10.0, 0.01)) * q.transpose();
+        let k3 =
+            q * Matrix3::from_diagonal(&nalgebra::Vector3::new(300.0, 10.0, 0.01)) * q.transpose();
         let r3 = sqrtm3(&k3);
         let e3 = sqrtm_eig(&DMatrix::from_column_slice(3, 3, k3.as_slice()));
-        assert!((DMatrix::from_column_slice(3, 3, r3.as_slice()) - e3).amax() < 1e-9, "{r3}");
+        assert!(
+            (DMatrix::from_column_slice(3, 3, r3.as_slice()) - e3).amax() < 1e-9,
+            "{r3}"
+        );
         assert!((r3 * r3 - k3).amax() < 1e-8);
     }
 
@@ -250,7 +268,8 @@ mod tests {
         let k2 = Matrix2::new(5.0, 2.0, 2.0, 1.5);
         assert!((sqrtm_fixed(&k2) - sqrtm2(&k2)).amax() < 1e-14);
         let q = nalgebra::Rotation3::from_euler_angles(0.3, -0.7, 1.1).into_inner();
-        let k3 = q * Matrix3::from_diagonal(&nalgebra::Vector3::new(30.0, 10.0, 0.5)) * q.transpose();
+        let k3 =
+            q * Matrix3::from_diagonal(&nalgebra::Vector3::new(30.0, 10.0, 0.5)) * q.transpose();
         assert!((sqrtm_fixed(&k3) - sqrtm3(&k3)).amax() < 1e-14);
         // Adjoint against central finite differences of <G, sqrtm(K)> over symmetric
         // perturbations E_ij + E_ji (the gradient is symmetric for symmetric G).
@@ -265,7 +284,10 @@ mod tests {
                 let f = |m: Matrix3<f64>| sqrtm_fixed(&m).component_mul(&g3).sum();
                 let fd = (f(k3 + e * h) - f(k3 - e * h)) / (2.0 * h);
                 let analytic = (x.component_mul(&e)).sum();
-                assert!((fd - analytic).abs() < 1e-7, "({i},{j}): {fd} vs {analytic}");
+                assert!(
+                    (fd - analytic).abs() < 1e-7,
+                    "({i},{j}): {fd} vs {analytic}"
+                );
             }
         }
         let g2 = Matrix2::new(1.0, 0.5, 0.5, -2.0);

@@ -60,7 +60,10 @@ impl Default for SyntheticConfig {
 #[non_exhaustive]
 pub enum SyntheticError {
     #[error("synthetic config: `{field}` {reason}")]
-    BadConfig { field: &'static str, reason: &'static str },
+    BadConfig {
+        field: &'static str,
+        reason: &'static str,
+    },
 }
 
 /// The generated set: five training and five test trajectories, and the ground truth.
@@ -111,7 +114,10 @@ fn base_force(dim: usize, amplitude: f64, phases: &[f64], s: f64) -> DVector<f64
     let bump = (pi * s).sin();
     let mut f = DVector::zeros(dim);
     f[0] = amplitude * (bump + 0.3 * (2.0 * pi * s + phases[0]).sin() * bump);
-    f[1] = amplitude * (0.8 * (2.0 * pi * s).sin() + 0.4 * bump + 0.25 * (3.0 * pi * s + phases[1]).sin() * bump);
+    f[1] = amplitude
+        * (0.8 * (2.0 * pi * s).sin()
+            + 0.4 * bump
+            + 0.25 * (3.0 * pi * s + phases[1]).sin() * bump);
     if dim == 3 {
         f[2] = amplitude * (0.6 * bump * bump + 0.3 * (2.0 * pi * s + phases[2]).cos() * bump);
     }
@@ -132,7 +138,8 @@ impl SyntheticSet {
         if !(config.dt > 0.0 && config.dt.is_finite()) {
             return bad("dt", "must be positive and finite");
         }
-        if !(config.k_minor > 0.0 && config.k_major >= config.k_minor && config.k_major.is_finite()) {
+        if !(config.k_minor > 0.0 && config.k_major >= config.k_minor && config.k_major.is_finite())
+        {
             return bad("k_major/k_minor", "need 0 < k_minor <= k_major");
         }
         if !(config.damping >= 0.0 && config.damping.is_finite()) {
@@ -147,7 +154,9 @@ impl SyntheticSet {
         }
         let dim = config.dim;
         let mut rng = StdRng::seed_from_u64(config.seed);
-        let phases: Vec<f64> = (0..3).map(|_| rng.random_range(0.0..std::f64::consts::TAU)).collect();
+        let phases: Vec<f64> = (0..3)
+            .map(|_| rng.random_range(0.0..std::f64::consts::TAU))
+            .collect();
         // Ten groups; per axis an even grid of ten factors over the range. The training
         // groups take grid positions 0, 2, 4, 6, 9 (both extremes) and the test groups
         // 1, 3, 5, 7, 8, each set shuffled per axis: test forces lie inside the range
@@ -155,7 +164,10 @@ impl SyntheticSet {
         let mut factors = vec![vec![0.0; dim]; 10];
         for axis in 0..dim {
             let grid = |i: usize| lo + (hi - lo) * i as f64 / 9.0;
-            for (groups, positions) in [([0, 2, 4, 6, 8], [0, 2, 4, 6, 9]), ([1, 3, 5, 7, 9], [1, 3, 5, 7, 8])] {
+            for (groups, positions) in [
+                ([0, 2, 4, 6, 8], [0, 2, 4, 6, 9]),
+                ([1, 3, 5, 7, 9], [1, 3, 5, 7, 8]),
+            ] {
                 let mut positions = positions;
                 for i in (1..positions.len()).rev() {
                     positions.swap(i, rng.random_range(0..=i));
@@ -176,7 +188,9 @@ impl SyntheticSet {
         let mut test_factors = Vec::new();
         for (g, factor) in factors.iter().enumerate() {
             let scale = DVector::from_column_slice(factor);
-            let force = |t: f64| base_force(dim, config.force_amplitude, &phases, t / duration).component_mul(&scale);
+            let force = |t: f64| {
+                base_force(dim, config.force_amplitude, &phases, t / duration).component_mul(&scale)
+            };
             let accel = |t: f64, x: &DVector<f64>, v: &DVector<f64>| {
                 let k = true_stiffness(config, t / duration);
                 -(k * x) - &damping * v + force(t)
@@ -214,7 +228,15 @@ impl SyntheticSet {
                 test_factors.push(factor.clone());
             }
         }
-        Ok(SyntheticSet { config: config.clone(), train, test, stiffness, damping, train_factors, test_factors })
+        Ok(SyntheticSet {
+            config: config.clone(),
+            train,
+            test,
+            stiffness,
+            damping,
+            train_factors,
+            test_factors,
+        })
     }
 
     /// True control force `f_c = K_t (x_r - x) - D xd` of sample `k` of `demo`.
@@ -231,7 +253,11 @@ mod tests {
     #[test]
     fn samples_satisfy_the_interaction_model_and_the_ellipse_rotates() {
         for dim in [2, 3] {
-            let set = SyntheticSet::generate(&SyntheticConfig { dim, ..Default::default() }).unwrap();
+            let set = SyntheticSet::generate(&SyntheticConfig {
+                dim,
+                ..Default::default()
+            })
+            .unwrap();
             assert_eq!((set.train.len(), set.test.len()), (5, 5));
             assert_eq!(validate(&set.train, 3), Ok(dim));
             for demo in set.train.iter().chain(&set.test) {
@@ -258,7 +284,9 @@ mod tests {
             assert!(mid[(0, vertical)].abs() > 1.0, "full matrix mid-way");
             for k in &set.stiffness {
                 let eig = k.clone().symmetric_eigen().eigenvalues;
-                assert!(eig.min() > set.config.k_minor - 1e-9 && eig.max() < set.config.k_major + 1e-9);
+                assert!(
+                    eig.min() > set.config.k_minor - 1e-9 && eig.max() < set.config.k_major + 1e-9
+                );
             }
         }
     }
@@ -268,7 +296,11 @@ mod tests {
         let a = SyntheticSet::generate(&SyntheticConfig::default()).unwrap();
         let b = SyntheticSet::generate(&SyntheticConfig::default()).unwrap();
         assert_eq!(a, b);
-        let c = SyntheticSet::generate(&SyntheticConfig { seed: 1, ..Default::default() }).unwrap();
+        let c = SyntheticSet::generate(&SyntheticConfig {
+            seed: 1,
+            ..Default::default()
+        })
+        .unwrap();
         assert_ne!(a.train_factors, c.train_factors);
         // Past the start, the training displacements span the plane at every step (the
         // labels are identifiable): the smaller singular value is never tiny (measured:
@@ -281,18 +313,37 @@ mod tests {
         }
         let worst = ratios.iter().copied().fold(f64::INFINITY, f64::min);
         ratios.sort_by(f64::total_cmp);
-        assert!(worst > 5e-4 && ratios[ratios.len() / 2] > 0.03, "worst {worst}, median {}", ratios[ratios.len() / 2]);
+        assert!(
+            worst > 5e-4 && ratios[ratios.len() / 2] > 0.03,
+            "worst {worst}, median {}",
+            ratios[ratios.len() / 2]
+        );
     }
 
     #[test]
     fn bad_config_is_an_error() {
         for config in [
-            SyntheticConfig { dim: 4, ..Default::default() },
-            SyntheticConfig { steps: 1, ..Default::default() },
-            SyntheticConfig { dt: f64::NAN, ..Default::default() },
-            SyntheticConfig { k_minor: 0.0, ..Default::default() },
+            SyntheticConfig {
+                dim: 4,
+                ..Default::default()
+            },
+            SyntheticConfig {
+                steps: 1,
+                ..Default::default()
+            },
+            SyntheticConfig {
+                dt: f64::NAN,
+                ..Default::default()
+            },
+            SyntheticConfig {
+                k_minor: 0.0,
+                ..Default::default()
+            },
         ] {
-            assert!(matches!(SyntheticSet::generate(&config), Err(SyntheticError::BadConfig { .. })));
+            assert!(matches!(
+                SyntheticSet::generate(&config),
+                Err(SyntheticError::BadConfig { .. })
+            ));
         }
     }
 }
