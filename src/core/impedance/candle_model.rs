@@ -234,7 +234,6 @@ mod tests {
                     (ours - theirs).abs() < 1e-10 * (1.0 + theirs.abs()),
                     "dim {dim}: loss {ours} vs {theirs}"
                 );
-                let mut our_grad = our_grad;
                 let blocks = [
                     (our_grad.w1.clone(), 0),
                     (
@@ -252,7 +251,6 @@ mod tests {
                         5,
                     ),
                 ];
-                let _ = &mut our_grad;
                 for (ours, index) in blocks {
                     let g = grads
                         .get(model.vars[index].as_tensor())

@@ -503,13 +503,11 @@ fn train(
     let mut m = net.mlp.zeros_like();
     let mut v = net.mlp.zeros_like();
     let mut curve = Vec::new();
-    let mut loss = f64::NAN;
     for step in 0..options.steps {
         let (l, grad) = net.loss_and_gradient(batch, true);
         if !l.is_finite() {
             return Err(NetworkError::Diverged { step });
         }
-        loss = l;
         if step % options.log_every.max(1) == 0 {
             curve.push((step, l));
         }
@@ -547,7 +545,6 @@ fn train(
             step: options.steps,
         });
     }
-    let _ = loss;
     curve.push((options.steps, final_loss));
     let report = TrainReport {
         loss_curve: curve,
