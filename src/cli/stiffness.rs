@@ -138,7 +138,12 @@ fn print_table(outcome: &BenchmarkOutcome) {
     row.extend(table2.methods.iter().map(|m| cell(&m.mean_mse)));
     table.row(row);
     let mut row = vec!["mean NMSE".to_owned()];
-    let fine = |v: &[f64]| v.iter().map(|x| format!("{x:.4}")).collect::<Vec<_>>().join(" / ");
+    let fine = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.4}"))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
     row.extend(table2.methods.iter().map(|m| fine(&m.mean_nmse)));
     table.row(row);
     if dims == 2 {

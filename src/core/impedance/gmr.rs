@@ -103,11 +103,11 @@ mod tests {
         let mean = labels.iter().fold(DMatrix::zeros(2, 2), |a, k| a + k) / labels.len() as f64;
         let (mut err, mut err_mean) = (0.0, 0.0);
         for demo in &set.train {
-            for t in 10..demo.len() {
+            for (t, label) in labels.iter().enumerate().take(demo.len()).skip(10) {
                 let k = model.stiffness(&demo.f_e[t]).unwrap();
                 assert!(k.clone().symmetric_eigen().eigenvalues.min() > 0.0);
-                err += (&k - &labels[t]).norm_squared();
-                err_mean += (&mean - &labels[t]).norm_squared();
+                err += (&k - label).norm_squared();
+                err_mean += (&mean - label).norm_squared();
             }
         }
         assert!(err < 0.8 * err_mean, "GMR {err} vs mean {err_mean}");

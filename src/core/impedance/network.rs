@@ -689,14 +689,14 @@ pub fn train_encoder_decoder(
             .map(|v| (v - mean).powi(2))
             .sum::<f64>()
             / n as f64;
-        if !(*var > 1e-12) {
+        if var.is_nan() || *var <= 1e-12 {
             return Err(NetworkError::Singular {
                 what: "the control force xdd - f_e",
                 dim: i,
             });
         }
         let spread = d.iter().skip(i).step_by(dim).map(|v| v * v).sum::<f64>();
-        if !(spread > 1e-24) {
+        if spread.is_nan() || spread <= 1e-24 {
             return Err(NetworkError::Singular {
                 what: "the displacement x_r - x",
                 dim: i,

@@ -67,7 +67,8 @@ pub fn check_net(net: &StiffnessNet) -> Result<(), RealtimeError> {
     }
     let (inputs, outputs) = (3 * d, d * (d + 1) / 2);
     let mlp = &net.mlp;
-    let shapes: [(&'static str, (usize, usize), (usize, usize)); 6] = [
+    type Shape = (usize, usize);
+    let shapes: [(&'static str, Shape, Shape); 6] = [
         ("mlp.w1", mlp.w1.shape(), (HIDDEN, inputs)),
         ("mlp.b1", mlp.b1.shape(), (HIDDEN, 1)),
         ("mlp.w2", mlp.w2.shape(), (HIDDEN, HIDDEN)),

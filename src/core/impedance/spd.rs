@@ -144,6 +144,7 @@ pub fn sqrtm_fixed<const D: usize>(k: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D>
 /// operator is self-adjoint for symmetric `S`). Solved as a `D^2` linear system by
 /// Gaussian elimination with partial pivoting, allocation-free (`D <= 3`). Returns zeros
 /// if `S` is singular.
+#[allow(clippy::needless_range_loop)] // row operations on two rows of one array
 pub fn sqrtm_backward<const D: usize>(
     s: &SMatrix<f64, D, D>,
     g: &SMatrix<f64, D, D>,

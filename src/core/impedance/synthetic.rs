@@ -127,6 +127,7 @@ fn base_force(dim: usize, amplitude: f64, phases: &[f64], s: f64) -> DVector<f64
 impl SyntheticSet {
     /// Generates the set. The dynamics are integrated with RK4 at `dt / 10`; every stored
     /// sample satisfies eq. (2) exactly: `xdd = K_t (0 - x) - D xd + f_e`.
+    #[allow(clippy::needless_range_loop)] // per-axis factors of every group
     pub fn generate(config: &SyntheticConfig) -> Result<SyntheticSet, SyntheticError> {
         let bad = |field, reason| Err(SyntheticError::BadConfig { field, reason });
         if config.dim != 2 && config.dim != 3 {
