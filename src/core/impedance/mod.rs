@@ -11,7 +11,15 @@
 //! - [`realtime`]: an allocation-free evaluator of a trained encoder-decoder, save/load.
 //! - [`benchmark`]: Table 2 (control-force MSE per method) and [`figures`]: Figure 9.
 
+pub mod benchmark;
+pub mod candle_model;
 pub mod demo;
+pub mod figures;
+pub mod gmr;
+pub mod labels;
+pub mod network;
+pub mod realtime;
 pub mod spd;
+pub mod synthetic;
 
 pub use demo::{DemoError, Demonstration};
