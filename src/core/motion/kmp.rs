@@ -26,7 +26,9 @@ pub enum KmpError {
         value: f64,
         reason: &'static str,
     },
-    #[error("KMP: the kernel system is not positive definite (reference times repeated with zero covariance?)")]
+    #[error(
+        "KMP: the kernel system is not positive definite (reference times repeated with zero covariance?)"
+    )]
     NotPositiveDefinite,
     #[error("KMP: query time {value} is not finite")]
     BadTime { value: f64 },
@@ -114,7 +116,12 @@ impl Kmp {
                     ),
                 });
             }
-            if !p.t.is_finite() || p.mean.iter().chain(p.covariance.iter()).any(|v| !v.is_finite()) {
+            if !p.t.is_finite()
+                || p.mean
+                    .iter()
+                    .chain(p.covariance.iter())
+                    .any(|v| !v.is_finite())
+            {
                 return Err(KmpError::BadReference {
                     index,
                     reason: "time, mean or covariance is not finite".into(),
@@ -137,7 +144,12 @@ impl Kmp {
     }
 
     /// `K + reg Sigma` over the reference.
-    fn system(reference: &[ReferencePoint], dim: usize, options: &KmpOptions, reg: f64) -> DMatrix<f64> {
+    fn system(
+        reference: &[ReferencePoint],
+        dim: usize,
+        options: &KmpOptions,
+        reg: f64,
+    ) -> DMatrix<f64> {
         let n = reference.len();
         let mut m = DMatrix::zeros(n * dim, n * dim);
         for i in 0..n {
@@ -222,7 +234,10 @@ impl Kmp {
 
     /// Means at every time in `times`, as rows.
     pub fn predict(&self, times: &[f64]) -> Result<Vec<Vec<f64>>, KmpError> {
-        times.iter().map(|&t| self.mean(t).map(|m| m.iter().copied().collect())).collect()
+        times
+            .iter()
+            .map(|&t| self.mean(t).map(|m| m.iter().copied().collect()))
+            .collect()
     }
 
     /// The predictive covariance at `t`.
@@ -231,7 +246,12 @@ impl Kmp {
             return Err(KmpError::BadTime { value: t });
         }
         let n = self.reference.len();
-        let system = Self::system(&self.reference, self.dim, &self.options, self.options.lambda_c);
+        let system = Self::system(
+            &self.reference,
+            self.dim,
+            &self.options,
+            self.options.lambda_c,
+        );
         let chol = system.cholesky().ok_or(KmpError::NotPositiveDefinite)?;
         let mut kstar = DMatrix::zeros(n * self.dim, self.dim);
         for (i, p) in self.reference.iter().enumerate() {
@@ -243,6 +263,270 @@ impl Kmp {
         let solved = chol.solve(&kstar);
         let prior = DMatrix::identity(self.dim, self.dim) * kernel(self.options.h, t, t);
         Ok((prior - kstar.transpose() * solved) * (n as f64 / self.options.lambda_c))
+    }
+}
+
+/// How KMP is fitted to demonstrations (the LASA baseline of `lasa bench --method kmp`
+/// and Table 1).
+///
+/// Positions are divided by `scale` (the largest absolute coordinate relative to the goal,
+/// as for the flow) so that the GMR covariances are small next to the kernel's unit
+/// amplitude; with raw mm the ridge term `lambda Sigma` would shrink the mean toward the
+/// origin. Each demonstration's time is mapped linearly onto `[0, duration_s]` (the paper:
+/// 2 s), a GMM with `components` components is fitted to the joint `(t, x)` samples and GMR
+/// gives the reference at `reference_points` evenly spaced times.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KmpDemoOptions {
+    pub kmp: KmpOptions,
+    pub components: usize,
+    pub reference_points: usize,
+    /// Normalised duration of every demonstration, s (paper: 2).
+    pub duration_s: f64,
+    /// Keep every `stride`-th demonstration sample for the GMM.
+    pub stride: usize,
+    pub gmm: crate::gmm::GmmOptions,
+}
+
+impl Default for KmpDemoOptions {
+    fn default() -> Self {
+        Self {
+            kmp: KmpOptions::default(),
+            components: 10,
+            reference_points: 100,
+            duration_s: 2.0,
+            stride: 5,
+            gmm: crate::gmm::GmmOptions {
+                regularization: 1e-6,
+                ..crate::gmm::GmmOptions::default()
+            },
+        }
+    }
+}
+
+/// A KMP fitted to demonstrations, in data units (mm for LASA), goal at the origin of the
+/// data frame given by `goal`.
+#[derive(Debug, Clone)]
+pub struct DemoKmp {
+    pub kmp: Kmp,
+    /// Data units per normalised unit.
+    pub scale: f64,
+    /// Subtracted before normalising.
+    pub goal: Vec<f64>,
+    pub duration_s: f64,
+}
+
+impl DemoKmp {
+    /// Fits KMP to `demos`: each a row-major `len x dim` slice of positions in data units.
+    pub fn fit(
+        demos: &[&[f64]],
+        dim: usize,
+        goal: &[f64],
+        options: &KmpDemoOptions,
+    ) -> Result<Self, KmpError> {
+        options.kmp.validate()?;
+        let bad = |reason: String| Err(KmpError::Demos { reason });
+        if dim == 0 || goal.len() != dim {
+            return bad(format!(
+                "goal has {} coordinates, dimension is {dim}",
+                goal.len()
+            ));
+        }
+        if demos.is_empty() {
+            return bad("no demonstrations".into());
+        }
+        if options.components == 0 || options.reference_points < 2 || options.stride == 0 {
+            return bad(
+                "components, stride must be positive and reference_points at least 2".into(),
+            );
+        }
+        if !(options.duration_s.is_finite() && options.duration_s > 0.0) {
+            return bad(format!(
+                "duration_s = {} must be positive",
+                options.duration_s
+            ));
+        }
+        let mut scale: f64 = 0.0;
+        for (n, d) in demos.iter().enumerate() {
+            if d.len() < 2 * dim || d.len() % dim != 0 {
+                return bad(format!(
+                    "demo {n}: needs at least 2 samples of dimension {dim}"
+                ));
+            }
+            if let Some(i) = d.iter().position(|v| !v.is_finite()) {
+                return bad(format!("demo {n}: sample {} is not finite", i / dim));
+            }
+            for row in d.chunks_exact(dim) {
+                for a in 0..dim {
+                    scale = scale.max((row[a] - goal[a]).abs());
+                }
+            }
+        }
+        if scale <= 0.0 {
+            return bad("every sample lies on the goal".into());
+        }
+        let mut data = Vec::new();
+        for d in demos {
+            let n = d.len() / dim;
+            for k in (0..n).step_by(options.stride).chain(std::iter::once(n - 1)) {
+                let mut v = DVector::zeros(dim + 1);
+                v[0] = options.duration_s * k as f64 / (n - 1) as f64;
+                for a in 0..dim {
+                    v[a + 1] = (d[k * dim + a] - goal[a]) / scale;
+                }
+                data.push(v);
+            }
+        }
+        let gmm = crate::gmm::Gmm::fit(&data, options.components, &options.gmm).map_err(|e| {
+            KmpError::Demos {
+                reason: format!("GMM over (t, x): {e}"),
+            }
+        })?;
+        let m = options.reference_points;
+        let reference = (0..m)
+            .map(|i| {
+                let t = options.duration_s * i as f64 / (m - 1) as f64;
+                let g = gmm.regress(&[t]).map_err(|e| KmpError::Demos {
+                    reason: format!("GMR at t = {t}: {e}"),
+                })?;
+                Ok(ReferencePoint {
+                    t,
+                    mean: g.mean,
+                    covariance: g.covariance,
+                })
+            })
+            .collect::<Result<Vec<_>, KmpError>>()?;
+        Ok(Self {
+            kmp: Kmp::new(reference, options.kmp)?,
+            scale,
+            goal: goal.to_vec(),
+            duration_s: options.duration_s,
+        })
+    }
+
+    /// Fits KMP to the demonstrations of a LASA shape (goal: the origin).
+    pub fn fit_lasa(
+        shape: &crate::lasa::LasaShape,
+        options: &KmpDemoOptions,
+    ) -> Result<Self, KmpError> {
+        let demos: Vec<Vec<f64>> = shape
+            .demos
+            .iter()
+            .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
+            .collect();
+        let refs: Vec<&[f64]> = demos.iter().map(Vec::as_slice).collect();
+        Self::fit(&refs, 2, &[0.0, 0.0], options)
+    }
+
+    /// KMP adapted to via points given in data units at KMP times (s in `[0, duration_s]`).
+    pub fn adapted(&self, vias: &[(f64, Vec<f64>)]) -> Result<Kmp, KmpError> {
+        let normalised: Vec<(f64, Vec<f64>)> = vias
+            .iter()
+            .map(|(t, x)| {
+                (
+                    *t,
+                    x.iter()
+                        .zip(&self.goal)
+                        .map(|(v, g)| (v - g) / self.scale)
+                        .collect(),
+                )
+            })
+            .collect();
+        self.kmp.with_via_points(&normalised)
+    }
+
+    /// The mean of `kmp` (this model or an [`DemoKmp::adapted`] one) at KMP times `times`,
+    /// written row-major into `out` in data units.
+    pub fn predict_into(&self, kmp: &Kmp, times: &[f64], out: &mut [f64]) -> Result<(), KmpError> {
+        let dim = self.goal.len();
+        for (k, &t) in times.iter().enumerate() {
+            let m = kmp.mean(t)?;
+            for a in 0..dim {
+                out[k * dim + a] = m[a] * self.scale + self.goal[a];
+            }
+        }
+        Ok(())
+    }
+
+    /// A reproduction from `start` (data units) sampled at demonstration times `times`
+    /// (s, from 0): the start is a via point at KMP time 0 and the demonstration's duration
+    /// `times.last()` (or `duration_hint_s` for a single time) is mapped onto KMP's
+    /// `[0, duration_s]`; later times are held at the end.
+    pub fn reproduce(
+        &self,
+        start: &[f64],
+        times: &[f64],
+        duration_hint_s: f64,
+        out: &mut [f64],
+    ) -> Result<(), KmpError> {
+        let kmp = self.adapted(&[(0.0, start.to_vec())])?;
+        let (origin, span) = match times {
+            [first, .., last] => (*first, last - first),
+            _ => (0.0, duration_hint_s),
+        };
+        let phase: Vec<f64> = times
+            .iter()
+            .map(|t| {
+                if span > 0.0 {
+                    (self.duration_s * (t - origin) / span).clamp(0.0, self.duration_s)
+                } else {
+                    self.duration_s
+                }
+            })
+            .collect();
+        self.predict_into(&kmp, &phase, out)
+    }
+}
+
+/// Every metric of [`crate::metrics`] for KMP on a LASA shape, scored exactly like the flow
+/// models (`score_lasa`): reproductions from each demonstration's start, and the 16x16 grid
+/// of starts whose final point is KMP's at the end of its phase.
+pub fn score_lasa(
+    model: &DemoKmp,
+    shape: &crate::lasa::LasaShape,
+) -> Result<crate::metrics::ShapeScores, KmpError> {
+    let pos: Vec<Vec<f64>> = shape
+        .demos
+        .iter()
+        .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
+        .collect();
+    let vel: Vec<Vec<f64>> = shape
+        .demos
+        .iter()
+        .map(|d| d.vel.iter().flat_map(|p| [p.x, p.y]).collect())
+        .collect();
+    let demos: Vec<crate::metrics::ScoredDemo<'_>> = shape
+        .demos
+        .iter()
+        .enumerate()
+        .map(|(n, d)| crate::metrics::ScoredDemo {
+            pos: &pos[n],
+            vel: &vel[n],
+            t: &d.t,
+        })
+        .collect();
+    let mean_duration =
+        shape.demos.iter().map(|d| d.duration_s()).sum::<f64>() / shape.demos.len().max(1) as f64;
+    let mut failure: Option<KmpError> = None;
+    let scores = crate::metrics::score(
+        &demos,
+        &model.goal,
+        super::train::CONVERGENCE_GRID,
+        super::train::CONVERGENCE_HORIZON_FACTOR * mean_duration,
+        super::train::CONVERGENCE_TOL,
+        |start, times, out| {
+            if failure.is_none()
+                && let Err(e) = model.reproduce(start, times, mean_duration, out)
+            {
+                failure = Some(e);
+            }
+        },
+    )
+    .map_err(|e| KmpError::Demos {
+        reason: e.to_string(),
+    })?;
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(scores),
     }
 }
 
@@ -261,7 +545,10 @@ mod tests {
                 let t = duration * i as f64 / (n - 1) as f64;
                 ReferencePoint {
                     t,
-                    mean: DVector::from_vec(vec![100.0 * (1.0 - t / duration), 30.0 * (t * 2.0).sin()]),
+                    mean: DVector::from_vec(vec![
+                        100.0 * (1.0 - t / duration),
+                        30.0 * (t * 2.0).sin(),
+                    ]),
                     covariance: DMatrix::identity(2, 2) * 4.0,
                 }
             })
@@ -284,7 +571,8 @@ mod tests {
             big[(2 * i, 2 * i)] += 4.0;
             big[(2 * i + 1, 2 * i + 1)] += 4.0;
         }
-        let mu = DVector::from_iterator(2 * n, reference.iter().flat_map(|p| p.mean.iter().copied()));
+        let mu =
+            DVector::from_iterator(2 * n, reference.iter().flat_map(|p| p.mean.iter().copied()));
         let inv = big.try_inverse().unwrap();
         let t = 0.77;
         let mut kstar = DMatrix::zeros(2, 2 * n);
@@ -302,7 +590,11 @@ mod tests {
     fn a_via_point_is_passed_at_its_time() {
         let kmp = Kmp::new(line_reference(50, 2.0), KmpOptions::default()).unwrap();
         let grid = |i: usize| 2.0 * i as f64 / 49.0;
-        for (t, x) in [(grid(15), vec![40.0, -20.0]), (0.0, vec![120.0, 10.0]), (grid(34), vec![10.0, 50.0])] {
+        for (t, x) in [
+            (grid(15), vec![40.0, -20.0]),
+            (0.0, vec![120.0, 10.0]),
+            (grid(34), vec![10.0, 50.0]),
+        ] {
             let moved = kmp.with_via_points(&[(t, x.clone())]).unwrap();
             let m = moved.mean(t).unwrap();
             let miss = ((m[0] - x[0]).powi(2) + (m[1] - x[1]).powi(2)).sqrt();
@@ -320,14 +612,55 @@ mod tests {
         assert!(cov[(0, 0)] < far[(0, 0)]);
     }
 
+    /// KMP on a LASA shape: the reproduction from a demonstration's start begins there, ends
+    /// near the goal, and follows the demonstration more closely than a straight line does.
+    #[test]
+    fn kmp_fitted_to_lasa_reproduces_the_demonstrations() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa");
+        let shape = crate::lasa::load_shape("Angle", &dir).unwrap();
+        let model = DemoKmp::fit_lasa(&shape, &KmpDemoOptions::default()).unwrap();
+        let demo = &shape.demos[0];
+        let pos: Vec<f64> = demo.pos.iter().flat_map(|p| [p.x, p.y]).collect();
+        let mut out = vec![0.0; pos.len()];
+        model.reproduce(&pos[..2], &demo.t, 0.0, &mut out).unwrap();
+        let start_miss = ((out[0] - pos[0]).powi(2) + (out[1] - pos[1]).powi(2)).sqrt();
+        assert!(start_miss < 0.5, "starts {start_miss} mm off");
+        let n = demo.len();
+        let end = (out[2 * n - 2].powi(2) + out[2 * n - 1].powi(2)).sqrt();
+        assert!(end < 3.0, "ends {end} mm from the goal");
+        let line: Vec<f64> = (0..n)
+            .flat_map(|k| {
+                let s = 1.0 - k as f64 / (n - 1) as f64;
+                [pos[0] * s, pos[1] * s]
+            })
+            .collect();
+        let ours = crate::metrics::dtw_distance(&pos, &out, 2).unwrap();
+        let straight = crate::metrics::dtw_distance(&pos, &line, 2).unwrap();
+        assert!(
+            ours < 0.5 * straight,
+            "KMP dtw {ours} vs straight line {straight}"
+        );
+        let scores = score_lasa(&model, &shape).unwrap();
+        assert!(scores.dtw_mm.is_finite() && scores.converged_fraction >= 0.0);
+    }
+
     #[test]
     fn bad_input_is_an_error() {
-        assert_eq!(Kmp::new(vec![], KmpOptions::default()).unwrap_err(), KmpError::EmptyReference);
+        assert_eq!(
+            Kmp::new(vec![], KmpOptions::default()).unwrap_err(),
+            KmpError::EmptyReference
+        );
         let mut r = line_reference(5, 2.0);
         r[2].mean[1] = f64::NAN;
-        assert!(matches!(Kmp::new(r, KmpOptions::default()), Err(KmpError::BadReference { index: 2, .. })));
+        assert!(matches!(
+            Kmp::new(r, KmpOptions::default()),
+            Err(KmpError::BadReference { index: 2, .. })
+        ));
         let kmp = Kmp::new(line_reference(5, 2.0), KmpOptions::default()).unwrap();
-        assert!(matches!(kmp.with_via_points(&[(0.1, vec![1.0])]), Err(KmpError::BadVia { index: 0, .. })));
+        assert!(matches!(
+            kmp.with_via_points(&[(0.1, vec![1.0])]),
+            Err(KmpError::BadVia { index: 0, .. })
+        ));
         assert!(matches!(
             kmp.with_via_points(&[(f64::NAN, vec![1.0, 2.0])]),
             Err(KmpError::BadVia { .. })

@@ -1153,6 +1153,82 @@ mod tests {
         }
     }
 
+    /// The robot's motion model is 3-D: train on synthetic 3-D demonstrations, generate,
+    /// check the fit beats the untrained identity map, convergence from a grid of starts,
+    /// and a save / load round trip.
+    #[test]
+    fn a_3d_model_trains_generates_and_round_trips() {
+        let demos = synthetic(3);
+        let config = TrainConfig {
+            flow: FlowConfig {
+                dim: 3,
+                layers: 4,
+                features: 32,
+                length_scale: 0.45,
+                seed: 2,
+            },
+            steps: 300,
+            batch: 64,
+            ..TrainConfig::default()
+        };
+        let mut losses = Vec::new();
+        let (model, _) = train(&demos, &config, |_, l| losses.push(l)).unwrap();
+        assert_eq!(model.dim(), 3);
+        let identity =
+            MotionModel::new(Flow::new(config.flow.clone()).unwrap(), model.meta.clone());
+        // Reproduction error against the demonstrations, data units.
+        let error = |m: &MotionModel| -> f64 {
+            let mut total = 0.0;
+            for n in 0..demos.pos.len() {
+                let t = &demos.t[n];
+                let start: Vec<f64> = (0..3)
+                    .map(|a| demos.pos[n][a] * demos.scale + demos.goal[a])
+                    .collect();
+                let mut out = vec![0.0; t.len() * 3];
+                m.generate(&start, t, &mut out);
+                for (k, p) in out.chunks_exact(3).enumerate() {
+                    let d: f64 = (0..3)
+                        .map(|a| {
+                            (p[a] - demos.pos[n][k * 3 + a] * demos.scale - demos.goal[a]).powi(2)
+                        })
+                        .sum();
+                    total += d.sqrt() / t.len() as f64;
+                }
+            }
+            total / demos.pos.len() as f64
+        };
+        let (trained, untrained) = (error(&model), error(&identity));
+        assert!(
+            trained < 0.5 * untrained,
+            "mean error {trained} vs identity {untrained}"
+        );
+        // Every start of a 5^3 grid over the data box (+10 %) reaches the goal.
+        let starts = crate::metrics::grid_starts(
+            &model.meta.data.bbox_min,
+            &model.meta.data.bbox_max,
+            5,
+            0.1,
+        );
+        let horizon = [CONVERGENCE_HORIZON_FACTOR * 4.0 * model.meta.data.duration_s];
+        for s in starts.chunks_exact(3) {
+            let mut end = [0.0; 3];
+            model.generate(s, &horizon, &mut end);
+            let miss = crate::metrics::final_distance(&end, &model.meta.goal).unwrap();
+            assert!(
+                miss < CONVERGENCE_TOL,
+                "start {s:?} ends {miss} from the goal"
+            );
+        }
+        let dir = crate::fsutil::scratch_dir("motion-3d").unwrap();
+        model.save(&dir).unwrap();
+        let back = MotionModel::load_for(&dir, "synthetic", 3).unwrap();
+        let times = [0.0, 0.3, 1.0];
+        let (mut a, mut b) = ([0.0; 9], [0.0; 9]);
+        model.generate(&[10.0, -5.0, 20.0], &times, &mut a);
+        back.generate(&[10.0, -5.0, 20.0], &times, &mut b);
+        assert_eq!(a, b);
+    }
+
     #[test]
     fn bad_options_and_data_are_errors() {
         let demos = synthetic(2);
