@@ -114,7 +114,7 @@ fn spawn_scene(
             Name::new("sun"),
             DirectionalLight {
                 illuminance: 8000.0,
-                shadows_enabled: true,
+                shadow_maps_enabled: true,
                 ..default()
             },
             Transform::from_xyz(2.0, 4.0, 3.0).looking_at(Vec3::ZERO, Vec3::Y),

@@ -1,5 +1,4 @@
-//! `impedance-lfd lasa train|bench` (and, from other files' variants, reproduce|figures):
-//! the motion model on LASA.
+//! `impedance-lfd lasa train|reproduce|bench|figures`: the motion model on LASA.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -12,7 +11,12 @@ use serde::Serialize;
 use impedance_lfd::core_lib::lasa::{self, LASA_SHAPES, LasaShape};
 use impedance_lfd::core_lib::metrics::ShapeScores;
 use impedance_lfd::core_lib::motion::baseline::{self, BaselineConfig};
+use impedance_lfd::core_lib::motion::figures;
+use impedance_lfd::core_lib::motion::kmp::{self, DemoKmp, KmpDemoOptions};
 use impedance_lfd::core_lib::motion::model::MotionModel;
+use impedance_lfd::core_lib::motion::modulation::{
+    self, ModulationOptions, RegionPolicy, ReproduceReport, ReproduceRequest, RolloutOptions,
+};
 use impedance_lfd::core_lib::motion::train::{self, Demos, LossKind, TrainConfig};
 
 use super::output::{Table, print_json};
@@ -45,6 +49,91 @@ pub enum MotionCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Generate motions from a saved model (or train one first with --shape), passing via
+    /// points and avoiding circular obstacles without retraining (eq. 11-14).
+    Reproduce {
+        /// A model directory written by `lasa train`.
+        #[arg(long = "model", value_name = "DIR")]
+        model_dir: Option<PathBuf>,
+        /// The shape: trains a model first when no --model is given, else checks the model
+        /// was trained on it.
+        #[arg(long)]
+        shape: Option<String>,
+        /// A start `x,y` in mm (repeatable); default: the demonstrations' starts.
+        #[arg(long = "start", value_name = "X,Y", allow_hyphen_values = true)]
+        starts: Vec<String>,
+        /// A via point `x,y` in mm (repeatable); passed in order of energy.
+        #[arg(long = "via", value_name = "X,Y", allow_hyphen_values = true)]
+        vias: Vec<String>,
+        /// A circular obstacle `x,y,r` in mm (repeatable): its safety boundary.
+        #[arg(long = "obstacle", value_name = "X,Y,R", allow_hyphen_values = true)]
+        obstacles: Vec<String>,
+        /// A new goal `x,y` in mm (default: the demonstrations' goal).
+        #[arg(long, value_name = "X,Y", allow_hyphen_values = true)]
+        goal: Option<String>,
+        /// Samples per trajectory (default: as the demonstrations, 1000 for LASA).
+        #[arg(long)]
+        samples: Option<usize>,
+        /// Accept starts and via points outside the data region (+10 %) with a warning
+        /// instead of an error.
+        #[arg(long)]
+        allow_outside: bool,
+        /// Save the model trained for --shape here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        train: ModelArgs,
+        /// Print JSON: {"trajectories": [{"start", "points", "via_pass_mm", "via_unreachable",
+        /// "min_clearance_mm", ...}]}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the motion figures (Fig. 6-8 style PNGs) and Table 1 (markdown) into a directory.
+    Figures {
+        /// Output directory (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+        /// Comma-separated shapes to draw; Table 1 uses the first.
+        #[arg(long, default_value = "GShape,Angle,Sine")]
+        shapes: String,
+        /// Use this saved model (one shape only) instead of training.
+        #[arg(long = "model", value_name = "DIR")]
+        model_dir: Option<PathBuf>,
+        #[command(flatten)]
+        train: ModelArgs,
+        /// Print JSON: {"files": [...], "table1": {...}}.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Parses `x,y` (finite numbers).
+fn parse_point(text: &str) -> Result<[f64; 2], String> {
+    let v = parse_numbers(text, 2, "x,y")?;
+    Ok([v[0], v[1]])
+}
+
+/// Parses `x,y,r` (finite numbers; the radius is checked by the modulation).
+fn parse_circle(text: &str) -> Result<[f64; 3], String> {
+    let v = parse_numbers(text, 3, "x,y,r")?;
+    Ok([v[0], v[1], v[2]])
+}
+
+fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>, String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    if parts.len() != n {
+        return Err(format!(
+            "'{text}': expected {form} ({n} comma-separated numbers)"
+        ));
+    }
+    parts
+        .iter()
+        .map(|p| match p.parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(v),
+            Ok(v) => Err(format!("'{text}': {v} is not a finite number")),
+            Err(_) => Err(format!("'{text}': '{p}' is not a number (expected {form})")),
+        })
+        .collect()
 }
 
 /// Method and model options shared by `train` and `bench`; unset options take the method's
@@ -256,15 +345,21 @@ fn train_shape(
     Ok((model, started.elapsed().as_secs_f64()))
 }
 
-/// The KMP hook of `lasa bench --method kmp`: `motion::kmp` (Table 1 baseline) is written
-/// separately; until it provides a scorer this build says so instead of printing numbers.
-fn kmp_scores(_shape: &LasaShape) -> anyhow::Result<(ShapeScores, f64)> {
-    Err(kmp_unavailable())
+/// `lasa bench --method kmp`: KMP fitted to the shape's demonstrations (GMR reference,
+/// METHOD.md section 7 settings), scored like the flows; the fit time counts as training.
+fn kmp_scores(shape: &LasaShape) -> anyhow::Result<(ShapeScores, f64)> {
+    let started = Instant::now();
+    let model = DemoKmp::fit_lasa(shape, &KmpDemoOptions::default())
+        .with_context(|| format!("fitting KMP to {}", shape.name))?;
+    let seconds = started.elapsed().as_secs_f64();
+    let scores =
+        kmp::score_lasa(&model, shape).with_context(|| format!("scoring KMP on {}", shape.name))?;
+    Ok((scores, seconds))
 }
 
 fn kmp_unavailable() -> anyhow::Error {
     anyhow::anyhow!(
-        "method 'kmp' is not available in this build: motion::kmp provides no LASA scorer yet; use sdsef or sdsef-velocity"
+        "method 'kmp' fits no flow model to save or modulate: use sdsef or sdsef-velocity here (kmp works with `lasa bench`)"
     )
 }
 
@@ -456,5 +551,231 @@ pub fn run(command: MotionCommand) -> anyhow::Result<()> {
             table.print();
             Ok(())
         }
+        MotionCommand::Reproduce {
+            model_dir,
+            shape,
+            starts,
+            vias,
+            obstacles,
+            goal,
+            samples,
+            allow_outside,
+            out,
+            train,
+            json,
+        } => {
+            // Points are parsed here (not by clap) so that bad input is an error like any
+            // other: exit code 1 and a message naming the option.
+            let points = |option: &str, values: &[String]| -> anyhow::Result<Vec<[f64; 2]>> {
+                values
+                    .iter()
+                    .map(|v| parse_point(v).map_err(|e| anyhow::anyhow!("--{option} {e}")))
+                    .collect()
+            };
+            let starts = points("start", &starts)?;
+            let vias = points("via", &vias)?;
+            let goal = points("goal", goal.as_slice())?.first().copied();
+            let obstacles: Vec<[f64; 3]> = obstacles
+                .iter()
+                .map(|v| parse_circle(v).map_err(|e| anyhow::anyhow!("--obstacle {e}")))
+                .collect::<anyhow::Result<_>>()?;
+            let (model, shape, trained) =
+                model_for(model_dir.as_deref(), shape.as_deref(), &train)?;
+            if let (Some(out), Some(_)) = (&out, trained) {
+                model
+                    .save(out)
+                    .with_context(|| format!("saving the model to {}", out.display()))?;
+            }
+            let mut rollout = RolloutOptions::for_shape(&shape);
+            if let Some(n) = samples {
+                if n < 2 {
+                    anyhow::bail!("--samples {n}: a trajectory needs at least 2 samples");
+                }
+                rollout.samples = n;
+            }
+            let request = ReproduceRequest {
+                starts,
+                via_points: vias,
+                obstacles,
+                goal,
+                options: ModulationOptions {
+                    rollout,
+                    region_policy: if allow_outside {
+                        RegionPolicy::Warn
+                    } else {
+                        RegionPolicy::Reject
+                    },
+                    ..ModulationOptions::default()
+                },
+            };
+            let report = modulation::reproduce(&model, &shape, &request)
+                .with_context(|| format!("reproducing {}", shape.name))?;
+            if json {
+                return print_json(&ReproduceOutput {
+                    shape: shape.name.clone(),
+                    model_dir: model_dir.map(|d| d.display().to_string()),
+                    train_seconds: trained,
+                    report,
+                });
+            }
+            print_reproduce(&shape.name, &report);
+            Ok(())
+        }
+        MotionCommand::Figures {
+            out,
+            shapes,
+            model_dir,
+            train,
+            json,
+        } => figures_command(&out, &shapes, model_dir.as_deref(), &train, json),
     }
+}
+
+/// The model `reproduce` works with: loaded from `model_dir` (checked against `shape` if
+/// given) or trained on `shape`. Returns the model, its shape and the training seconds.
+fn model_for(
+    model_dir: Option<&std::path::Path>,
+    shape: Option<&str>,
+    train: &ModelArgs,
+) -> anyhow::Result<(MotionModel, LasaShape, Option<f64>)> {
+    let dir = impedance_lfd::lasa_dir();
+    match (model_dir, shape) {
+        (Some(model_dir), shape) => {
+            let model = match shape {
+                Some(name) => {
+                    let shape = lasa::load_shape(name, &dir)?;
+                    MotionModel::load_for(model_dir, &shape.name, 2)?
+                }
+                None => MotionModel::load(model_dir)?,
+            };
+            if model.dim() != 2 {
+                anyhow::bail!(
+                    "{}: a {}-D model; lasa reproduce needs a 2-D LASA model",
+                    model_dir.display(),
+                    model.dim()
+                );
+            }
+            let name = model.meta.data.name.clone();
+            let shape = lasa::load_shape(&name, &dir)
+                .or_else(|_| lasa::load_shape(&model.meta.data.path, &dir))
+                .with_context(|| {
+                    format!(
+                        "{}: the model's shape '{name}' cannot be loaded",
+                        model_dir.display()
+                    )
+                })?;
+            Ok((model, shape, None))
+        }
+        (None, Some(name)) => {
+            let method = Method::parse(&train.method)?;
+            let shape = lasa::load_shape(name, &dir)?;
+            let (model, seconds) = train_shape(&shape, method, train)?;
+            Ok((model, shape, Some(seconds)))
+        }
+        (None, None) => {
+            anyhow::bail!("give --model DIR (a trained model) or --shape NAME (train one first)")
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct ReproduceOutput {
+    shape: String,
+    model_dir: Option<String>,
+    /// Seconds spent training when --shape trained the model, else null.
+    train_seconds: Option<f64>,
+    #[serde(flatten)]
+    report: ReproduceReport,
+}
+
+fn print_reproduce(shape: &str, report: &ReproduceReport) {
+    println!("{shape}: {} trajectories", report.trajectories.len());
+    let mut table = Table::new([
+        "start_mm",
+        "samples",
+        "final_error_mm",
+        "via_pass_mm",
+        "via_unreachable",
+        "min_clearance_mm",
+    ]);
+    for t in &report.trajectories {
+        let via: Vec<String> = t.via_pass_mm.iter().map(|d| format!("{d:.2e}")).collect();
+        let unreachable: Vec<String> = t.via_unreachable.iter().map(usize::to_string).collect();
+        table.row([
+            format!("({:.2}, {:.2})", t.start[0], t.start[1]),
+            t.points.len().to_string(),
+            format!("{:.4}", t.final_error_mm),
+            if via.is_empty() {
+                "-".into()
+            } else {
+                via.join(" ")
+            },
+            if unreachable.is_empty() {
+                "-".into()
+            } else {
+                unreachable.join(" ")
+            },
+            t.min_clearance_mm.map_or("-".into(), |c| format!("{c:.3}")),
+        ]);
+    }
+    table.print();
+    for (i, t) in report.trajectories.iter().enumerate() {
+        for w in &t.warnings {
+            eprintln!("trajectory {i}: {w}");
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct FiguresOutput {
+    files: Vec<String>,
+    table1: figures::Table1,
+    table1_file: String,
+}
+
+/// `lasa figures`: per shape the five PNGs of [`figures::write_motion_figures`], then Table 1
+/// on the first shape (four trajectories) as `table1.md`.
+fn figures_command(
+    out: &std::path::Path,
+    shapes: &str,
+    model_dir: Option<&std::path::Path>,
+    train: &ModelArgs,
+    json: bool,
+) -> anyhow::Result<()> {
+    let names = parse_shapes(shapes)?;
+    let models: Vec<(MotionModel, LasaShape)> = match model_dir {
+        Some(dir) => {
+            let (model, shape, _) = model_for(Some(dir), None, train)?;
+            vec![(model, shape)]
+        }
+        None => names
+            .iter()
+            .map(|n| model_for(None, Some(n), train).map(|(m, s, _)| (m, s)))
+            .collect::<anyhow::Result<_>>()?,
+    };
+    let mut files = Vec::new();
+    for (model, shape) in &models {
+        let set = figures::write_motion_figures(model, shape, out)
+            .with_context(|| format!("drawing the figures of {}", shape.name))?;
+        files.extend(set.files.iter().map(|f| f.display().to_string()));
+    }
+    let (model, shape) = &models[0];
+    let table =
+        figures::table1(model, shape, 4).with_context(|| format!("Table 1 on {}", shape.name))?;
+    let table_path = out.join("table1.md");
+    impedance_lfd::core_lib::fsutil::write_atomic(&table_path, table.to_markdown().as_bytes())
+        .with_context(|| format!("writing {}", table_path.display()))?;
+    if json {
+        return print_json(&FiguresOutput {
+            files,
+            table1: table,
+            table1_file: table_path.display().to_string(),
+        });
+    }
+    for f in &files {
+        println!("{f}");
+    }
+    println!("{}", table_path.display());
+    print!("{}", table.to_markdown());
+    Ok(())
 }

@@ -1,4 +1,5 @@
-//! CLI tests of the motion subcommands (`lasa train`, `lasa bench`), at small sizes.
+//! CLI tests of the motion subcommands (`lasa train|reproduce|bench|figures`), at small
+//! sizes (few layers, features and steps) so they stay cheap in CI.
 
 use super::common::{run, run_failing, run_json};
 
@@ -100,8 +101,8 @@ fn lasa_bench_runs_the_velocity_baseline() {
 fn bad_motion_input_is_a_clear_error() {
     let err = run_failing(&["lasa", "bench", "--shapes", "Angle", "--method", "gmr"]);
     assert!(err.contains("unknown method 'gmr'"), "{err}");
-    let err = run_failing(&["lasa", "bench", "--shapes", "Angle", "--method", "kmp"]);
-    assert!(err.contains("not available"), "{err}");
+    let err = run_failing(&["lasa", "train", "--shape", "Angle", "--method", "kmp"]);
+    assert!(err.contains("KMP"), "{err}");
     let err = run_failing(&["lasa", "train", "--shape", "Angle", "--lr", "NaN"]);
     assert!(err.contains("--lr") && err.contains("finite"), "{err}");
     let err = run_failing(&["lasa", "train", "--shape", "NoSuchShape"]);
@@ -114,4 +115,168 @@ fn bad_motion_input_is_a_clear_error() {
     assert!(err.contains("--shapes"), "{err}");
     let err = run_failing(&["lasa", "bench", "--shapes", "Angle,Nope", "--steps", "1"]);
     assert!(err.contains("Nope"), "{err}");
+}
+
+#[test]
+fn lasa_bench_runs_kmp() {
+    let value = run_json(&[
+        "lasa", "bench", "--shapes", "Line", "--method", "kmp", "--json",
+    ]);
+    assert_eq!(value["method"], "kmp");
+    let row = &value["shapes"][0];
+    for key in METRIC_KEYS {
+        assert!(row[key].as_f64().unwrap().is_finite(), "{key}: {row}");
+    }
+}
+
+/// Trains a tiny model on Angle and returns its directory.
+fn tiny_model(name: &str) -> std::path::PathBuf {
+    let out = scratch(name);
+    let mut args = vec![
+        "lasa",
+        "train",
+        "--shape",
+        "Angle",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ];
+    args.extend(SMALL);
+    run_json(&args);
+    out
+}
+
+#[test]
+fn lasa_reproduce_reports_points_via_points_and_clearances() {
+    let model = tiny_model("reproduce");
+    let model_s = model.to_str().unwrap();
+    // Angle starts near (-43.8, 8.5) and ends at the origin.
+    let value = run_json(&[
+        "lasa",
+        "reproduce",
+        "--model",
+        model_s,
+        "--start",
+        "-40,10",
+        "--start=-30,-5",
+        "--via",
+        "-20,5",
+        "--via",
+        "-45,30",
+        "--obstacle",
+        "-10,2,3",
+        "--json",
+    ]);
+    let trajectories = value["trajectories"].as_array().unwrap();
+    assert_eq!(trajectories.len(), 2);
+    let t = &trajectories[0];
+    assert_eq!(t["start"], serde_json::json!([-40.0, 10.0]));
+    assert_eq!(t["points"].as_array().unwrap().len(), 1000);
+    assert_eq!(t["points"][0].as_array().unwrap().len(), 2);
+    let pass = t["via_pass_mm"].as_array().unwrap();
+    assert_eq!(pass.len(), 2);
+    let unreachable: Vec<u64> = t["via_unreachable"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    for (i, d) in pass.iter().enumerate() {
+        if !unreachable.contains(&(i as u64)) {
+            assert!(d.as_f64().unwrap() < 1.0, "via {i} passed at {d}");
+        }
+    }
+    // (-45, 30) lies farther from the goal than the start: unreachable for this start.
+    assert!(unreachable.contains(&1), "{t}");
+    let clearance = t["min_clearance_mm"].as_f64().unwrap();
+    assert!(clearance >= 0.0, "enters the obstacle: {clearance}");
+
+    // The default starts are the demonstrations', and the text form is a table.
+    let value = run_json(&["lasa", "reproduce", "--model", model_s, "--json"]);
+    assert_eq!(value["trajectories"].as_array().unwrap().len(), 7);
+    assert!(value["trajectories"][0]["min_clearance_mm"].is_null());
+    let text = String::from_utf8(run(&["lasa", "reproduce", "--model", model_s]).stdout).unwrap();
+    assert!(text.contains("final_error_mm"), "{text}");
+
+    // --shape trains first.
+    let mut args = vec![
+        "lasa",
+        "reproduce",
+        "--shape",
+        "Line",
+        "--start",
+        "30,40",
+        "--json",
+    ];
+    args.extend(SMALL);
+    let value = run_json(&args);
+    assert!(value["train_seconds"].as_f64().unwrap() > 0.0);
+    assert_eq!(value["trajectories"].as_array().unwrap().len(), 1);
+}
+
+#[test]
+fn bad_reproduce_input_is_a_clear_error() {
+    let model = tiny_model("reproduce-bad");
+    let m = model.to_str().unwrap();
+    let err = run_failing(&["lasa", "reproduce", "--model", m, "--obstacle", "-10,2,0"]);
+    assert!(err.contains("radius"), "{err}");
+    let err = run_failing(&["lasa", "reproduce", "--model", m, "--obstacle", "-10,2,-3"]);
+    assert!(err.contains("radius"), "{err}");
+    let err = run_failing(&["lasa", "reproduce", "--model", m, "--via", "NaN,1"]);
+    assert!(err.contains("finite"), "{err}");
+    let err = run_failing(&["lasa", "reproduce", "--model", m, "--start", "1,2,3"]);
+    assert!(err.contains("x,y"), "{err}");
+    let err = run_failing(&["lasa", "reproduce", "--model", m, "--start", "5000,0"]);
+    assert!(err.contains("outside the data region"), "{err}");
+    let err = run_failing(&["lasa", "reproduce", "--model", m, "--via", "900,900"]);
+    assert!(err.contains("outside the data region"), "{err}");
+    let err = run_failing(&["lasa", "reproduce", "--model", m, "--shape", "Sine"]);
+    assert!(err.contains("Angle") && err.contains("Sine"), "{err}");
+    let err = run_failing(&["lasa", "reproduce"]);
+    assert!(err.contains("--model") && err.contains("--shape"), "{err}");
+    let err = run_failing(&["lasa", "reproduce", "--model", "/nonexistent/model"]);
+    assert!(err.contains("/nonexistent/model"), "{err}");
+    // A start outside the region is accepted with a warning on request.
+    let value = run_json(&[
+        "lasa",
+        "reproduce",
+        "--model",
+        m,
+        "--start",
+        "-80,10",
+        "--allow-outside",
+        "--json",
+    ]);
+    let warnings = value["trajectories"][0]["warnings"].as_array().unwrap();
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.as_str().unwrap().contains("outside")),
+        "{value}"
+    );
+}
+
+#[test]
+fn lasa_figures_writes_pngs_and_table1() {
+    let out = scratch("figures");
+    let out_s = out.to_str().unwrap();
+    let mut args = vec![
+        "lasa", "figures", "--out", out_s, "--shapes", "Angle", "--json",
+    ];
+    args.extend(SMALL);
+    let value = run_json(&args);
+    let files = value["files"].as_array().unwrap();
+    assert_eq!(files.len(), 5);
+    for f in files {
+        let path = std::path::Path::new(f.as_str().unwrap());
+        let bytes = std::fs::read(path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{}", path.display());
+        assert!(bytes.len() > 10_000, "{} is almost empty", path.display());
+    }
+    let table = std::fs::read_to_string(out.join("table1.md")).unwrap();
+    assert!(
+        table.contains("c_p of KMP") && table.contains("| mean |"),
+        "{table}"
+    );
+    assert_eq!(value["table1"]["rows"].as_array().unwrap().len(), 4);
 }

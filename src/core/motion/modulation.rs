@@ -79,7 +79,8 @@ pub enum ModulationError {
     },
     #[error(
         "{what} {point:?} is outside the data region (min {min:?}, max {max:?}): the learned \
-         motion is not defined by data there (allow it with the `outside region` policy Warn)"
+         motion is not defined by data there (RegionPolicy::Warn, `--allow-outside` on the \
+         command line, accepts it with a warning)"
     )]
     OutsideDataRegion {
         what: String,
