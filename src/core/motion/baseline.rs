@@ -10,9 +10,10 @@
 //! - scaling: one factor for both axes, `x / (2 max |x - goal|)`, so the goal stays at the
 //!   origin (a per-axis min-max would move it);
 //! - `alpha` follows the same rule as the modified model (`e^{-alpha T} = 1e-3`);
-//! - epochs are capped ([`BaselineConfig::epochs`], default 300: about a minute per shape
-//!   here, so `lasa bench --method sdsef-velocity` over 30 shapes stays under an hour);
-//!   the reference's 5000 epochs would take over an hour per shape with candle on 2 cores;
+//! - epochs are capped ([`BaselineConfig::epochs`], default 300). A candle epoch (the
+//!   Jacobian carried as two tangents, 10 x 200 features, 1750 samples) costs about 1 s
+//!   here, so one shape takes 280-420 s (measured on the shared 2-core machine) and the
+//!   reference's 5000 epochs would take well over an hour per shape;
 //! - f32 on candle, the Jacobian carried forward as two tangent vectors through the layers
 //!   and inverted in closed form (2-D only).
 

@@ -281,7 +281,9 @@ fn cross_at(chart: &mut Chart<'_, '_>, p: [f64; 2], color: RGBColor) -> DrawResu
     Ok(())
 }
 
-/// The heat map of `V(G(x))` (square-root scaled) and Lyapunov contours in task space.
+/// The heat map of `V(G(x))` (log-scaled `|G(x)|` over three decades, so the structure near
+/// the goal shows next to the strongly stretched start region) and Lyapunov contours in
+/// task space.
 fn energy_background(
     chart: &mut Chart<'_, '_>,
     model: &dyn LatentMotion,
@@ -316,7 +318,8 @@ fn energy_background(
     let mut cells = Vec::with_capacity(n * n);
     for j in 0..n {
         for i in 0..n {
-            let v = radius[j][i] / max;
+            let v = ((radius[j][i] / max).max(1e-3)).ln() / 1e-3f64.ln();
+            let v = 1.0 - v;
             cells.push(Rectangle::new(
                 [(xs[i], ys[j]), (xs[i + 1], ys[j + 1])],
                 heat(v).filled(),
@@ -358,7 +361,8 @@ fn latent_background(chart: &mut Chart<'_, '_>) -> DrawResult {
             let y0 = yr.start + (yr.end - yr.start) * j as f64 / n as f64;
             let y1 = yr.start + (yr.end - yr.start) * (j + 1) as f64 / n as f64;
             let (cx, cy) = (0.5 * (x0 + x1), 0.5 * (y0 + y1));
-            let v = (cx * cx + cy * cy).sqrt() / max;
+            // The same log scale as the task-space map.
+            let v = 1.0 - (((cx * cx + cy * cy).sqrt() / max).max(1e-3)).ln() / 1e-3f64.ln();
             cells.push(Rectangle::new([(x0, y0), (x1, y1)], heat(v).filled()));
         }
     }
@@ -402,8 +406,14 @@ impl<'m> Scene<'m> {
         })?;
         let starts = demos.iter().map(|d| d[0]).collect();
         let extent = (region.max[0] - region.min[0]).max(region.max[1] - region.min[1]) / 1.2;
+        // Three demo durations, so every drawn motion visibly reaches the goal (a rollout
+        // of one duration ends at e^(-alpha T) = 1e-3 of its latent start, some mm away).
+        let demo_sampling = RolloutOptions::for_shape(shape);
         let options = ModulationOptions {
-            rollout: RolloutOptions::for_shape(shape),
+            rollout: RolloutOptions {
+                samples: 3 * demo_sampling.samples,
+                ..demo_sampling
+            },
             region_policy: RegionPolicy::Warn,
             ..ModulationOptions::default()
         };
@@ -468,7 +478,7 @@ impl<'m> Scene<'m> {
         b.grow(0.06)
     }
 
-    /// Contour radii: evenly spaced up to the largest start energy.
+    /// Contour radii `|y|`: geometrically spaced (factor 0.55) down from the largest start's.
     fn levels(&self) -> Vec<f64> {
         let rmax = self
             .starts
@@ -478,7 +488,7 @@ impl<'m> Scene<'m> {
                 (y[0] * y[0] + y[1] * y[1]).sqrt()
             })
             .fold(0.0, f64::max);
-        (1..=8).map(|i| rmax * i as f64 / 7.0).collect()
+        (0..10).map(|i| rmax * 0.55f64.powi(i)).collect()
     }
 
     /// A point on demo 0 at `frac` of its arc length, moved sideways by `offset` times the
@@ -1054,7 +1064,9 @@ pub fn table1(
     trajectories: usize,
 ) -> Result<Table1, FigureError> {
     use super::kmp::{DemoKmp, KmpDemoOptions};
-    let scene = Scene::new(model, shape)?;
+    let mut scene = Scene::new(model, shape)?;
+    // c_p over the same number of samples as the demonstration and KMP.
+    scene.options.rollout = RolloutOptions::for_shape(shape);
     let kmp = DemoKmp::fit_lasa(shape, &KmpDemoOptions::default())?;
     let mut rows = Vec::new();
     for (n, demo) in scene.demos.iter().enumerate().take(trajectories) {
