@@ -47,10 +47,13 @@ fn inspect_panda_at_zero_matches_the_published_kinematics() {
 
 #[test]
 fn inspect_defaults_to_the_shipped_panda_and_accepts_negative_q() {
-    let v = run_json(&["robot", "inspect", "--q", "0,-0.785,0,-2.356,0,1.571,0.785", "--json"]);
+    // Upper arm leaning 1 rad forward, forearm bent back: the arm's mass sits well in
+    // front of the shoulder, so joint 2 carries a large gravity torque (in the ready pose
+    // the links before and after the elbow nearly balance about it).
+    let v = run_json(&["robot", "inspect", "--q", "0,1.0,0,-0.5,0,1.5,-0.785", "--json"]);
     assert_eq!(v["robot"], "panda");
     let g = v["gravity_torques"].as_array().unwrap();
-    assert!(g[1].as_f64().unwrap().abs() > 1.0, "the shoulder carries the arm: {g:?}");
+    assert!(g[1].as_f64().unwrap().abs() > 10.0, "the shoulder carries the arm: {g:?}");
 }
 
 #[test]
