@@ -127,6 +127,12 @@ pub fn fit_spd_least_squares(
     let rho = options.relative_ridge * normal.trace() / m as f64 + 1e-12;
     let p = (&normal + DMatrix::identity(m, m) * rho) * 2.0;
     let q: Vec<f64> = (a.transpose() * &b * -2.0).iter().copied().collect();
+    if p.iter().chain(&q).any(|v| !v.is_finite()) {
+        return Err(LabelError::Solver {
+            step,
+            status: "the normal equations overflow (data too large)".into(),
+        });
+    }
     // Objective in Clarabel: 1/2 z^T P z + q^T z (P upper triangle).
     let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
     for j in 0..m {
@@ -379,6 +385,12 @@ mod tests {
         assert!(matches!(
             fit_spd_least_squares(&[v(&[1.0])], &[], &options, 3),
             Err(LabelError::BadPairs { step: 3, .. })
+        ));
+        // A solve that cannot work: the normal equations overflow.
+        let huge = [v(&[1e200, 0.0]), v(&[0.0, 1e200])];
+        assert!(matches!(
+            fit_spd_least_squares(&huge, &huge, &options, 5),
+            Err(LabelError::Solver { step: 5, .. })
         ));
     }
 }

@@ -8,6 +8,8 @@
 //! - [`labels`]: per-time-step SPD stiffness labels by least squares as an SDP (Clarabel).
 //! - [`gmr`]: baseline [25] (Abu-Dakka et al. 2018): GMM on (force, stiffness), GMR.
 //! - [`network`]: the encoder (labels) and the encoder-decoder (end to end), in candle.
+//! - [`candle_model`]: the same network in candle ops, the reference for gradients and
+//!   the real-time evaluator.
 //! - [`realtime`]: an allocation-free evaluator of a trained encoder-decoder, save/load.
 //! - [`benchmark`]: Table 2 (control-force MSE per method) and [`figures`]: Figure 9.
 
