@@ -119,7 +119,7 @@ fn base_force(dim: usize, amplitude: f64, phases: &[f64], s: f64) -> DVector<f64
             + 0.4 * bump
             + 0.25 * (3.0 * pi * s + phases[1]).sin() * bump);
     if dim == 3 {
-        f[2] = amplitude * (0.6 * bump * bump + 0.3 * (2.0 * pi * s + phases[2]).cos() * bump);
+        f[2] = amplitude * (0.5 * bump + 0.8 * (2.0 * pi * s + phases[2]).sin() * bump);
     }
     f
 }
