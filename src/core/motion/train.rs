@@ -74,8 +74,13 @@ impl std::str::FromStr for LossKind {
     }
 }
 
+/// Feature length scale of [`TrainConfig::default`], normalised units.
+pub const DEFAULT_LENGTH_SCALE: f64 = 0.8;
+
 /// Training settings. `Default` is the paper's LASA setting (8 layers, 128 features,
-/// lr 1e-3, AdamW) with this project's trajectory loss.
+/// lr 1e-3, AdamW) with this project's trajectory loss and feature length scale 0.8 (the
+/// reference's 0.45 gives the same DTW / SEA within 5 % but spiky reproductions near the
+/// starts, where `G` has to stretch most; see the README).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
     pub flow: FlowConfig,
@@ -101,7 +106,10 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            flow: FlowConfig::default(),
+            flow: FlowConfig {
+                length_scale: DEFAULT_LENGTH_SCALE,
+                ..FlowConfig::default()
+            },
             loss: LossKind::Trajectory,
             energy_weight: 0.0,
             steps: 1500,
