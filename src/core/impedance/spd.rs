@@ -100,7 +100,7 @@ pub fn sqrtm3(k: &Matrix3<f64>) -> Matrix3<f64> {
         return Matrix3::zeros();
     }
     let mut y = k / c;
-    let mut z = Matrix3::identity();
+    let mut z: Matrix3<f64> = Matrix3::identity();
     for _ in 0..NEWTON_SCHULZ_ITERATIONS {
         let t = (Matrix3::identity() * 3.0 - z * y) * 0.5;
         y *= t;
