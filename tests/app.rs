@@ -95,3 +95,133 @@ fn a_ball_lands_on_the_table() {
         "ball rests at y = {y}, table top is at 0"
     );
 }
+
+mod robot {
+    //! The arm in the app: the core dynamics stepped at 1 kHz in `FixedUpdate`, the links
+    //! mirrored as rapier kinematic bodies, contacts fed back as wrenches.
+
+    use bevy::prelude::*;
+    use impedance_lfd::app::robot::{ArmLink, RobotArm, RobotControl, frame};
+    use impedance_lfd::app::{headless_app, prime_headless};
+    use impedance_lfd::core_lib::robot::{ControllerKind, PANDA_READY};
+
+    fn run_seconds(app: &mut App, seconds: u32) {
+        // 100 physics steps per update: 10 updates per simulated second.
+        for _ in 0..seconds * 10 {
+            app.update();
+        }
+    }
+
+    fn tip(app: &mut App) -> Vec3 {
+        app.world_mut().resource_mut::<RobotArm>().tip_world()
+    }
+
+    /// Under zero-gravity (the default) with no push, the payload-carrying Panda stays at
+    /// the ready pose for 1 s of 1 kHz steps, and the link bodies sit where the core's
+    /// forward kinematics puts them, converted Z-up -> Y-up: world = (x, z, -y).
+    #[test]
+    fn the_arm_holds_its_pose_under_zero_gravity_for_one_second() {
+        let mut app = headless_app(100);
+        prime_headless(&mut app);
+        let start = tip(&mut app);
+        run_seconds(&mut app, 1);
+        let end = tip(&mut app);
+        let mut arm = app.world_mut().resource_mut::<RobotArm>();
+        assert!(
+            (arm.sim.state.time_s - 1.0).abs() < 1e-9,
+            "t = {}",
+            arm.sim.state.time_s
+        );
+        assert_eq!(arm.controller().controller_name(), "zero-gravity");
+        let drift = arm
+            .sim
+            .state
+            .q
+            .iter()
+            .zip(&PANDA_READY)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(drift < 1e-6, "joint drift {drift:e} rad");
+        assert!(
+            (end - start).length() < 1e-5,
+            "tip moved {} m",
+            (end - start).length()
+        );
+        assert_eq!(
+            arm.contact_points, 0,
+            "nothing touches the arm at the ready pose"
+        );
+        assert_eq!(arm.clip_stats().total(), 0);
+        assert!(arm.last_stop.is_none(), "{:?}", arm.last_stop);
+        let root = arm.sim.tip_pose().translation.vector;
+        assert!((end - Vec3::new(root.x as f32, root.z as f32, -root.y as f32)).length() < 1e-6);
+        assert!(end.y > 0.4, "the TCP is above the table: {end}");
+        let poses = arm.sim.body_poses().to_vec();
+        let mut links = app.world_mut().query::<(&ArmLink, &Transform)>();
+        let mut seen = 0;
+        for (link, transform) in links.iter(app.world()) {
+            if link.body > 0 {
+                let expected = frame::pose_to_world(&poses[link.body - 1]);
+                assert!((transform.translation - expected.translation).length() < 1e-6);
+                seen += 1;
+            }
+        }
+        assert_eq!(seen, 7, "one kinematic body per joint");
+    }
+
+    /// Switching live to the fixed-stiffness controller with a target 10 cm away pulls
+    /// the TCP there (K = 200 N/m, D = 2 sqrt K), the payload's weight compensated.
+    #[test]
+    fn the_fixed_controller_pulls_the_end_effector_to_its_target() {
+        let mut app = headless_app(100);
+        prime_headless(&mut app);
+        run_seconds(&mut app, 1);
+        let target = tip(&mut app) + Vec3::new(0.05, -0.06, 0.06);
+        *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
+            kind: ControllerKind::Fixed,
+            target_world: Some(target),
+        };
+        run_seconds(&mut app, 3);
+        let end = tip(&mut app);
+        let mut arm = app.world_mut().resource_mut::<RobotArm>();
+        assert_eq!(arm.controller().controller_name(), "fixed");
+        assert!(
+            (end - target).length() < 0.005,
+            "TCP {end} vs target {target}: {} m",
+            (end - target).length()
+        );
+        assert!(arm.last_stop.is_none(), "{:?}", arm.last_stop);
+    }
+
+    /// The fixed controller pulls the TCP 3 cm into the table: the carried box (10 cm
+    /// long, centred on the TCP) lands on the table top (y = 0) and rapier's contacts,
+    /// fed back as compliant wrenches, hold it there against the controller's pull of
+    /// K (0.05 + 0.03) m = 16 N.
+    #[test]
+    fn the_carried_object_rests_on_the_table_when_pulled_into_it() {
+        let mut app = headless_app(100);
+        prime_headless(&mut app);
+        let start = tip(&mut app);
+        let target = Vec3::new(start.x, -0.03, start.z);
+        *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
+            kind: ControllerKind::Fixed,
+            target_world: Some(target),
+        };
+        run_seconds(&mut app, 4);
+        let end = tip(&mut app);
+        let arm = app.world_mut().resource_mut::<RobotArm>();
+        assert!(arm.contact_points > 0, "the box touches the table");
+        assert!(
+            (0.04..0.052).contains(&end.y),
+            "TCP at y = {} (box bottom at {})",
+            end.y,
+            end.y - 0.05
+        );
+        let f = arm.contact_force_world;
+        let pull = 200.0 * (end.y - target.y);
+        assert!(
+            (f.y - pull).abs() < 0.3 && f.x.abs() < 0.1 && f.z.abs() < 0.1,
+            "contact force {f} N"
+        );
+    }
+}

@@ -9,6 +9,7 @@
 
 pub mod camera;
 pub mod physics;
+pub mod robot;
 pub mod scene;
 pub mod screenshot;
 
@@ -47,7 +48,7 @@ pub fn plugin(app: &mut App) {
         Update,
         (FrameSystems::Input, FrameSystems::Camera, FrameSystems::Ui).chain(),
     );
-    app.add_plugins((physics::plugin, scene::plugin));
+    app.add_plugins((physics::plugin, scene::plugin, robot::plugin));
 }
 
 /// A headless app that every app test and experiment uses: Bevy's minimal plugins,

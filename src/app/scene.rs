@@ -1,4 +1,4 @@
-//! The static scene: floor, table and lighting, with rapier colliders for contact. Meshes
+//! The static scene: floor, table and lighting (the arm is `robot.rs`), with rapier colliders for contact. Meshes
 //! and materials are added only when the render plugins are present, so the same plugin
 //! runs headless.
 
@@ -20,10 +20,6 @@ pub struct TableTop;
 /// Marks the floor.
 #[derive(Component, Debug)]
 pub struct Floor;
-
-/// Marks the stand-in for the robot arm until the robot plugin replaces it.
-#[derive(Component, Debug)]
-pub struct ArmPlaceholder;
 
 pub(super) fn plugin(app: &mut App) {
     app.add_systems(Startup, spawn_scene);
@@ -87,34 +83,12 @@ fn spawn_scene(
     ));
     visual(&mut entity, Cuboid::from_size(floor).into(), palette::FLOOR);
 
-    // A stand-in arm: base, two links and a wrist, visual only.
-    let placeholder = [
-        (Vec3::new(0.0, 0.17, 0.0), 0.07, 0.33, palette::ARM),
-        (Vec3::new(0.0, 0.49, 0.0), 0.06, 0.32, palette::ARM),
-        (Vec3::new(0.12, 0.75, 0.0), 0.055, 0.3, palette::ARM),
-    ];
-    for (i, (center, radius, length, color)) in placeholder.into_iter().enumerate() {
-        let rotation = if i == 2 {
-            Quat::from_rotation_z(-1.1)
-        } else {
-            Quat::IDENTITY
-        };
-        let mut entity = commands.spawn((
-            Name::new(format!("arm placeholder {i}")),
-            ArmPlaceholder,
-            Transform::from_translation(center).with_rotation(rotation),
-        ));
-        visual(&mut entity, Capsule3d::new(radius, length).into(), color);
-    }
-    let mut joint = commands.spawn((ArmPlaceholder, Transform::from_xyz(0.0, 0.333, 0.0)));
-    visual(&mut joint, Sphere::new(0.075).into(), palette::ARM_JOINT);
-
     if materials.is_some() {
         commands.spawn((
             Name::new("sun"),
             DirectionalLight {
                 illuminance: 8000.0,
-                shadows_enabled: true,
+                shadow_maps_enabled: true,
                 ..default()
             },
             Transform::from_xyz(2.0, 4.0, 3.0).looking_at(Vec3::ZERO, Vec3::Y),

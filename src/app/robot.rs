@@ -1,0 +1,662 @@
+//! The robot in the app: the shipped Panda spawned from its URDF (one primitive per visual
+//! and collision shape), its torque dynamics stepped by the core at 1 kHz under the
+//! selected controller behind the safety limiter, and its links mirrored as rapier
+//! kinematic bodies so they touch the table, the carried object's obstacles and anything
+//! else with a collider.
+//!
+//! Coupling with rapier (our choice, see the second option): the core integrates
+//! the arm (RNEA/CRBA, RK4 at 1 kHz); rapier only detects contacts of the arm's link
+//! colliders. After each physics step [`read_arm_contacts`] turns every contact point
+//! into an external wrench on the touching link for the next step:
+//! - against a *dynamic* body (a box the arm pushes), rapier's solver impulse, divided by
+//!   the step, is the force the arm feels (rapier treats the kinematic links as infinitely
+//!   heavy, so the arm is slowed by the reaction, the box by the solver);
+//! - against a *fixed* body (table, fixed obstacles), which rapier does not solve against
+//!   a kinematic body, a compliant normal contact ([`PenaltyContact`]) from the
+//!   penetration depth and its rate, found by parry (rapier's geometry) between the link
+//!   collider at its current pose and the fixed collider, after an AABB test. (rapier's
+//!   own narrow phase reported kinematic-fixed pairs only intermittently here: a box
+//!   pressed on the table sank 2 cm before a contact showed up.)
+//!
+//! Friction is not fed back. Fixed contacts use one (deepest) point per collider pair.
+//! The wrenches are found after the step and act during the next one (a 1 ms lag).
+//!
+//! Frames: the URDF is Z-up in its root frame; the app's world is Y-up with the table top
+//! at y = 0 and the robot base at the world origin. [`frame`] is the one place that
+//! converts between them; the link entities carry world transforms and their shape
+//! children are in the URDF body frames, so nothing else converts.
+
+use std::f32::consts::FRAC_PI_2;
+
+use bevy::platform::cell::SyncCell;
+use bevy::prelude::*;
+use bevy_rapier3d::parry::bounding_volume::BoundingVolume;
+use bevy_rapier3d::parry::query::contact;
+use bevy_rapier3d::prelude::*;
+use bevy_rapier3d::rapier::math::Pose;
+use nalgebra::{Isometry3, Vector3};
+
+use crate::core_lib::robot::model::LinkGeometry;
+use crate::core_lib::robot::{
+    ArmSim, CartesianGains, Chain, ClipStats, ConstantImpedance, ControllerKind, ExternalWrench,
+    LearnedParts, PANDA_READY, Payload, PenaltyContact, SafeController, SafetyLimits, Shape,
+    StraightLineReference, build_controller,
+};
+
+use super::SimSystems;
+use super::physics::PHYSICS_HZ;
+use super::scene::palette;
+
+/// Conversions between the URDF root frame (Z-up, metres, f64) and the app's world
+/// (Y-up, f32): world = (x, z, -y) of the root, a rotation of -90 deg about x, with the
+/// root at [`frame::BASE_IN_WORLD`].
+pub mod frame {
+    use bevy::prelude::*;
+    use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+
+    /// Where the robot's root link stands: the world origin on the table top.
+    pub const BASE_IN_WORLD: Vec3 = Vec3::ZERO;
+
+    /// The rotation taking root-frame vectors to world vectors.
+    pub fn root_to_world_rotation() -> Quat {
+        Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2)
+    }
+
+    pub fn vector_to_world(v: &Vector3<f64>) -> Vec3 {
+        Vec3::new(v.x as f32, v.z as f32, -v.y as f32)
+    }
+
+    pub fn vector_to_root(v: Vec3) -> Vector3<f64> {
+        Vector3::new(v.x as f64, -v.z as f64, v.y as f64)
+    }
+
+    pub fn point_to_world(p: &Vector3<f64>) -> Vec3 {
+        BASE_IN_WORLD + vector_to_world(p)
+    }
+
+    pub fn point_to_root(p: Vec3) -> Vector3<f64> {
+        vector_to_root(p - BASE_IN_WORLD)
+    }
+
+    /// A root-frame pose as a world transform.
+    pub fn pose_to_world(pose: &Isometry3<f64>) -> Transform {
+        let q = pose.rotation;
+        let rotation = Quat::from_xyzw(q.i as f32, q.j as f32, q.k as f32, q.w as f32);
+        Transform::from_translation(point_to_world(&pose.translation.vector))
+            .with_rotation(root_to_world_rotation() * rotation)
+    }
+
+    /// A pose inside a body (no frame change, only f64 -> f32).
+    pub fn local_transform(pose: &Isometry3<f64>) -> Transform {
+        let t = pose.translation.vector;
+        let q: UnitQuaternion<f64> = pose.rotation;
+        Transform::from_xyz(t.x as f32, t.y as f32, t.z as f32).with_rotation(Quat::from_xyzw(
+            q.i as f32, q.j as f32, q.k as f32, q.w as f32,
+        ))
+    }
+}
+
+/// The carried object: a box held between the fingers, centred on the TCP.
+pub const CARRIED_MASS_KG: f64 = 0.5;
+/// Its size along the tip frame's x, y, z (m); z is the approach axis.
+pub const CARRIED_SIZE_M: [f64; 3] = [0.04, 0.04, 0.10];
+
+/// The interaction force at the end effector (N, world frame). Input sources (mouse,
+/// script, replay) write it in [`SimSystems::ReadInput`]; the arm feels it at the TCP and
+/// the controllers see it as `f_e`.
+#[derive(Resource, Debug, Clone, Copy, Default, PartialEq)]
+pub struct TipForce(pub Vec3);
+
+/// The controller selection, switched live: change `kind` or `target_world` and the
+/// next physics step applies it.
+#[derive(Resource, Debug, Clone, Copy, PartialEq)]
+pub struct RobotControl {
+    pub kind: ControllerKind,
+    /// `fixed`: the equilibrium of the TCP (world, m); `None` keeps the pose at the
+    /// switch. `learned` / `learned-avoid`: the goal handed to the
+    /// [`LearnedPartsFactory`]; `None` is the TCP position at the switch.
+    pub target_world: Option<Vec3>,
+}
+
+impl Default for RobotControl {
+    fn default() -> Self {
+        Self {
+            kind: ControllerKind::ZeroGravity,
+            target_world: None,
+        }
+    }
+}
+
+/// Builds the learning parts of `learned` / `learned-avoid` for a goal (root frame, m).
+/// The default is the stand-in: a straight-line reference at 0.1 m/s and a constant
+/// 300 N/m stiffness with `K_v = 2 sqrt(K_p)`; the motion and impedance plugins replace
+/// it with the trained models.
+#[derive(Resource)]
+pub struct LearnedPartsFactory(
+    pub Box<dyn Fn(&Chain, &Vector3<f64>) -> LearnedParts + Send + Sync>,
+);
+
+impl Default for LearnedPartsFactory {
+    fn default() -> Self {
+        Self(Box::new(|_chain, goal| LearnedParts {
+            reference: Box::new(StraightLineReference::new(*goal, 0.1)),
+            policy: Box::new(ConstantImpedance::new(
+                nalgebra::Matrix3::identity() * 300.0,
+                2.0,
+            )),
+            modulation: None,
+        }))
+    }
+}
+
+/// The simulated arm: the core's dynamics and the limited controller, with the contact
+/// wrenches read back from rapier.
+#[derive(Resource)]
+pub struct RobotArm {
+    pub sim: ArmSim,
+    controller: SyncCell<SafeController>,
+    /// The contact model against fixed bodies.
+    pub contact: PenaltyContact,
+    /// Contact wrenches for the next step (root frame), preallocated.
+    wrenches: Vec<ExternalWrench>,
+    /// Contact points that pushed on the arm after the last step.
+    pub contact_points: usize,
+    /// Sum of the contact forces on the arm after the last step (N, world).
+    pub contact_force_world: Vec3,
+    /// The last safe stop or dynamics failure, if any.
+    pub last_stop: Option<String>,
+    /// The selection that is in effect.
+    active: RobotControl,
+}
+
+impl RobotArm {
+    /// The Panda at the ready pose, holding the carried object, under zero-gravity.
+    pub fn panda() -> Self {
+        let mut chain = crate::core_lib::robot::panda();
+        let [x, y, z] = CARRIED_SIZE_M;
+        chain
+            .set_payload(Some(Payload::solid_box(
+                CARRIED_MASS_KG,
+                Vector3::new(x, y, z),
+                Vector3::zeros(),
+            )))
+            .expect("a valid payload");
+        let controller = build_controller(
+            ControllerKind::ZeroGravity,
+            &chain,
+            CartesianGains::default(),
+            None,
+        )
+        .expect("zero-gravity needs no parts");
+        let controller = SafeController::new(
+            &chain,
+            controller,
+            SafetyLimits::from_chain(&chain),
+            &PANDA_READY,
+        )
+        .expect("the chain's own limits are valid");
+        let sim =
+            ArmSim::new(chain, &PANDA_READY, 1.0 / PHYSICS_HZ).expect("the ready pose is valid");
+        Self {
+            sim,
+            controller: SyncCell::new(controller),
+            contact: PenaltyContact::default(),
+            wrenches: Vec::with_capacity(64),
+            contact_points: 0,
+            contact_force_world: Vec3::ZERO,
+            last_stop: None,
+            active: RobotControl::default(),
+        }
+    }
+
+    /// The TCP position (world, m).
+    pub fn tip_world(&mut self) -> Vec3 {
+        frame::point_to_world(&self.sim.tip_pose().translation.vector)
+    }
+
+    /// The limited controller (name, clip statistics, last torques).
+    pub fn controller(&mut self) -> &mut SafeController {
+        self.controller.get()
+    }
+
+    /// Clip counts since the start.
+    pub fn clip_stats(&mut self) -> ClipStats {
+        self.controller.get().stats().clone()
+    }
+
+    /// Applies a new selection: switches the controller (smoothly, under the rate limit)
+    /// or moves its target.
+    fn apply(
+        &mut self,
+        control: &RobotControl,
+        factory: &LearnedPartsFactory,
+    ) -> Result<(), String> {
+        let tip = self.sim.tip_pose().translation.vector;
+        let target = control.target_world.map(frame::point_to_root);
+        let rebuild = control.kind != self.active.kind
+            || (matches!(
+                control.kind,
+                ControllerKind::Learned | ControllerKind::LearnedAvoid
+            ) && control.target_world != self.active.target_world);
+        let chain = &self.sim.chain;
+        let controller = self.controller.get();
+        if rebuild {
+            let parts = matches!(
+                control.kind,
+                ControllerKind::Learned | ControllerKind::LearnedAvoid
+            )
+            .then(|| (factory.0)(chain, &target.unwrap_or(tip)));
+            let built = build_controller(control.kind, chain, CartesianGains::default(), parts)
+                .map_err(|e| e.to_string())?;
+            controller.switch(chain, built, &self.sim.state.q);
+        }
+        if control.kind == ControllerKind::Fixed
+            && let Some(target) = target
+        {
+            controller.set_target_position(&target);
+        }
+        self.active = *control;
+        Ok(())
+    }
+}
+
+/// A moving body of the arm (`body` = index of its joint + 1) or the fixed base (0).
+#[derive(Component, Debug, Clone, Copy)]
+pub struct ArmLink {
+    pub body: usize,
+}
+
+/// A collider riding on arm body `body` (see [`ArmLink`]).
+#[derive(Component, Debug, Clone, Copy)]
+pub struct ArmCollider {
+    pub body: usize,
+}
+
+/// The carried object's collider (a child of the last link).
+#[derive(Component, Debug)]
+pub struct CarriedObject;
+
+pub(super) fn plugin(app: &mut App) {
+    // rapier propagates transforms in its own sync step, which needs this resource. The
+    // headless app has no TransformPlugin to provide it, nor the dirty-tree marking the
+    // static optimisation relies on, so there it is disabled (windowed: left as is).
+    if !app
+        .world()
+        .contains_resource::<bevy::transform::StaticTransformOptimizations>()
+    {
+        app.insert_resource(bevy::transform::StaticTransformOptimizations::Disabled);
+    }
+    app.insert_resource(RobotArm::panda())
+        .init_resource::<RobotControl>()
+        .init_resource::<TipForce>()
+        .init_resource::<LearnedPartsFactory>()
+        .add_systems(Startup, spawn_arm)
+        .add_systems(
+            FixedUpdate,
+            (apply_control_selection, step_arm)
+                .chain()
+                .in_set(SimSystems::Control),
+        )
+        .add_systems(FixedUpdate, read_arm_contacts.in_set(SimSystems::Record));
+}
+
+/// Spawns the base (fixed) and one kinematic body per moving joint, each with its link
+/// shapes as children: colliders from `<collision>`, meshes from `<visual>` when the
+/// render plugins are present, and the carried object on the last link.
+fn spawn_arm(
+    mut commands: Commands,
+    mut arm: ResMut<RobotArm>,
+    mut meshes: Option<ResMut<Assets<Mesh>>>,
+    mut materials: Option<ResMut<Assets<StandardMaterial>>>,
+) {
+    let poses: Vec<Isometry3<f64>> = arm.sim.body_poses().to_vec();
+    let chain = &arm.sim.chain;
+    let n = chain.dof();
+    let arm_material = materials.as_deref_mut().map(|m| {
+        m.add(StandardMaterial {
+            base_color: palette::ARM,
+            perceptual_roughness: 0.5,
+            ..default()
+        })
+    });
+    let mut bodies = Vec::with_capacity(n + 1);
+    let mut body_world = Vec::with_capacity(n + 1);
+    for body in 0..=n {
+        let (transform, rigid_body) = if body == 0 {
+            (
+                frame::pose_to_world(&Isometry3::identity()),
+                RigidBody::Fixed,
+            )
+        } else {
+            (
+                frame::pose_to_world(&poses[body - 1]),
+                RigidBody::KinematicPositionBased,
+            )
+        };
+        let entity = commands
+            .spawn((
+                Name::new(format!("arm body {body}")),
+                ArmLink { body },
+                transform,
+                rigid_body,
+            ))
+            .id();
+        bodies.push(entity);
+        body_world.push(transform);
+    }
+    for link in chain.links.iter() {
+        spawn_link_shapes(
+            &mut commands,
+            (bodies[link.body], body_world[link.body]),
+            link,
+            meshes.as_deref_mut(),
+            arm_material.clone(),
+        );
+    }
+    // The carried object, centred on the TCP, riding on the last body.
+    let [x, y, z] = CARRIED_SIZE_M;
+    let size = Vec3::new(x as f32, y as f32, z as f32);
+    let in_tip = frame::local_transform(&chain.tip_offset);
+    let mut object = commands.spawn((
+        Name::new("carried object"),
+        CarriedObject,
+        ArmCollider { body: n },
+        in_tip,
+        GlobalTransform::from(body_world[n] * in_tip),
+        Collider::cuboid(size.x / 2.0, size.y / 2.0, size.z / 2.0),
+        ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_STATIC,
+        ChildOf(bodies[n]),
+    ));
+    if let (Some(meshes), Some(materials)) = (meshes.as_deref_mut(), materials.as_deref_mut()) {
+        object.insert((
+            Mesh3d(meshes.add(Cuboid::from_size(size))),
+            MeshMaterial3d(materials.add(StandardMaterial {
+                base_color: Color::srgb(0.2, 0.45, 0.8),
+                ..default()
+            })),
+        ));
+    }
+}
+
+/// URDF cylinders and capsules run along z; rapier's and the mesh primitives along y.
+fn z_axis_shape_rotation() -> Quat {
+    Quat::from_rotation_x(FRAC_PI_2)
+}
+
+/// The collider of a primitive, with the rotation that aligns its axis to the URDF's.
+fn collider_of(shape: &Shape) -> Option<(Collider, Quat)> {
+    Some(match shape {
+        Shape::Box { size } => (
+            Collider::cuboid(
+                size.x as f32 / 2.0,
+                size.y as f32 / 2.0,
+                size.z as f32 / 2.0,
+            ),
+            Quat::IDENTITY,
+        ),
+        Shape::Cylinder { radius, length } => (
+            Collider::cylinder(*length as f32 / 2.0, *radius as f32),
+            z_axis_shape_rotation(),
+        ),
+        Shape::Capsule { radius, length } => (
+            Collider::capsule_y(*length as f32 / 2.0, *radius as f32),
+            z_axis_shape_rotation(),
+        ),
+        Shape::Sphere { radius } => (Collider::ball(*radius as f32), Quat::IDENTITY),
+        Shape::Mesh { approx, .. } => return collider_of(approx),
+    })
+}
+
+/// The mesh primitive of a shape, with the same axis rotation as [`collider_of`].
+fn mesh_of(shape: &Shape) -> (Mesh, Quat) {
+    match shape {
+        Shape::Box { size } => (
+            Cuboid::new(size.x as f32, size.y as f32, size.z as f32).into(),
+            Quat::IDENTITY,
+        ),
+        Shape::Cylinder { radius, length } => (
+            Cylinder::new(*radius as f32, *length as f32).into(),
+            z_axis_shape_rotation(),
+        ),
+        Shape::Capsule { radius, length } => (
+            Capsule3d::new(*radius as f32, *length as f32).into(),
+            z_axis_shape_rotation(),
+        ),
+        Shape::Sphere { radius } => (Sphere::new(*radius as f32).into(), Quat::IDENTITY),
+        Shape::Mesh { approx, .. } => mesh_of(approx),
+    }
+}
+
+fn spawn_link_shapes(
+    commands: &mut Commands,
+    (parent, parent_world): (Entity, Transform),
+    link: &LinkGeometry,
+    mut meshes: Option<&mut Assets<Mesh>>,
+    material: Option<Handle<StandardMaterial>>,
+) {
+    for shape in &link.collisions {
+        let Some((collider, axis)) = collider_of(&shape.shape) else {
+            continue;
+        };
+        let mut transform = frame::local_transform(&(link.link_in_body * shape.origin));
+        transform.rotation *= axis;
+        commands.spawn((
+            Name::new(format!("{} collider", link.name)),
+            ArmCollider { body: link.body },
+            transform,
+            // Set now: rapier places a child collider on its body from this at creation.
+            GlobalTransform::from(parent_world * transform),
+            collider,
+            ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_STATIC,
+            ChildOf(parent),
+        ));
+    }
+    let (Some(meshes), Some(material)) = (meshes.as_deref_mut(), material) else {
+        return;
+    };
+    for shape in &link.visuals {
+        let (mesh, axis) = mesh_of(&shape.shape);
+        let mut transform = frame::local_transform(&(link.link_in_body * shape.origin));
+        transform.rotation *= axis;
+        let material = material.clone();
+        commands.spawn((
+            Name::new(format!("{} visual", link.name)),
+            transform,
+            Mesh3d(meshes.add(mesh)),
+            MeshMaterial3d(material),
+            ChildOf(parent),
+        ));
+    }
+}
+
+/// Applies a changed [`RobotControl`] to the limited controller.
+fn apply_control_selection(
+    control: Res<RobotControl>,
+    factory: Res<LearnedPartsFactory>,
+    mut arm: ResMut<RobotArm>,
+) {
+    if arm.active == *control && !factory.is_changed() {
+        return;
+    }
+    if let Err(e) = arm.apply(&control, &factory) {
+        warn!("robot: cannot switch to {}: {e}", control.kind);
+        arm.last_stop = Some(e);
+    }
+}
+
+/// One 1 kHz step: the limited controller's torque, the tip force and last step's
+/// contact wrenches drive the core dynamics; the link bodies follow.
+fn step_arm(
+    tip_force: Res<TipForce>,
+    mut arm: ResMut<RobotArm>,
+    mut links: Query<(&ArmLink, &mut Transform, &mut GlobalTransform)>,
+) {
+    let arm = &mut *arm;
+    let force = frame::vector_to_root(tip_force.0);
+    match arm
+        .sim
+        .step_controlled(arm.controller.get(), &force, &arm.wrenches)
+    {
+        Ok(None) => {}
+        Ok(Some(stop)) => {
+            if arm.last_stop.is_none() {
+                warn!("robot: {stop}");
+            }
+            arm.last_stop = Some(stop.to_string());
+        }
+        Err(e) => {
+            // The dynamics failed (a NaN state): restart at rest where the arm was, or at
+            // the ready pose if that is not finite.
+            warn!("robot: dynamics failed ({e}); resetting the arm");
+            arm.last_stop = Some(e.to_string());
+            let q = if arm.sim.state.q.iter().all(|v| v.is_finite()) {
+                arm.sim.state.q.clone()
+            } else {
+                PANDA_READY.to_vec()
+            };
+            arm.sim.state.q.copy_from_slice(&q);
+            arm.sim.state.qd.fill(0.0);
+            let chain = &arm.sim.chain;
+            arm.controller.get().reset(chain, &q);
+        }
+    }
+    let poses = arm.sim.body_poses();
+    for (link, mut transform, mut global) in &mut links {
+        if link.body > 0 {
+            // The bodies are root entities: their global transform is their transform.
+            // Writing both tells rapier the new kinematic target whether or not the
+            // engine's transform propagation runs between fixed steps.
+            *transform = frame::pose_to_world(&poses[link.body - 1]);
+            *global = GlobalTransform::from(*transform);
+        }
+    }
+}
+
+/// After the physics step: every contact of an arm collider becomes a wrench on its body
+/// for the next step (see the module docs for the two kinds of contact).
+fn read_arm_contacts(
+    context: ReadRapierContext,
+    mut arm: ResMut<RobotArm>,
+    arm_colliders: Query<(Entity, &ArmCollider, &Transform, &Collider)>,
+    others: Query<
+        (
+            &Collider,
+            &GlobalTransform,
+            Option<&RigidBody>,
+            Option<&ChildOf>,
+        ),
+        Without<ArmCollider>,
+    >,
+    bodies: Query<&RigidBody>,
+    globals: Query<&GlobalTransform>,
+) {
+    let arm = &mut *arm;
+    arm.wrenches.clear();
+    arm.contact_points = 0;
+    arm.contact_force_world = Vec3::ZERO;
+    let context = context.single().ok();
+    let dt = 1.0 / PHYSICS_HZ;
+    for (entity, collider, local, shape) in &arm_colliders {
+        if collider.body == 0 {
+            continue; // the base cannot move
+        }
+        let body = collider.body - 1;
+        let body_pose = arm.sim.body_poses()[body];
+        let world = frame::pose_to_world(&body_pose) * *local;
+        let pose = Pose::from_parts(world.translation, world.rotation);
+        let aabb = shape.raw.compute_aabb(&pose);
+        // Fixed bodies (and colliders without a body): parry's contact at the link's
+        // current pose, a compliant normal force.
+        for (other, other_global, rigid_body, parent) in &others {
+            let fixed = match rigid_body {
+                Some(RigidBody::Dynamic) => false,
+                Some(_) => true,
+                None => parent.is_none(),
+            };
+            if !fixed {
+                continue;
+            }
+            let t = other_global.compute_transform();
+            let other_pose = Pose::from_parts(t.translation, t.rotation);
+            if !aabb.intersects(&other.raw.compute_aabb(&other_pose)) {
+                continue;
+            }
+            let Ok(Some(c)) = contact(&pose, &*shape.raw, &other_pose, &*other.raw, 0.0) else {
+                continue;
+            };
+            if c.dist >= 0.0 {
+                continue;
+            }
+            // normal1 points out of the link towards the other body.
+            let n_root = frame::vector_to_root(-c.normal1);
+            let p_root = frame::point_to_root(c.point1);
+            let v = arm.sim.point_velocity(body, &p_root);
+            if let Some(w) = arm
+                .contact
+                .wrench(body, p_root, n_root, -c.dist as f64, &v, 1.0)
+            {
+                arm.contact_points += 1;
+                arm.contact_force_world += frame::vector_to_world(&w.force);
+                arm.wrenches.push(w);
+            }
+        }
+        // Dynamic bodies: the impulses of rapier's solver, from its narrow phase.
+        let Some(context) = context.as_ref() else {
+            continue;
+        };
+        for pair in context.contact_pairs_with(entity) {
+            if !pair.has_any_active_contact() {
+                continue;
+            }
+            let (Some(c1), Some(c2)) = (pair.collider1(), pair.collider2()) else {
+                continue;
+            };
+            let arm_is_first = c1 == entity;
+            let other = if arm_is_first { c2 } else { c1 };
+            if arm_colliders.contains(other) {
+                continue;
+            }
+            // The pose of the first collider, in which rapier gives the contact points.
+            let first = if arm_is_first {
+                world
+            } else {
+                match globals.get(c1) {
+                    Ok(global) => global.compute_transform(),
+                    Err(_) => continue,
+                }
+            };
+            for manifold in pair.manifolds() {
+                let other_body = if arm_is_first {
+                    manifold.rigid_body2()
+                } else {
+                    manifold.rigid_body1()
+                };
+                let dynamic = other_body
+                    .and_then(|b| bodies.get(b).ok())
+                    .is_some_and(|b| matches!(b, RigidBody::Dynamic));
+                if !dynamic {
+                    continue;
+                }
+                let normal = manifold.normal();
+                let normal_on_arm = if arm_is_first { -normal } else { normal };
+                let n_root = frame::vector_to_root(normal_on_arm);
+                for point in manifold.points() {
+                    let f = point.impulse() as f64 / dt;
+                    if f <= 0.0 {
+                        continue;
+                    }
+                    let p_root = frame::point_to_root(first.transform_point(point.local_p1()));
+                    let w = ExternalWrench {
+                        body,
+                        point: p_root,
+                        force: n_root * f,
+                        moment: Vector3::zeros(),
+                    };
+                    arm.contact_points += 1;
+                    arm.contact_force_world += frame::vector_to_world(&w.force);
+                    arm.wrenches.push(w);
+                }
+            }
+        }
+    }
+}
