@@ -1,3 +1,271 @@
 //! Benchmark harness: controller figures of merit.
+//!
+//! `cargo bench --bench controller` prints two tables:
+//! - the controller tick of every controller behind the safety limiter on the 7-DoF
+//!   Panda (the learned ones with the stand-in reference and a constant full stiffness),
+//!   over states recorded from a closed-loop run: median, 99th percentile and worst tick,
+//!   and the heap allocations per tick counted by this binary's global allocator;
+//! - the headless arm simulation at 1 kHz as simulated time over wall time: the core
+//!   (RK4 and semi-implicit Euler, learned controller, the TCP pressing on a plane), and
+//!   the headless app (game engine + rapier contacts of every link, the robot plugin)
+//!   with the carried box pressed onto the table.
 
-fn main() {}
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use bevy::prelude::*;
+use impedance_lfd::app::robot::{RobotArm, RobotControl};
+use impedance_lfd::app::{headless_app, prime_headless};
+use impedance_lfd::core_lib::robot::{
+    ArmSim, CartesianGains, Chain, ConstantImpedance, ControlInput, ControllerKind, Integrator,
+    LearnedParts, PANDA_READY, PenaltyContact, PlaneContact, SafeController, SafetyLimits,
+    SphereModulation, StraightLineReference, build_controller, panda,
+};
+use nalgebra::{Matrix3, Vector3};
+
+/// Counts every allocation (alloc, alloc_zeroed, realloc) of the process.
+struct CountingAllocator;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// A full SPD stiffness (N/m) with off-diagonal terms, as the encoder-decoder produces.
+fn stand_in_stiffness() -> Matrix3<f64> {
+    Matrix3::new(400.0, 60.0, -30.0, 60.0, 300.0, 20.0, -30.0, 20.0, 500.0)
+}
+
+fn controller(kind: ControllerKind, chain: &Chain, x0: &Vector3<f64>) -> SafeController {
+    let goal = x0 + Vector3::new(0.0, 0.15, -0.05);
+    let parts = LearnedParts {
+        reference: Box::new(StraightLineReference::new(goal, 0.1)),
+        policy: Box::new(ConstantImpedance::new(stand_in_stiffness(), 2.0)),
+        modulation: Some(Box::new(SphereModulation::new((x0 + goal) / 2.0, 0.04))),
+    };
+    let built =
+        build_controller(kind, chain, CartesianGains::default(), Some(parts)).expect("controller");
+    let mut limits = SafetyLimits::from_chain(chain);
+    limits.max_force_n = 30.0;
+    SafeController::new(chain, built, limits, &PANDA_READY).expect("limiter")
+}
+
+/// Joint states and tip forces of a 2 s closed-loop learned run with a varying push.
+fn recorded_states(chain: &Chain) -> Vec<(Vec<f64>, Vec<f64>, Vector3<f64>)> {
+    let mut sim = ArmSim::new(chain.clone(), &PANDA_READY, 1e-3).expect("sim");
+    let x0 = sim.tip_pose().translation.vector;
+    let mut c = controller(ControllerKind::Learned, chain, &x0);
+    (0..2000)
+        .map(|k| {
+            let t = k as f64 * 1e-3;
+            let push = Vector3::new(5.0 * (3.0 * t).sin(), 4.0 * (2.0 * t).cos(), -3.0);
+            sim.step_controlled(&mut c, &push, &[]).expect("step");
+            (sim.state.q.clone(), sim.state.qd.clone(), push)
+        })
+        .collect()
+}
+
+struct TickFigures {
+    median_us: f64,
+    p99_us: f64,
+    max_us: f64,
+    allocations_per_tick: f64,
+    clips: u64,
+}
+
+fn bench_tick(
+    kind: ControllerKind,
+    chain: &Chain,
+    states: &[(Vec<f64>, Vec<f64>, Vector3<f64>)],
+) -> TickFigures {
+    let mut ws = chain.workspace();
+    let x0 = chain.kinematics(&PANDA_READY, &mut ws).translation.vector;
+    let mut c = controller(kind, chain, &x0);
+    let ticks = 50_000usize;
+    let mut times = Vec::with_capacity(ticks);
+    let tick = |c: &mut SafeController, k: usize| {
+        let (q, qd, f) = &states[k % states.len()];
+        let input = ControlInput {
+            time_s: k as f64 * 1e-3,
+            dt_s: 1e-3,
+            q,
+            qd,
+            f_ext_n: *f,
+        };
+        // A clip is reported, not an error; only a safe stop is.
+        c.tick(chain, &input).map(|t| t[0]).unwrap_or(0.0)
+    };
+    let mut sink = 0.0;
+    for k in 0..5000 {
+        sink += tick(&mut c, k);
+    }
+    let before = allocations();
+    for k in 0..ticks {
+        let start = Instant::now();
+        sink += tick(&mut c, k);
+        times.push(start.elapsed().as_secs_f64() * 1e6);
+    }
+    let allocated = allocations() - before;
+    std::hint::black_box(sink);
+    times.sort_by(f64::total_cmp);
+    TickFigures {
+        median_us: times[ticks / 2],
+        p99_us: times[ticks * 99 / 100],
+        max_us: times[ticks - 1],
+        allocations_per_tick: allocated as f64 / ticks as f64,
+        clips: c.stats().total(),
+    }
+}
+
+/// Simulated seconds per wall second of the core arm simulation: learned controller,
+/// the TCP pulled 2 cm into a plane by the reference (contact from `t = 0.5 s`).
+fn core_sim_speed(integrator: Integrator) -> (f64, usize) {
+    let chain = panda();
+    let mut sim = ArmSim::new(chain.clone(), &PANDA_READY, 1e-3).expect("sim");
+    sim.integrator = integrator;
+    let x0 = sim.tip_pose().translation.vector;
+    let goal = x0 + Vector3::new(0.0, 0.0, -0.07);
+    let parts = LearnedParts {
+        reference: Box::new(StraightLineReference::new(goal, 0.1)),
+        policy: Box::new(ConstantImpedance::new(stand_in_stiffness(), 2.0)),
+        modulation: None,
+    };
+    let built = build_controller(
+        ControllerKind::Learned,
+        &chain,
+        CartesianGains::default(),
+        Some(parts),
+    )
+    .unwrap();
+    let mut c = SafeController::new(
+        &chain,
+        built,
+        SafetyLimits::from_chain(&chain),
+        &PANDA_READY,
+    )
+    .unwrap();
+    let plane = PlaneContact {
+        height_m: x0.z - 0.05,
+        model: PenaltyContact::default(),
+    };
+    let n = chain.dof();
+    let steps = 10_000;
+    let mut wrenches = Vec::with_capacity(4);
+    let mut contact_steps = 0;
+    let start = Instant::now();
+    for _ in 0..steps {
+        let tip = sim.tip_pose().translation.vector;
+        let v = sim.point_velocity(n - 1, &tip);
+        wrenches.clear();
+        wrenches.extend(plane.wrench(n - 1, tip, &v));
+        contact_steps += wrenches.len();
+        sim.step_controlled(&mut c, &Vector3::zeros(), &wrenches)
+            .expect("step");
+    }
+    let wall = start.elapsed().as_secs_f64();
+    (steps as f64 * 1e-3 / wall, contact_steps)
+}
+
+/// Simulated seconds per wall second of the headless app: the fixed controller pulls
+/// the carried box onto the table, 10 s at 1 kHz, 100 physics steps per update.
+fn app_sim_speed(single_threaded_fixed: bool) -> (f64, usize) {
+    let mut app = headless_app(100);
+    if single_threaded_fixed {
+        use bevy::app::{FixedFirst, FixedLast, FixedPostUpdate, FixedPreUpdate};
+        use bevy::ecs::schedule::{ScheduleLabel, SingleThreadedExecutor};
+        fn single(app: &mut App, label: impl ScheduleLabel) {
+            app.edit_schedule(label, |s| {
+                s.set_executor(SingleThreadedExecutor::new());
+            });
+        }
+        single(&mut app, FixedFirst);
+        single(&mut app, FixedPreUpdate);
+        single(&mut app, FixedUpdate);
+        single(&mut app, FixedPostUpdate);
+        single(&mut app, FixedLast);
+    }
+    prime_headless(&mut app);
+    let start_tip = app.world_mut().resource_mut::<RobotArm>().tip_world();
+    *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
+        kind: ControllerKind::Fixed,
+        target_world: Some(Vec3::new(start_tip.x, -0.03, start_tip.z)),
+    };
+    let updates = 100;
+    let mut contact_steps = 0;
+    let start = Instant::now();
+    for _ in 0..updates {
+        app.update();
+        contact_steps += usize::from(app.world().resource::<RobotArm>().contact_points > 0);
+    }
+    let wall = start.elapsed().as_secs_f64();
+    (updates as f64 * 0.1 / wall, contact_steps * 100)
+}
+
+fn main() {
+    let chain = panda();
+    let states = recorded_states(&chain);
+    println!(
+        "controller tick, 7-DoF Panda, safety limiter included, 50000 ticks over recorded states"
+    );
+    println!(
+        "{:<14} {:>11} {:>9} {:>9} {:>13} {:>8}",
+        "controller", "median_us", "p99_us", "max_us", "allocs/tick", "clips"
+    );
+    for kind in ControllerKind::ALL {
+        let f = bench_tick(kind, &chain, &states);
+        println!(
+            "{:<14} {:>11.3} {:>9.3} {:>9.2} {:>13.4} {:>8}",
+            kind.name(),
+            f.median_us,
+            f.p99_us,
+            f.max_us,
+            f.allocations_per_tick,
+            f.clips
+        );
+    }
+    println!("\nheadless arm simulation at 1 kHz (10 s simulated), contact included");
+    println!(
+        "{:<46} {:>12} {:>14}",
+        "run", "x real time", "contact steps"
+    );
+    for (name, integrator) in [
+        ("core RK4 + learned + plane contact", Integrator::Rk4),
+        (
+            "core semi-implicit Euler + learned + plane",
+            Integrator::SemiImplicitEuler,
+        ),
+    ] {
+        let (speed, contacts) = core_sim_speed(integrator);
+        println!("{name:<46} {speed:>12.0} {contacts:>14}");
+    }
+    for (name, single) in [
+        ("app: engine + rapier + robot (fixed)", false),
+        ("app, fixed schedules single-threaded", true),
+    ] {
+        let (speed, contacts) = app_sim_speed(single);
+        println!("{name:<46} {speed:>12.1} {contacts:>14}");
+    }
+}

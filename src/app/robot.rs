@@ -8,7 +8,8 @@
 //! the arm (RNEA/CRBA, RK4 at 1 kHz); rapier only detects contacts of the arm's link
 //! colliders. After each physics step [`read_arm_contacts`] turns every contact point
 //! into an external wrench on the touching link for the next step:
-//! - against a *dynamic* body (a box the arm pushes), rapier's solver impulse, divided by
+//! - against a *dynamic* body (a box the arm pushes), rapier's solver impulse (from its
+//!   narrow phase, the only contacts it computes for the arm), divided by
 //!   the step, is the force the arm feels (rapier treats the kinematic links as infinitely
 //!   heavy, so the arm is slowed by the reaction, the box by the solver);
 //! - against a *fixed* body (table, fixed obstacles), which rapier does not solve against
@@ -16,7 +17,8 @@
 //!   penetration depth and its rate, found by parry (rapier's geometry) between the link
 //!   collider at its current pose and the fixed collider, after an AABB test. (rapier's
 //!   own narrow phase reported kinematic-fixed pairs only intermittently here: a box
-//!   pressed on the table sank 2 cm before a contact showed up.)
+//!   pressed on the table sank 2 cm before a contact showed up; the link colliders
+//!   therefore keep rapier's default collision types and its narrow phase skips them.)
 //!
 //! Friction is not fed back. Fixed contacts use one (deepest) point per collider pair.
 //! The wrenches are found after the step and act during the next one (a 1 ms lag).
@@ -30,7 +32,7 @@ use std::f32::consts::FRAC_PI_2;
 
 use bevy::platform::cell::SyncCell;
 use bevy::prelude::*;
-use bevy_rapier3d::parry::bounding_volume::BoundingVolume;
+use bevy_rapier3d::parry::bounding_volume::{Aabb, BoundingVolume};
 use bevy_rapier3d::parry::query::contact;
 use bevy_rapier3d::prelude::*;
 use bevy_rapier3d::rapier::math::Pose;
@@ -159,6 +161,8 @@ pub struct RobotArm {
     pub contact: PenaltyContact,
     /// Contact wrenches for the next step (root frame), preallocated.
     wrenches: Vec<ExternalWrench>,
+    /// Body frames in the world after the last step, preallocated.
+    body_world: Vec<Transform>,
     /// Contact points that pushed on the arm after the last step.
     pub contact_points: usize,
     /// Sum of the contact forces on the arm after the last step (N, world).
@@ -202,6 +206,7 @@ impl RobotArm {
             controller: SyncCell::new(controller),
             contact: PenaltyContact::default(),
             wrenches: Vec::with_capacity(64),
+            body_world: vec![Transform::IDENTITY; PANDA_READY.len()],
             contact_points: 0,
             contact_force_world: Vec3::ZERO,
             last_stop: None,
@@ -277,15 +282,11 @@ pub struct ArmCollider {
 pub struct CarriedObject;
 
 pub(super) fn plugin(app: &mut App) {
-    // rapier propagates transforms in its own sync step, which needs this resource. The
-    // headless app has no TransformPlugin to provide it, nor the dirty-tree marking the
-    // static optimisation relies on, so there it is disabled (windowed: left as is).
-    if !app
-        .world()
-        .contains_resource::<bevy::transform::StaticTransformOptimizations>()
-    {
-        app.insert_resource(bevy::transform::StaticTransformOptimizations::Disabled);
-    }
+    // rapier propagates transforms in its own sync step, which needs this resource; the
+    // headless app has no TransformPlugin to provide it (a no-op when there is one). The
+    // arm does not rely on that propagation: it writes its bodies' global transforms and
+    // gives its child colliders theirs at spawn.
+    app.init_resource::<bevy::transform::StaticTransformOptimizations>();
     app.insert_resource(RobotArm::panda())
         .init_resource::<RobotControl>()
         .init_resource::<TipForce>()
@@ -364,7 +365,6 @@ fn spawn_arm(
         in_tip,
         GlobalTransform::from(body_world[n] * in_tip),
         Collider::cuboid(size.x / 2.0, size.y / 2.0, size.z / 2.0),
-        ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_STATIC,
         ChildOf(bodies[n]),
     ));
     if let (Some(meshes), Some(materials)) = (meshes.as_deref_mut(), materials.as_deref_mut()) {
@@ -447,7 +447,6 @@ fn spawn_link_shapes(
             // Set now: rapier places a child collider on its body from this at creation.
             GlobalTransform::from(parent_world * transform),
             collider,
-            ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_STATIC,
             ChildOf(parent),
         ));
     }
@@ -540,6 +539,7 @@ fn read_arm_contacts(
     arm_colliders: Query<(Entity, &ArmCollider, &Transform, &Collider)>,
     others: Query<
         (
+            Entity,
             &Collider,
             &GlobalTransform,
             Option<&RigidBody>,
@@ -549,6 +549,7 @@ fn read_arm_contacts(
     >,
     bodies: Query<&RigidBody>,
     globals: Query<&GlobalTransform>,
+    mut fixed_colliders: Local<Vec<(Entity, Pose, Aabb)>>,
 ) {
     let arm = &mut *arm;
     arm.wrenches.clear();
@@ -556,32 +557,45 @@ fn read_arm_contacts(
     arm.contact_force_world = Vec3::ZERO;
     let context = context.single().ok();
     let dt = 1.0 / PHYSICS_HZ;
+    {
+        let RobotArm {
+            sim, body_world, ..
+        } = &mut *arm;
+        for (world, pose) in body_world.iter_mut().zip(sim.body_poses()) {
+            *world = frame::pose_to_world(pose);
+        }
+    }
+    // Fixed bodies (and colliders without a body), with their poses and boxes, once.
+    fixed_colliders.clear();
+    for (other, collider, global, rigid_body, parent) in &others {
+        let fixed = match rigid_body {
+            Some(RigidBody::Dynamic) => false,
+            Some(_) => true,
+            None => parent.is_none(),
+        };
+        if fixed {
+            let t = global.compute_transform();
+            let pose = Pose::from_parts(t.translation, t.rotation);
+            fixed_colliders.push((other, pose, collider.raw.compute_aabb(&pose)));
+        }
+    }
     for (entity, collider, local, shape) in &arm_colliders {
         if collider.body == 0 {
             continue; // the base cannot move
         }
         let body = collider.body - 1;
-        let body_pose = arm.sim.body_poses()[body];
-        let world = frame::pose_to_world(&body_pose) * *local;
+        let world = arm.body_world[body] * *local;
         let pose = Pose::from_parts(world.translation, world.rotation);
         let aabb = shape.raw.compute_aabb(&pose);
-        // Fixed bodies (and colliders without a body): parry's contact at the link's
-        // current pose, a compliant normal force.
-        for (other, other_global, rigid_body, parent) in &others {
-            let fixed = match rigid_body {
-                Some(RigidBody::Dynamic) => false,
-                Some(_) => true,
-                None => parent.is_none(),
+        // Fixed bodies: parry's contact at the link's current pose, a compliant normal force.
+        for (other, other_pose, other_aabb) in fixed_colliders.iter() {
+            if !aabb.intersects(other_aabb) {
+                continue;
+            }
+            let Ok((_, other, ..)) = others.get(*other) else {
+                continue;
             };
-            if !fixed {
-                continue;
-            }
-            let t = other_global.compute_transform();
-            let other_pose = Pose::from_parts(t.translation, t.rotation);
-            if !aabb.intersects(&other.raw.compute_aabb(&other_pose)) {
-                continue;
-            }
-            let Ok(Some(c)) = contact(&pose, &*shape.raw, &other_pose, &*other.raw, 0.0) else {
+            let Ok(Some(c)) = contact(&pose, &*shape.raw, other_pose, &*other.raw, 0.0) else {
                 continue;
             };
             if c.dist >= 0.0 {
