@@ -50,7 +50,9 @@ fn inspect_defaults_to_the_shipped_panda_and_accepts_negative_q() {
     let v = run_json(&["robot", "inspect", "--q", "0,-0.785,0,-2.356,0,1.571,0.785", "--json"]);
     assert_eq!(v["robot"], "panda");
     let g = v["gravity_torques"].as_array().unwrap();
-    assert!(g[1].as_f64().unwrap().abs() > 1.0, "the shoulder carries the arm: {g:?}");
+    // At the ready pose the arm's centre of mass is almost above the shoulder (joint 2
+    // carries under 1 N m); the elbow (joint 4) holds the forearm and hand.
+    assert!(g[3].as_f64().unwrap().abs() > 10.0, "the elbow carries the forearm: {g:?}");
 }
 
 #[test]
