@@ -340,6 +340,7 @@ fn spawn_arm(
                 ArmLink { body },
                 transform,
                 rigid_body,
+                Visibility::default(),
             ))
             .id();
         bodies.push(entity);
