@@ -191,22 +191,8 @@ fn core_sim_speed(integrator: Integrator) -> (f64, usize) {
 
 /// Simulated seconds per wall second of the headless app: the fixed controller pulls
 /// the carried box onto the table, 10 s at 1 kHz, 100 physics steps per update.
-fn app_sim_speed(single_threaded_fixed: bool) -> (f64, usize) {
+fn app_sim_speed() -> (f64, usize) {
     let mut app = headless_app(100);
-    if single_threaded_fixed {
-        use bevy::app::{FixedFirst, FixedLast, FixedPostUpdate, FixedPreUpdate};
-        use bevy::ecs::schedule::{ScheduleLabel, SingleThreadedExecutor};
-        fn single(app: &mut App, label: impl ScheduleLabel) {
-            app.edit_schedule(label, |s| {
-                s.set_executor(SingleThreadedExecutor::new());
-            });
-        }
-        single(&mut app, FixedFirst);
-        single(&mut app, FixedPreUpdate);
-        single(&mut app, FixedUpdate);
-        single(&mut app, FixedPostUpdate);
-        single(&mut app, FixedLast);
-    }
     prime_headless(&mut app);
     let start_tip = app.world_mut().resource_mut::<RobotArm>().tip_world();
     *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
@@ -261,11 +247,7 @@ fn main() {
         let (speed, contacts) = core_sim_speed(integrator);
         println!("{name:<46} {speed:>12.0} {contacts:>14}");
     }
-    for (name, single) in [
-        ("app: engine + rapier + robot (fixed)", false),
-        ("app, fixed schedules single-threaded", true),
-    ] {
-        let (speed, contacts) = app_sim_speed(single);
-        println!("{name:<46} {speed:>12.1} {contacts:>14}");
-    }
+    let (speed, contacts) = app_sim_speed();
+    let name = "headless app: engine + rapier + robot (fixed)";
+    println!("{name:<46} {speed:>12.1} {contacts:>14}");
 }

@@ -61,6 +61,28 @@ pub fn headless_app(steps_per_update: u32) -> App {
         .add_plugins((bevy::transform::TransformPlugin, bevy::input::InputPlugin))
         .insert_resource(TimeUpdateStrategy::FixedTimesteps(steps_per_update))
         .add_plugins(plugin);
+    use bevy::ecs::schedule::ScheduleLabel;
+    // A 1 kHz step is a few microseconds of work per system: waking worker threads for
+    // each of them costs more than the systems (measured 3-4x slower multi-threaded in
+    // `cargo bench --bench controller`), and one thread is deterministic by construction.
+    for label in [
+        Main.intern(),
+        First.intern(),
+        PreUpdate.intern(),
+        RunFixedMainLoop.intern(),
+        FixedFirst.intern(),
+        FixedPreUpdate.intern(),
+        FixedUpdate.intern(),
+        FixedPostUpdate.intern(),
+        FixedLast.intern(),
+        Update.intern(),
+        PostUpdate.intern(),
+        Last.intern(),
+    ] {
+        app.edit_schedule(label, |schedule| {
+            schedule.set_executor(bevy::ecs::schedule::SingleThreadedExecutor::new());
+        });
+    }
     app
 }
 
