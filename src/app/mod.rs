@@ -8,10 +8,14 @@
 //! [`FrameSystems::Camera`] -> [`FrameSystems::Ui`].
 
 pub mod camera;
+pub mod human;
 pub mod physics;
+pub mod recording;
 pub mod scene;
+pub mod scene_edit;
 pub mod screenshot;
 pub mod state;
+pub mod ui;
 
 use std::path::PathBuf;
 
@@ -48,7 +52,14 @@ pub fn plugin(app: &mut App) {
         Update,
         (FrameSystems::Input, FrameSystems::Camera, FrameSystems::Ui).chain(),
     );
-    app.add_plugins((state::plugin, physics::plugin, scene::plugin));
+    app.add_plugins((
+        state::plugin,
+        physics::plugin,
+        scene::plugin,
+        human::plugin,
+        scene_edit::plugin,
+        recording::plugin,
+    ));
 }
 
 /// A headless app that every app test and experiment uses: Bevy's minimal plugins,
@@ -99,7 +110,7 @@ pub fn windowed_app(options: WindowOptions) -> App {
         ..default()
     }))
     .insert_resource(ClearColor(Color::srgb(0.80, 0.85, 0.90)))
-    .add_plugins((plugin, camera::plugin));
+    .add_plugins((plugin, camera::plugin, ui::plugin));
     if let Some(request) = options.screenshot {
         app.insert_resource(screenshot::PendingScreenshot::new(request))
             .add_plugins(screenshot::plugin);

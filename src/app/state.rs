@@ -147,11 +147,78 @@ impl Default for ControlMode {
     }
 }
 
+/// The arm's joint state after each physics step, written by the robot plugin (joint
+/// order of the URDF chain): positions rad, velocities rad/s, applied torques N m. Empty
+/// until the robot plugin fills it; recordings take their joint count from it.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct JointState {
+    pub q: Vec<f64>,
+    pub qd: Vec<f64>,
+    pub tau: Vec<f64>,
+}
+
+/// The torque/force limiter's state for the readouts, written by the robot plugin.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct LimiterStatus {
+    /// True when the last command was clipped by any limit.
+    pub active: bool,
+    /// Physics steps in which the limiter clipped a command so far.
+    pub clips: u64,
+    /// Largest absolute commanded joint torque so far, N m.
+    pub peak_torque_nm: f64,
+    /// Short description of what limited the last command (e.g. "tau4 87 N m"), empty if
+    /// nothing.
+    pub reason: String,
+}
+
+/// The human's effort: the integral of `|f_e|` over time (section 4.3 of the paper), N s,
+/// accumulated after every physics step.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct HumanEffort {
+    pub effort_ns: f64,
+    /// Simulated time integrated so far, s.
+    pub elapsed_s: f64,
+}
+
+impl HumanEffort {
+    /// Adds one step of `dt_s` seconds with interaction force `f_e` (N).
+    pub fn accumulate(&mut self, f_e: Vec3, dt_s: f64) {
+        let magnitude = f_e.length() as f64;
+        if magnitude.is_finite() {
+            self.effort_ns += magnitude * dt_s;
+        }
+        self.elapsed_s += dt_s;
+    }
+}
+
+/// The ray under the mouse cursor (world frame), written each frame in a window; `None`
+/// when the cursor is outside the 3-D view. Headless tests write it directly to simulate
+/// a pointer.
+#[derive(Resource, Debug, Clone, Copy, Default)]
+pub struct PointerRay {
+    pub ray: Option<Ray3d>,
+    /// The camera's forward direction (world), for camera-facing drag planes.
+    pub camera_forward: Option<Vec3>,
+}
+
+/// Whether the tool panel holds the pointer or the keyboard this frame, so scene editing
+/// and the human inputs leave them alone. Written by the UI plugin; false headless.
+#[derive(Resource, Debug, Clone, Copy, Default)]
+pub struct UiCapture {
+    pub pointer: bool,
+    pub keyboard: bool,
+}
+
 pub(super) fn plugin(app: &mut App) {
     app.init_resource::<HumanIntent>()
         .init_resource::<EndEffectorState>()
         .init_resource::<SceneLayout>()
-        .init_resource::<ControlMode>();
+        .init_resource::<ControlMode>()
+        .init_resource::<JointState>()
+        .init_resource::<LimiterStatus>()
+        .init_resource::<HumanEffort>()
+        .init_resource::<PointerRay>()
+        .init_resource::<UiCapture>();
 }
 
 #[cfg(test)]

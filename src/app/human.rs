@@ -1,0 +1,524 @@
+//! The human force sources: keyboard, mouse drag and a scripted virtual human. Each one
+//! writes [`HumanIntent`] and nothing else, so the robot plugin never knows which source
+//! pushed (the replayed recording, in `recording.rs`, writes it the same way).
+//!
+//! Per physics step, in [`SimSystems::ReadInput`]: [`HumanInputSystems::Reset`] zeroes
+//! the intent, [`HumanInputSystems::Sources`] add their forces to the channel they drive,
+//! [`HumanInputSystems::Clip`] clips each channel to [`HumanIntent::MAX_FORCE_N`] and
+//! counts the clips. Per frame: the pointer ray, the channel toggle (Tab), the keyboard
+//! force magnitude (`+`/`-`), grabbing with the left mouse button, and the force arrows.
+//!
+//! Keyboard axes (world frame, Y up): Right/Left arrow = +/-X, Up/Down arrow = -/+Z (away
+//! from / toward the default camera; base frame +/-y), PageUp/PageDown = +/-Y (up/down).
+
+use bevy::gizmos::config::GizmoConfigStore;
+use bevy::prelude::*;
+use bevy::window::PrimaryWindow;
+
+use super::state::{
+    EndEffectorState, ForceSource, HumanChannel, HumanIntent, PointerRay, UiCapture,
+};
+use super::{FrameSystems, SimSystems};
+
+/// The order of the human inputs inside [`SimSystems::ReadInput`].
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum HumanInputSystems {
+    /// The intent is zeroed for the new step.
+    Reset,
+    /// Every source adds its force.
+    Sources,
+    /// Each channel is clipped to [`HumanIntent::MAX_FORCE_N`].
+    Clip,
+}
+
+/// The steady keyboard force: its magnitude, N (the direction comes from the keys).
+#[derive(Resource, Debug, Clone)]
+pub struct KeyboardForce {
+    pub magnitude_n: f32,
+}
+
+impl Default for KeyboardForce {
+    fn default() -> Self {
+        Self { magnitude_n: 10.0 }
+    }
+}
+
+impl KeyboardForce {
+    /// Smallest and largest magnitude reachable with `+`/`-`, N.
+    pub const RANGE_N: (f32, f32) = (1.0, 100.0);
+}
+
+/// The unit direction (world frame) of the pressed force keys, or zero if none (or if
+/// opposite keys cancel).
+pub fn keyboard_direction(keys: &ButtonInput<KeyCode>) -> Vec3 {
+    let axis = |plus: KeyCode, minus: KeyCode| {
+        keys.pressed(plus) as i32 as f32 - keys.pressed(minus) as i32 as f32
+    };
+    let direction = Vec3::new(
+        axis(KeyCode::ArrowRight, KeyCode::ArrowLeft),
+        axis(KeyCode::PageUp, KeyCode::PageDown),
+        axis(KeyCode::ArrowDown, KeyCode::ArrowUp),
+    );
+    direction.normalize_or_zero()
+}
+
+/// The mouse spring's parameters: a critically damped spring between the grabbed point
+/// and the drag target.
+#[derive(Resource, Debug, Clone)]
+pub struct MouseSpring {
+    /// Spring stiffness, N/m.
+    pub stiffness_n_per_m: f32,
+    /// Effective mass at the grabbed point, kg, which sets the critical damping.
+    pub effective_mass_kg: f32,
+    /// A press within this distance of the end effector (from the pointer ray) grabs it, m.
+    pub grab_radius_m: f32,
+}
+
+impl Default for MouseSpring {
+    /// MuJoCo's default of k = 100 per unit mass, on an effective end-effector mass of
+    /// 3 kg: 300 N/m, so a 10 cm drag pulls with 30 N.
+    fn default() -> Self {
+        Self {
+            stiffness_n_per_m: 300.0,
+            effective_mass_kg: 3.0,
+            grab_radius_m: 0.08,
+        }
+    }
+}
+
+/// The critically damped spring of a mouse perturbation (MuJoCo's, FACTS.md):
+/// `F = k (target - p) - 2 sqrt(k m) v`, for stiffness `k` (N/m), effective mass `m`
+/// (kg), grabbed point `p` moving at `v`. The damping `2 sqrt(k m)` gives damping ratio 1
+/// for the mass on the spring.
+pub fn spring_force(
+    stiffness_n_per_m: f32,
+    effective_mass_kg: f32,
+    target: Vec3,
+    position: Vec3,
+    velocity: Vec3,
+) -> Vec3 {
+    let damping = 2.0 * (stiffness_n_per_m * effective_mass_kg).max(0.0).sqrt();
+    stiffness_n_per_m * (target - position) - damping * velocity
+}
+
+/// Where a ray meets the plane through `plane_point` with normal `plane_normal`; `None`
+/// if the ray is parallel to the plane or the plane is behind the ray's origin.
+pub fn ray_plane_intersection(
+    origin: Vec3,
+    direction: Vec3,
+    plane_point: Vec3,
+    plane_normal: Vec3,
+) -> Option<Vec3> {
+    let denominator = direction.dot(plane_normal);
+    if denominator.abs() < 1e-6 {
+        return None;
+    }
+    let distance = (plane_point - origin).dot(plane_normal) / denominator;
+    (distance >= 0.0 && distance.is_finite()).then(|| origin + direction * distance)
+}
+
+/// The distance from `point` to the ray (to its origin if the point is behind it), m.
+pub fn ray_point_distance(origin: Vec3, direction: Vec3, point: Vec3) -> f32 {
+    let along = (point - origin).dot(direction).max(0.0);
+    (origin + direction * along - point).length()
+}
+
+/// An ongoing mouse drag of the end effector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Grab {
+    /// A point of the drag plane (the grabbed point when the drag started), world frame.
+    pub plane_point: Vec3,
+    /// The drag plane's normal: the camera's view direction when the drag started.
+    pub plane_normal: Vec3,
+    /// Where the cursor's ray meets the drag plane, world frame.
+    pub target: Vec3,
+    /// The channel the drag drives (fixed for the whole drag).
+    pub channel: HumanChannel,
+}
+
+/// The mouse drag state, written per frame, read per physics step.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct MouseDrag {
+    pub grab: Option<Grab>,
+}
+
+/// One point of the virtual human's intended path: where the hand wants to be at `t_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimedWaypoint {
+    /// Time since the script started, s.
+    pub t_s: f64,
+    /// World frame, m.
+    pub position: Vec3,
+}
+
+/// A scripted virtual human: an intended path plus the human arm's impedance,
+/// `f = K_h (p_des(t) - p) - D_h v`, on one channel. Between two waypoints `p_des`
+/// follows a minimum-jerk profile (Flash and Hogan 1985: `s = 10 u^3 - 15 u^4 + 6 u^5`),
+/// so the hand starts and stops smoothly; before the first and after the last waypoint it
+/// holds still. It runs headless and behaves the same whatever the robot does.
+#[derive(Resource, Debug, Clone)]
+pub struct VirtualHuman {
+    /// Waypoints in increasing time.
+    pub path: Vec<TimedWaypoint>,
+    /// Human arm stiffness `K_h`, N/m, world frame.
+    pub stiffness_n_per_m: Mat3,
+    /// Human arm damping `D_h`, N s/m, world frame.
+    pub damping_n_s_per_m: Mat3,
+    pub channel: HumanChannel,
+    /// Whether the script pushes.
+    pub active: bool,
+    /// Script time, s (advanced by one physics step each step while active).
+    pub elapsed_s: f64,
+}
+
+impl Default for VirtualHuman {
+    /// An inactive script with an empty path and a moderate arm impedance (a relaxed human
+    /// arm: about 100-300 N/m, Mussa-Ivaldi et al. 1985).
+    fn default() -> Self {
+        Self {
+            path: Vec::new(),
+            stiffness_n_per_m: Mat3::from_diagonal(Vec3::splat(150.0)),
+            damping_n_s_per_m: Mat3::from_diagonal(Vec3::splat(20.0)),
+            channel: HumanChannel::Partner,
+            active: false,
+            elapsed_s: 0.0,
+        }
+    }
+}
+
+/// The minimum-jerk blend `s(u) = 10 u^3 - 15 u^4 + 6 u^5` for `u` in [0, 1].
+pub fn minimum_jerk(u: f64) -> f64 {
+    let u = u.clamp(0.0, 1.0);
+    u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+}
+
+impl VirtualHuman {
+    /// An active script along `path` with isotropic arm stiffness and damping.
+    pub fn new(
+        path: Vec<TimedWaypoint>,
+        stiffness_n_per_m: f32,
+        damping_n_s_per_m: f32,
+        channel: HumanChannel,
+    ) -> Self {
+        Self {
+            path,
+            stiffness_n_per_m: Mat3::from_diagonal(Vec3::splat(stiffness_n_per_m)),
+            damping_n_s_per_m: Mat3::from_diagonal(Vec3::splat(damping_n_s_per_m)),
+            channel,
+            active: true,
+            elapsed_s: 0.0,
+        }
+    }
+
+    /// The intended hand position at script time `t_s`; `None` for an empty path.
+    pub fn desired_position(&self, t_s: f64) -> Option<Vec3> {
+        let first = self.path.first()?;
+        if t_s <= first.t_s {
+            return Some(first.position);
+        }
+        for pair in self.path.windows(2) {
+            let (a, b) = (pair[0], pair[1]);
+            if t_s <= b.t_s {
+                let span = b.t_s - a.t_s;
+                let u = if span > 0.0 {
+                    (t_s - a.t_s) / span
+                } else {
+                    1.0
+                };
+                return Some(a.position.lerp(b.position, minimum_jerk(u) as f32));
+            }
+        }
+        self.path.last().map(|w| w.position)
+    }
+
+    /// The hand's force on an end effector at `position` moving at `velocity` (world
+    /// frame), at script time `t_s`: `K_h (p_des(t) - p) - D_h v`. Zero for an empty path.
+    pub fn force(&self, t_s: f64, position: Vec3, velocity: Vec3) -> Vec3 {
+        match self.desired_position(t_s) {
+            Some(desired) => {
+                self.stiffness_n_per_m * (desired - position) - self.damping_n_s_per_m * velocity
+            }
+            None => Vec3::ZERO,
+        }
+    }
+
+    /// Whether the script time is past the last waypoint.
+    pub fn finished(&self) -> bool {
+        self.path.last().is_none_or(|w| self.elapsed_s >= w.t_s)
+    }
+}
+
+/// Adds `force` to the channel's force of the intent and marks the source.
+pub fn add_to_channel(
+    intent: &mut HumanIntent,
+    channel: HumanChannel,
+    force: Vec3,
+    source: ForceSource,
+) {
+    match channel {
+        HumanChannel::Teacher => intent.teacher_force += force,
+        HumanChannel::Partner => intent.partner_force += force,
+    }
+    intent.source = source;
+}
+
+impl HumanChannel {
+    /// The other channel.
+    pub fn toggled(self) -> Self {
+        match self {
+            Self::Teacher => Self::Partner,
+            Self::Partner => Self::Teacher,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Teacher => "teacher",
+            Self::Partner => "partner",
+        }
+    }
+}
+
+pub(super) fn plugin(app: &mut App) {
+    app.init_resource::<KeyboardForce>()
+        .init_resource::<MouseSpring>()
+        .init_resource::<MouseDrag>()
+        .init_resource::<VirtualHuman>()
+        .configure_sets(
+            FixedUpdate,
+            (
+                HumanInputSystems::Reset,
+                HumanInputSystems::Sources,
+                HumanInputSystems::Clip,
+            )
+                .chain()
+                .in_set(SimSystems::ReadInput),
+        )
+        .add_systems(
+            FixedUpdate,
+            (
+                reset_intent.in_set(HumanInputSystems::Reset),
+                (keyboard_force, mouse_spring_force, virtual_human_force)
+                    .chain()
+                    .in_set(HumanInputSystems::Sources),
+                clip_intent.in_set(HumanInputSystems::Clip),
+            ),
+        )
+        .add_systems(
+            Update,
+            (
+                update_pointer_ray,
+                (toggle_channel, adjust_keyboard_magnitude),
+                grab_with_mouse,
+            )
+                .chain()
+                .in_set(FrameSystems::Input),
+        )
+        .add_systems(
+            Update,
+            draw_human_forces
+                .in_set(FrameSystems::Ui)
+                .run_if(resource_exists::<GizmoConfigStore>),
+        );
+}
+
+fn reset_intent(mut intent: ResMut<HumanIntent>) {
+    intent.teacher_force = Vec3::ZERO;
+    intent.partner_force = Vec3::ZERO;
+    intent.source = ForceSource::None;
+}
+
+fn keyboard_force(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    settings: Res<KeyboardForce>,
+    mut intent: ResMut<HumanIntent>,
+) {
+    if capture.keyboard {
+        return;
+    }
+    let direction = keyboard_direction(&keys);
+    if direction != Vec3::ZERO {
+        let channel = intent.active_channel;
+        add_to_channel(
+            &mut intent,
+            channel,
+            direction * settings.magnitude_n,
+            ForceSource::Keyboard,
+        );
+    }
+}
+
+fn mouse_spring_force(
+    drag: Res<MouseDrag>,
+    spring: Res<MouseSpring>,
+    end_effector: Res<EndEffectorState>,
+    mut intent: ResMut<HumanIntent>,
+) {
+    let Some(grab) = drag.grab else {
+        return;
+    };
+    let force = spring_force(
+        spring.stiffness_n_per_m,
+        spring.effective_mass_kg,
+        grab.target,
+        end_effector.position,
+        end_effector.velocity,
+    );
+    add_to_channel(&mut intent, grab.channel, force, ForceSource::Mouse);
+}
+
+fn virtual_human_force(
+    time: Res<Time>,
+    end_effector: Res<EndEffectorState>,
+    mut human: ResMut<VirtualHuman>,
+    mut intent: ResMut<HumanIntent>,
+) {
+    if !human.active {
+        return;
+    }
+    let force = human.force(
+        human.elapsed_s,
+        end_effector.position,
+        end_effector.velocity,
+    );
+    let channel = human.channel;
+    add_to_channel(&mut intent, channel, force, ForceSource::Script);
+    human.elapsed_s += time.delta_secs_f64();
+}
+
+fn clip_intent(mut intent: ResMut<HumanIntent>) {
+    let teacher = intent.teacher_force;
+    intent.teacher_force = intent.clip(teacher);
+    let partner = intent.partner_force;
+    intent.partner_force = intent.clip(partner);
+}
+
+/// Writes the ray under the cursor when there is a window and a 3-D camera; headless (no
+/// window) it leaves the resource to whoever simulates the pointer.
+fn update_pointer_ray(
+    windows: Query<&Window, With<PrimaryWindow>>,
+    cameras: Query<(&Camera, &GlobalTransform), With<Camera3d>>,
+    mut pointer: ResMut<PointerRay>,
+) {
+    let (Ok(window), Some((camera, transform))) = (windows.single(), cameras.iter().next()) else {
+        return;
+    };
+    pointer.camera_forward = Some(*transform.forward());
+    pointer.ray = window
+        .cursor_position()
+        .and_then(|cursor| camera.viewport_to_world(transform, cursor).ok());
+}
+
+fn toggle_channel(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    mut intent: ResMut<HumanIntent>,
+) {
+    if !capture.keyboard && keys.just_pressed(KeyCode::Tab) {
+        intent.active_channel = intent.active_channel.toggled();
+    }
+}
+
+fn adjust_keyboard_magnitude(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    mut settings: ResMut<KeyboardForce>,
+) {
+    if capture.keyboard {
+        return;
+    }
+    let (low, high) = KeyboardForce::RANGE_N;
+    if keys.just_pressed(KeyCode::Equal) || keys.just_pressed(KeyCode::NumpadAdd) {
+        settings.magnitude_n = (settings.magnitude_n * 1.25).clamp(low, high);
+    }
+    if keys.just_pressed(KeyCode::Minus) || keys.just_pressed(KeyCode::NumpadSubtract) {
+        settings.magnitude_n = (settings.magnitude_n / 1.25).clamp(low, high);
+    }
+}
+
+/// Left press near the end effector grabs it; while held, the target follows the cursor
+/// on the camera-facing plane through the grabbed point; release lets go.
+pub(crate) fn grab_with_mouse(
+    buttons: Res<ButtonInput<MouseButton>>,
+    pointer: Res<PointerRay>,
+    capture: Res<UiCapture>,
+    spring: Res<MouseSpring>,
+    end_effector: Res<EndEffectorState>,
+    intent: Res<HumanIntent>,
+    mut drag: ResMut<MouseDrag>,
+) {
+    if !buttons.pressed(MouseButton::Left) {
+        drag.grab = None;
+        return;
+    }
+    let Some(ray) = pointer.ray else {
+        return;
+    };
+    let direction = *ray.direction;
+    if let Some(grab) = drag.grab.as_mut() {
+        if let Some(target) =
+            ray_plane_intersection(ray.origin, direction, grab.plane_point, grab.plane_normal)
+        {
+            grab.target = target;
+        }
+        return;
+    }
+    if !buttons.just_pressed(MouseButton::Left) || capture.pointer {
+        return;
+    }
+    let grabbed = end_effector.position;
+    if ray_point_distance(ray.origin, direction, grabbed) <= spring.grab_radius_m {
+        drag.grab = Some(Grab {
+            plane_point: grabbed,
+            plane_normal: pointer.camera_forward.unwrap_or(direction),
+            target: grabbed,
+            channel: intent.active_channel,
+        });
+    }
+}
+
+/// Arrow length per newton of force, m/N.
+pub const ARROW_M_PER_N: f32 = 0.01;
+
+/// Colours of the force arrows.
+pub mod palette {
+    use bevy::prelude::*;
+    pub const TEACHER: Color = Color::srgb(0.1, 0.75, 0.25);
+    pub const PARTNER: Color = Color::srgb(0.95, 0.55, 0.1);
+    pub const CLIPPED: Color = Color::srgb(0.9, 0.1, 0.1);
+    pub const DRAG: Color = Color::srgb(0.2, 0.4, 0.95);
+    pub const SCRIPT_PATH: Color = Color::srgb(0.6, 0.3, 0.8);
+}
+
+fn draw_human_forces(
+    mut gizmos: Gizmos,
+    intent: Res<HumanIntent>,
+    end_effector: Res<EndEffectorState>,
+    drag: Res<MouseDrag>,
+    human: Res<VirtualHuman>,
+    mut last_clips: Local<u64>,
+) {
+    let clipped_now = intent.clipped_count != *last_clips;
+    *last_clips = intent.clipped_count;
+    let origin = end_effector.position;
+    for (force, color) in [
+        (intent.teacher_force, palette::TEACHER),
+        (intent.partner_force, palette::PARTNER),
+    ] {
+        if force.length() > 0.05 {
+            let color = if clipped_now { palette::CLIPPED } else { color };
+            gizmos.arrow(origin, origin + force * ARROW_M_PER_N, color);
+        }
+    }
+    if let Some(grab) = drag.grab {
+        gizmos.line(origin, grab.target, palette::DRAG);
+        gizmos.sphere(grab.target, 0.015, palette::DRAG);
+    }
+    if human.active && human.path.len() >= 2 {
+        gizmos.linestrip(human.path.iter().map(|w| w.position), palette::SCRIPT_PATH);
+        if let Some(desired) = human.desired_position(human.elapsed_s) {
+            gizmos.sphere(desired, 0.02, palette::SCRIPT_PATH);
+        }
+    }
+}

@@ -1,0 +1,435 @@
+//! Recording demonstrations and replaying them. R starts and stops a recording at a fixed
+//! rate into `demos/NAME.csv` (plus its JSON sidecar) through the core's crash-safe
+//! [`RecordingWriter`]; P replays the last recording as a human force source. After every
+//! physics step the human's effort (the integral of `|f_e|`) is accumulated.
+//!
+//! A sample holds the end effector in the robot base frame: `x` and `xd` from
+//! [`EndEffectorState`], `xdd` the backward difference of the velocity over one physics
+//! step, `f_e` the wrist sensor, `f_teacher` the teacher channel of [`HumanIntent`], and
+//! `q, qd, tau` from [`JointState`].
+
+use std::path::{Path, PathBuf};
+
+use bevy::gizmos::config::GizmoConfigStore;
+use bevy::prelude::*;
+use impedance_lfd_core::recording::{
+    RECORDING_FORMAT_VERSION, Recording, RecordingError, RecordingSample, RecordingSidecar,
+    RecordingWriter, columns, load_recording,
+};
+
+use super::human::{HumanInputSystems, add_to_channel};
+use super::physics::PHYSICS_HZ;
+use super::state::{
+    ControlMode, EndEffectorState, ForceSource, HumanChannel, HumanEffort, HumanIntent, JointState,
+    SceneLayout, UiCapture, base_from_world, base_vector_from_world, world_from_base,
+    world_vector_from_base,
+};
+use super::{FrameSystems, SimSystems};
+
+/// Where recordings go: `IMPEDANCE_LFD_DEMOS` if set, otherwise `demos/` in the source
+/// tree this binary was built from (where the shipped demonstrations are).
+pub fn default_demos_dir() -> PathBuf {
+    std::env::var_os("IMPEDANCE_LFD_DEMOS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/demos")))
+}
+
+/// The default recording rate, Hz.
+pub const DEFAULT_RATE_HZ: f64 = 100.0;
+
+/// Systems of this plugin inside [`SimSystems::Record`]. Whatever writes
+/// [`EndEffectorState`] and [`JointState`] after the physics step must run before
+/// [`RecordingSystems::Sample`].
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RecordingSystems {
+    Sample,
+}
+
+/// A recording in progress.
+struct Session {
+    writer: RecordingWriter,
+    name: String,
+    sidecar: RecordingSidecar,
+    /// Physics steps since the start.
+    steps: u64,
+    /// One sample every `decimation` physics steps.
+    decimation: u64,
+    previous_velocity: Option<Vec3>,
+}
+
+/// The recorder: where it writes, at what rate, and the recording in progress.
+#[derive(Resource)]
+pub struct Recorder {
+    pub dir: PathBuf,
+    pub rate_hz: f64,
+    session: Option<Session>,
+    /// The last finished recording.
+    pub last_saved: Option<PathBuf>,
+    /// The last error (start, sample or finish), for the panel.
+    pub last_error: Option<String>,
+}
+
+impl Default for Recorder {
+    fn default() -> Self {
+        Self::new(default_demos_dir(), DEFAULT_RATE_HZ)
+    }
+}
+
+impl Recorder {
+    pub fn new(dir: PathBuf, rate_hz: f64) -> Self {
+        Self {
+            dir,
+            rate_hz,
+            session: None,
+            last_saved: None,
+            last_error: None,
+        }
+    }
+
+    pub fn is_recording(&self) -> bool {
+        self.session.is_some()
+    }
+
+    /// The name of the recording in progress.
+    pub fn current_name(&self) -> Option<&str> {
+        self.session.as_ref().map(|s| s.name.as_str())
+    }
+
+    /// Samples written so far by the recording in progress.
+    pub fn samples(&self) -> usize {
+        self.session.as_ref().map_or(0, |s| s.writer.samples())
+    }
+
+    /// The first `demo-NNN` with no recording (finished or partial) in the directory.
+    pub fn next_free_name(&self) -> String {
+        (1..)
+            .map(|i| format!("demo-{i:03}"))
+            .find(|name| {
+                let csv = self.dir.join(format!("{name}.csv"));
+                let part = self.dir.join(format!("{name}.csv.part"));
+                !csv.exists() && !part.exists()
+            })
+            .expect("some name is free")
+    }
+
+    /// Starts recording `name` with `joints` joints; the mode, source and scene go into
+    /// the sidecar.
+    pub fn start(
+        &mut self,
+        name: &str,
+        joints: usize,
+        mode: &str,
+        source: &str,
+        scene: &impedance_lfd_core::recording::TaskScene,
+    ) -> Result<(), RecordingError> {
+        if self.session.is_some() {
+            self.stop()?;
+        }
+        let writer = RecordingWriter::create(
+            &self.dir,
+            name,
+            joints,
+            self.rate_hz,
+            mode,
+            source,
+            scene.clone(),
+        )?;
+        let decimation = (PHYSICS_HZ / self.rate_hz).round().max(1.0) as u64;
+        self.session = Some(Session {
+            writer,
+            name: name.to_owned(),
+            sidecar: RecordingSidecar {
+                format_version: RECORDING_FORMAT_VERSION,
+                name: name.to_owned(),
+                rate_hz: PHYSICS_HZ / decimation as f64,
+                joints,
+                mode: mode.to_owned(),
+                source: source.to_owned(),
+                samples: 0,
+                duration_s: 0.0,
+                scene: scene.clone(),
+                columns: columns(joints),
+            },
+            steps: 0,
+            decimation,
+            previous_velocity: None,
+        });
+        self.last_error = None;
+        Ok(())
+    }
+
+    /// Finishes the recording in progress (atomic rename plus sidecar); returns its CSV.
+    pub fn stop(&mut self) -> Result<PathBuf, RecordingError> {
+        let Some(session) = self.session.take() else {
+            return Err(RecordingError::BadSample {
+                index: 0,
+                reason: "no recording in progress".into(),
+            });
+        };
+        let csv = session.writer.finish()?;
+        self.last_saved = Some(csv.clone());
+        Ok(csv)
+    }
+
+    /// Takes the recording in progress away without finishing it, with the sidecar that
+    /// [`impedance_lfd_core::recording::recover_partial`] needs: what a crash leaves
+    /// behind (drop the writer to flush it, or forget it to lose its unflushed tail).
+    pub fn abandon(&mut self) -> Option<(RecordingWriter, RecordingSidecar)> {
+        self.session.take().map(|s| (s.writer, s.sidecar))
+    }
+
+    /// One physics step: writes a sample every `decimation` steps.
+    fn step(
+        &mut self,
+        end_effector: &EndEffectorState,
+        intent: &HumanIntent,
+        joints: &JointState,
+        mode: &str,
+    ) {
+        let Some(session) = self.session.as_mut() else {
+            return;
+        };
+        let dt = 1.0 / PHYSICS_HZ;
+        let velocity = end_effector.velocity;
+        let acceleration = session
+            .previous_velocity
+            .map_or(Vec3::ZERO, |v| (velocity - v) / dt as f32);
+        session.previous_velocity = Some(velocity);
+        let step = session.steps;
+        session.steps += 1;
+        if step % session.decimation != 0 {
+            return;
+        }
+        let sample = RecordingSample {
+            t_s: step as f64 * dt,
+            x: base_from_world(end_effector.position),
+            xd: base_vector_from_world(velocity),
+            xdd: base_vector_from_world(acceleration),
+            f_e: base_vector_from_world(end_effector.f_e),
+            f_teacher: base_vector_from_world(intent.teacher_force),
+            q: joints.q.clone(),
+            qd: joints.qd.clone(),
+            tau: joints.tau.clone(),
+            mode: mode.to_owned(),
+        };
+        if let Err(e) = session.writer.push(&sample) {
+            // A bad sample (a NaN from the simulation, a joint count that changed) ends
+            // the recording, keeping everything before it.
+            let name = session.name.clone();
+            self.last_error = Some(format!("recording {name} stopped: {e}"));
+            if let Err(e) = self.stop() {
+                self.last_error = Some(format!("recording {name}: {e}"));
+            }
+        }
+    }
+}
+
+/// A recording played back as a human force source: its teacher force on the teacher
+/// channel and its measured `f_e` as the partner's push, interpolated linearly between
+/// samples.
+#[derive(Resource, Default)]
+pub struct Replay {
+    pub recording: Option<Recording>,
+    pub path: Option<PathBuf>,
+    pub playing: bool,
+    /// Replay time, s.
+    pub elapsed_s: f64,
+    pub last_error: Option<String>,
+}
+
+/// What a recording says at one instant (world frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReplayFrame {
+    pub position: Vec3,
+    pub teacher_force: Vec3,
+    pub partner_force: Vec3,
+}
+
+fn lerp3(a: [f64; 3], b: [f64; 3], u: f64) -> [f64; 3] {
+    [0, 1, 2].map(|i| a[i] + (b[i] - a[i]) * u)
+}
+
+/// The recording's state at `t_s`, linearly interpolated; `None` past its end or for an
+/// empty recording.
+pub fn replay_frame(recording: &Recording, t_s: f64) -> Option<ReplayFrame> {
+    let samples = &recording.samples;
+    let last = samples.last()?;
+    if t_s > last.t_s {
+        return None;
+    }
+    let next = samples.partition_point(|s| s.t_s < t_s);
+    let (a, b, u) = if next == 0 {
+        (&samples[0], &samples[0], 0.0)
+    } else {
+        let (a, b) = (&samples[next - 1], &samples[next]);
+        (a, b, (t_s - a.t_s) / (b.t_s - a.t_s))
+    };
+    Some(ReplayFrame {
+        position: world_from_base(lerp3(a.x, b.x, u)),
+        teacher_force: world_vector_from_base(lerp3(a.f_teacher, b.f_teacher, u)),
+        partner_force: world_vector_from_base(lerp3(a.f_e, b.f_e, u)),
+    })
+}
+
+impl Replay {
+    /// Loads the recording at `csv` and starts playing it.
+    pub fn play(&mut self, csv: &Path) -> Result<(), RecordingError> {
+        let recording = load_recording(csv)?;
+        self.recording = Some(recording);
+        self.path = Some(csv.to_owned());
+        self.playing = true;
+        self.elapsed_s = 0.0;
+        self.last_error = None;
+        Ok(())
+    }
+}
+
+pub(super) fn plugin(app: &mut App) {
+    app.init_resource::<Recorder>()
+        .init_resource::<Replay>()
+        .configure_sets(
+            FixedUpdate,
+            RecordingSystems::Sample.in_set(SimSystems::Record),
+        )
+        .add_systems(
+            FixedUpdate,
+            (
+                replay_force.in_set(HumanInputSystems::Sources),
+                (accumulate_effort, sample_recording)
+                    .chain()
+                    .in_set(RecordingSystems::Sample),
+            ),
+        )
+        .add_systems(Update, recording_keys.in_set(FrameSystems::Input))
+        .add_systems(
+            Update,
+            draw_replay
+                .in_set(FrameSystems::Ui)
+                .run_if(resource_exists::<GizmoConfigStore>),
+        );
+}
+
+fn replay_force(time: Res<Time>, mut replay: ResMut<Replay>, mut intent: ResMut<HumanIntent>) {
+    if !replay.playing {
+        return;
+    }
+    let frame = replay
+        .recording
+        .as_ref()
+        .and_then(|r| replay_frame(r, replay.elapsed_s));
+    let Some(frame) = frame else {
+        replay.playing = false;
+        return;
+    };
+    add_to_channel(
+        &mut intent,
+        HumanChannel::Teacher,
+        frame.teacher_force,
+        ForceSource::Replay,
+    );
+    add_to_channel(
+        &mut intent,
+        HumanChannel::Partner,
+        frame.partner_force,
+        ForceSource::Replay,
+    );
+    replay.elapsed_s += time.delta_secs_f64();
+}
+
+fn accumulate_effort(
+    time: Res<Time>,
+    end_effector: Res<EndEffectorState>,
+    mut effort: ResMut<HumanEffort>,
+) {
+    effort.accumulate(end_effector.f_e, time.delta_secs_f64());
+}
+
+fn sample_recording(
+    end_effector: Res<EndEffectorState>,
+    intent: Res<HumanIntent>,
+    joints: Res<JointState>,
+    mode: Res<ControlMode>,
+    mut recorder: ResMut<Recorder>,
+) {
+    if recorder.is_recording() {
+        recorder.step(&end_effector, &intent, &joints, mode.0.name());
+    }
+}
+
+/// R toggles recording, P replays the last recording (or stops a replay).
+fn recording_keys(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    mut recorder: ResMut<Recorder>,
+    mut replay: ResMut<Replay>,
+    intent: Res<HumanIntent>,
+    joints: Res<JointState>,
+    mode: Res<ControlMode>,
+    layout: Res<SceneLayout>,
+) {
+    if capture.keyboard {
+        return;
+    }
+    if keys.just_pressed(KeyCode::KeyR) {
+        toggle_recording(&mut recorder, &intent, &joints, &mode, &layout);
+    }
+    if keys.just_pressed(KeyCode::KeyP) {
+        toggle_replay(&mut replay, &recorder);
+    }
+}
+
+/// Starts a recording under the next free name, or stops the one in progress.
+pub fn toggle_recording(
+    recorder: &mut Recorder,
+    intent: &HumanIntent,
+    joints: &JointState,
+    mode: &ControlMode,
+    layout: &SceneLayout,
+) {
+    if recorder.is_recording() {
+        if let Err(e) = recorder.stop() {
+            recorder.last_error = Some(e.to_string());
+        }
+        return;
+    }
+    let name = recorder.next_free_name();
+    let source = match intent.source {
+        ForceSource::None => "manual",
+        other => other.name(),
+    };
+    if let Err(e) = recorder.start(&name, joints.q.len(), mode.0.name(), source, &layout.scene) {
+        recorder.last_error = Some(e.to_string());
+    }
+}
+
+/// Replays the last finished recording, or stops the replay in progress.
+pub fn toggle_replay(replay: &mut Replay, recorder: &Recorder) {
+    if replay.playing {
+        replay.playing = false;
+        return;
+    }
+    let Some(path) = recorder.last_saved.clone().or_else(|| replay.path.clone()) else {
+        replay.last_error = Some("nothing recorded yet".into());
+        return;
+    };
+    if let Err(e) = replay.play(&path) {
+        replay.last_error = Some(e.to_string());
+    }
+}
+
+fn draw_replay(mut gizmos: Gizmos, replay: Res<Replay>) {
+    if !replay.playing {
+        return;
+    }
+    let Some(recording) = replay.recording.as_ref() else {
+        return;
+    };
+    let ghost = Color::srgba(0.2, 0.2, 0.9, 0.6);
+    gizmos.linestrip(
+        recording.samples.iter().map(|s| world_from_base(s.x)),
+        ghost,
+    );
+    if let Some(frame) = replay_frame(recording, replay.elapsed_s) {
+        gizmos.sphere(frame.position, 0.02, ghost);
+    }
+}

@@ -1,0 +1,597 @@
+//! Scene editing with the mouse: a left click on the table places an obstacle, a via
+//! point, the start or the goal (tool keys O / V / S / G), a left drag moves the item
+//! under the cursor, Delete removes it. Every edit goes into [`SceneLayout`] and bumps its
+//! revision so the planner re-plans. F5 saves the scene as JSON next to the recordings,
+//! F9 loads it back.
+//!
+//! Items live in the robot base frame (Z up) like the rest of the task scene; placing
+//! puts an item at [`SceneEditor::placement_height_m`] above the clicked table point, and
+//! dragging keeps an item's height.
+
+use std::path::{Path, PathBuf};
+
+use bevy::gizmos::config::GizmoConfigStore;
+use bevy::prelude::*;
+use impedance_lfd_core::recording::{SceneObstacle, TaskScene};
+
+use super::FrameSystems;
+use super::human::{MouseDrag, grab_with_mouse, ray_plane_intersection, ray_point_distance};
+use super::scene::{TABLE_SIZE, TableTop};
+use super::state::{PointerRay, SceneLayout, UiCapture, base_from_world, world_from_base};
+
+/// What a click on the table places.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]
+pub enum SceneTool {
+    #[default]
+    Obstacle,
+    ViaPoint,
+    Start,
+    Goal,
+}
+
+impl SceneTool {
+    pub const ALL: [Self; 4] = [Self::Obstacle, Self::ViaPoint, Self::Start, Self::Goal];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Obstacle => "obstacle (O)",
+            Self::ViaPoint => "via point (V)",
+            Self::Start => "start (S)",
+            Self::Goal => "goal (G)",
+        }
+    }
+}
+
+/// One editable item of the task scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SceneItem {
+    Start,
+    Goal,
+    Obstacle(usize),
+    ViaPoint(usize),
+}
+
+/// The editor's settings and state.
+#[derive(Resource, Debug, Clone)]
+pub struct SceneEditor {
+    pub tool: SceneTool,
+    /// Height above the table top of newly placed items (base z), m.
+    pub placement_height_m: f64,
+    /// Physical radius of newly placed obstacles, m.
+    pub obstacle_radius_m: f64,
+    /// Safety margin added to the physical radius of newly placed obstacles, m.
+    pub safety_margin_m: f64,
+    /// The item under the cursor.
+    pub hovered: Option<SceneItem>,
+    /// The item being dragged.
+    pub dragging: Option<SceneItem>,
+    /// Where F5 saves and F9 loads the scene.
+    pub scene_path: PathBuf,
+    /// The outcome of the last save or load, for the panel.
+    pub status: String,
+}
+
+impl Default for SceneEditor {
+    fn default() -> Self {
+        Self {
+            tool: SceneTool::Obstacle,
+            placement_height_m: 0.3,
+            obstacle_radius_m: 0.05,
+            safety_margin_m: 0.05,
+            hovered: None,
+            dragging: None,
+            scene_path: super::recording::default_demos_dir().join("scene.json"),
+            status: String::new(),
+        }
+    }
+}
+
+/// The transport task of the paper's co-manipulation experiment (base frame, m): carry
+/// the object 0.6 m across the table in front of the robot, past one obstacle.
+pub fn transport_scene() -> TaskScene {
+    TaskScene {
+        start_m: [0.45, -0.3, 0.3],
+        goal_m: [0.45, 0.3, 0.3],
+        obstacles: vec![SceneObstacle {
+            center_m: [0.5, 0.0, 0.3],
+            radius_m: 0.05,
+            safety_radius_m: 0.1,
+        }],
+        via_points_m: Vec::new(),
+    }
+}
+
+/// The table top's footprint in the world: the centre of its top face and its half
+/// extents along world X and Z.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TableBounds {
+    pub top_center: Vec3,
+    pub half_size: Vec2,
+}
+
+impl TableBounds {
+    /// Whether `p` (world) lies over the table top.
+    pub fn contains_xz(&self, p: Vec3) -> bool {
+        (p.x - self.top_center.x).abs() <= self.half_size.x
+            && (p.z - self.top_center.z).abs() <= self.half_size.y
+    }
+}
+
+/// Where a ray meets the table top (the plane `y = top_center.y` inside the bounds).
+pub fn table_hit(origin: Vec3, direction: Vec3, table: &TableBounds) -> Option<Vec3> {
+    ray_plane_intersection(origin, direction, table.top_center, Vec3::Y)
+        .filter(|p| table.contains_xz(*p))
+}
+
+/// The world position of an item, `None` if it does not exist.
+pub fn item_position(scene: &TaskScene, item: SceneItem) -> Option<Vec3> {
+    let base = match item {
+        SceneItem::Start => scene.start_m,
+        SceneItem::Goal => scene.goal_m,
+        SceneItem::Obstacle(i) => scene.obstacles.get(i)?.center_m,
+        SceneItem::ViaPoint(i) => *scene.via_points_m.get(i)?,
+    };
+    Some(world_from_base(base))
+}
+
+/// Moves an item to `world` (base frame in the scene); false if it does not exist.
+pub fn set_item_position(scene: &mut TaskScene, item: SceneItem, world: Vec3) -> bool {
+    let base = base_from_world(world);
+    let slot = match item {
+        SceneItem::Start => &mut scene.start_m,
+        SceneItem::Goal => &mut scene.goal_m,
+        SceneItem::Obstacle(i) => match scene.obstacles.get_mut(i) {
+            Some(o) => &mut o.center_m,
+            None => return false,
+        },
+        SceneItem::ViaPoint(i) => match scene.via_points_m.get_mut(i) {
+            Some(v) => v,
+            None => return false,
+        },
+    };
+    *slot = base;
+    true
+}
+
+/// Removes an obstacle or via point; start and goal cannot be removed (false).
+pub fn remove_item(scene: &mut TaskScene, item: SceneItem) -> bool {
+    match item {
+        SceneItem::Obstacle(i) if i < scene.obstacles.len() => {
+            scene.obstacles.remove(i);
+            true
+        }
+        SceneItem::ViaPoint(i) if i < scene.via_points_m.len() => {
+            scene.via_points_m.remove(i);
+            true
+        }
+        _ => false,
+    }
+}
+
+/// The pick radius of an item, m: an obstacle's safety radius, 3 cm for points.
+fn pick_radius(scene: &TaskScene, item: SceneItem) -> f32 {
+    match item {
+        SceneItem::Obstacle(i) => scene.obstacles[i].safety_radius_m.max(0.03) as f32,
+        _ => 0.03,
+    }
+}
+
+/// The item the ray passes closest to (relative to its pick radius), if it passes within
+/// the pick radius of any.
+pub fn pick_item(scene: &TaskScene, origin: Vec3, direction: Vec3) -> Option<SceneItem> {
+    let items = [SceneItem::Start, SceneItem::Goal]
+        .into_iter()
+        .chain((0..scene.obstacles.len()).map(SceneItem::Obstacle))
+        .chain((0..scene.via_points_m.len()).map(SceneItem::ViaPoint));
+    items
+        .filter_map(|item| {
+            let p = item_position(scene, item)?;
+            let ratio = ray_point_distance(origin, direction, p) / pick_radius(scene, item);
+            (ratio <= 1.0).then_some((ratio, item))
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, item)| item)
+}
+
+/// Applies a left click at a table point (world) with `editor`'s tool; returns the item
+/// placed.
+pub fn place_item(scene: &mut TaskScene, editor: &SceneEditor, table_point: Vec3) -> SceneItem {
+    let mut base = base_from_world(table_point);
+    base[2] += editor.placement_height_m;
+    match editor.tool {
+        SceneTool::Obstacle => {
+            scene.obstacles.push(SceneObstacle {
+                center_m: base,
+                radius_m: editor.obstacle_radius_m,
+                safety_radius_m: editor.obstacle_radius_m + editor.safety_margin_m,
+            });
+            SceneItem::Obstacle(scene.obstacles.len() - 1)
+        }
+        SceneTool::ViaPoint => {
+            scene.via_points_m.push(base);
+            SceneItem::ViaPoint(scene.via_points_m.len() - 1)
+        }
+        SceneTool::Start => {
+            scene.start_m = base;
+            SceneItem::Start
+        }
+        SceneTool::Goal => {
+            scene.goal_m = base;
+            SceneItem::Goal
+        }
+    }
+}
+
+/// An error reading or writing a scene file, naming the file (and line and column).
+#[derive(Debug, thiserror::Error)]
+pub enum SceneFileError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: line {line}, column {column}: {reason}")]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        reason: String,
+    },
+    #[error("{path}: {field}: {reason}")]
+    Invalid {
+        path: PathBuf,
+        field: String,
+        reason: String,
+    },
+}
+
+/// Saves a scene as pretty JSON, atomically.
+pub fn save_scene(path: &Path, scene: &TaskScene) -> Result<(), SceneFileError> {
+    let io = |source| SceneFileError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    let text = serde_json::to_string_pretty(scene).expect("a task scene always serialises");
+    impedance_lfd_core::fsutil::write_atomic(path, text.as_bytes()).map_err(io)
+}
+
+/// Loads a scene saved by [`save_scene`], checking that every coordinate is finite and
+/// every safety radius covers its obstacle.
+pub fn load_scene(path: &Path) -> Result<TaskScene, SceneFileError> {
+    let text = std::fs::read_to_string(path).map_err(|source| SceneFileError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let scene: TaskScene = serde_json::from_str(&text).map_err(|e| SceneFileError::Parse {
+        path: path.to_owned(),
+        line: e.line(),
+        column: e.column(),
+        reason: e.to_string(),
+    })?;
+    let invalid = |field: String, reason: &str| SceneFileError::Invalid {
+        path: path.to_owned(),
+        field,
+        reason: reason.to_owned(),
+    };
+    let finite = |v: &[f64; 3]| v.iter().all(|x| x.is_finite());
+    if !finite(&scene.start_m) {
+        return Err(invalid("start_m".into(), "is not finite"));
+    }
+    if !finite(&scene.goal_m) {
+        return Err(invalid("goal_m".into(), "is not finite"));
+    }
+    for (i, o) in scene.obstacles.iter().enumerate() {
+        if !finite(&o.center_m) || !o.radius_m.is_finite() || !o.safety_radius_m.is_finite() {
+            return Err(invalid(format!("obstacles[{i}]"), "is not finite"));
+        }
+        if o.radius_m < 0.0 || o.safety_radius_m < o.radius_m {
+            return Err(invalid(
+                format!("obstacles[{i}]"),
+                "needs 0 <= radius_m <= safety_radius_m",
+            ));
+        }
+    }
+    for (i, v) in scene.via_points_m.iter().enumerate() {
+        if !finite(v) {
+            return Err(invalid(format!("via_points_m[{i}]"), "is not finite"));
+        }
+    }
+    Ok(scene)
+}
+
+pub(super) fn plugin(app: &mut App) {
+    app.init_resource::<SceneEditor>()
+        .add_systems(Startup, default_scene)
+        .add_systems(
+            Update,
+            (
+                edit_keys,
+                hover_and_drag.after(grab_with_mouse),
+                save_and_load_keys,
+            )
+                .chain()
+                .in_set(FrameSystems::Input),
+        )
+        .add_systems(
+            Update,
+            (
+                draw_scene.run_if(resource_exists::<GizmoConfigStore>),
+                sync_obstacle_meshes.run_if(resource_exists::<Assets<StandardMaterial>>),
+            )
+                .in_set(FrameSystems::Ui),
+        );
+}
+
+/// An empty scene becomes the transport task, so the app starts with something to do.
+fn default_scene(mut layout: ResMut<SceneLayout>) {
+    if layout.scene == TaskScene::default() {
+        layout.scene = transport_scene();
+        layout.revision += 1;
+    }
+}
+
+fn table_bounds(tables: &Query<&GlobalTransform, With<TableTop>>) -> Option<TableBounds> {
+    let top = tables.iter().next()?;
+    let center = top.translation();
+    Some(TableBounds {
+        // The table top's transform is its box's centre; the top face is at y = 0.
+        top_center: Vec3::new(center.x, 0.0, center.z),
+        half_size: TABLE_SIZE / 2.0,
+    })
+}
+
+fn edit_keys(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    mut editor: ResMut<SceneEditor>,
+    mut layout: ResMut<SceneLayout>,
+) {
+    if capture.keyboard {
+        return;
+    }
+    for (key, tool) in [
+        (KeyCode::KeyO, SceneTool::Obstacle),
+        (KeyCode::KeyV, SceneTool::ViaPoint),
+        (KeyCode::KeyS, SceneTool::Start),
+        (KeyCode::KeyG, SceneTool::Goal),
+    ] {
+        if keys.just_pressed(key) {
+            editor.tool = tool;
+        }
+    }
+    if keys.just_pressed(KeyCode::Delete) || keys.just_pressed(KeyCode::Backspace) {
+        if let Some(item) = editor.hovered.take() {
+            if remove_item(&mut layout.scene, item) {
+                layout.revision += 1;
+                editor.dragging = None;
+            }
+        }
+    }
+}
+
+fn hover_and_drag(
+    buttons: Res<ButtonInput<MouseButton>>,
+    pointer: Res<PointerRay>,
+    capture: Res<UiCapture>,
+    mouse_drag: Res<MouseDrag>,
+    tables: Query<&GlobalTransform, With<TableTop>>,
+    mut editor: ResMut<SceneEditor>,
+    mut layout: ResMut<SceneLayout>,
+) {
+    if !buttons.pressed(MouseButton::Left) {
+        editor.dragging = None;
+    }
+    let Some(ray) = pointer.ray else {
+        editor.hovered = None;
+        return;
+    };
+    let (origin, direction) = (ray.origin, *ray.direction);
+    if editor.dragging.is_none() {
+        editor.hovered = pick_item(&layout.scene, origin, direction);
+    }
+    let Some(table) = table_bounds(&tables) else {
+        return;
+    };
+    if let Some(item) = editor.dragging {
+        // Drag in the horizontal plane at the item's height, over the table only.
+        let Some(current) = item_position(&layout.scene, item) else {
+            editor.dragging = None;
+            return;
+        };
+        let plane = Vec3::new(0.0, current.y, 0.0);
+        if let Some(p) = ray_plane_intersection(origin, direction, plane, Vec3::Y)
+            .filter(|p| table.contains_xz(*p))
+            && p.distance(current) > 1e-5
+        {
+            set_item_position(&mut layout.scene, item, p);
+            layout.revision += 1;
+        }
+        return;
+    }
+    if !buttons.just_pressed(MouseButton::Left) || capture.pointer || mouse_drag.grab.is_some() {
+        return;
+    }
+    if let Some(item) = editor.hovered {
+        editor.dragging = Some(item);
+    } else if let Some(hit) = table_hit(origin, direction, &table) {
+        let item = place_item(&mut layout.scene, &editor, hit);
+        layout.revision += 1;
+        editor.hovered = Some(item);
+        editor.dragging = Some(item);
+    }
+}
+
+fn save_and_load_keys(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    mut editor: ResMut<SceneEditor>,
+    mut layout: ResMut<SceneLayout>,
+) {
+    if capture.keyboard {
+        return;
+    }
+    if keys.just_pressed(KeyCode::F5) {
+        save_scene_now(&mut editor, &layout);
+    }
+    if keys.just_pressed(KeyCode::F9) {
+        load_scene_now(&mut editor, &mut layout);
+    }
+}
+
+/// Saves the scene to the editor's path, reporting the outcome in its status.
+pub fn save_scene_now(editor: &mut SceneEditor, layout: &SceneLayout) {
+    editor.status = match save_scene(&editor.scene_path, &layout.scene) {
+        Ok(()) => format!("saved {}", editor.scene_path.display()),
+        Err(e) => format!("cannot save: {e}"),
+    };
+}
+
+/// Loads the scene from the editor's path (bumping the revision), reporting the outcome.
+pub fn load_scene_now(editor: &mut SceneEditor, layout: &mut SceneLayout) {
+    editor.status = match load_scene(&editor.scene_path) {
+        Ok(scene) => {
+            layout.scene = scene;
+            layout.revision += 1;
+            editor.hovered = None;
+            editor.dragging = None;
+            format!("loaded {}", editor.scene_path.display())
+        }
+        Err(e) => format!("cannot load: {e}"),
+    };
+}
+
+/// Colours of the scene items.
+pub mod palette {
+    use bevy::prelude::*;
+    pub const START: Color = Color::srgb(0.1, 0.7, 0.2);
+    pub const GOAL: Color = Color::srgb(0.85, 0.15, 0.15);
+    pub const VIA: Color = Color::srgb(0.1, 0.5, 0.9);
+    pub const OBSTACLE: Color = Color::srgb(0.55, 0.2, 0.65);
+    pub const SAFETY: Color = Color::srgba(0.85, 0.35, 0.9, 0.6);
+    pub const HOVER: Color = Color::srgb(1.0, 0.9, 0.1);
+}
+
+fn draw_scene(mut gizmos: Gizmos, layout: Res<SceneLayout>, editor: Res<SceneEditor>) {
+    let scene = &layout.scene;
+    let highlight = |item: SceneItem, color: Color| {
+        if editor.hovered == Some(item) || editor.dragging == Some(item) {
+            palette::HOVER
+        } else {
+            color
+        }
+    };
+    let marker = |gizmos: &mut Gizmos, p: Vec3, radius: f32, color: Color| {
+        gizmos.sphere(p, radius, color);
+        // A drop line to the table shows the height.
+        gizmos.line(p, Vec3::new(p.x, 0.0, p.z), color.with_alpha(0.5));
+        gizmos.circle(
+            Isometry3d::new(
+                Vec3::new(p.x, 0.001, p.z),
+                Quat::from_rotation_x(std::f32::consts::FRAC_PI_2),
+            ),
+            radius,
+            color.with_alpha(0.5),
+        );
+    };
+    let start = world_from_base(scene.start_m);
+    let goal = world_from_base(scene.goal_m);
+    marker(
+        &mut gizmos,
+        start,
+        0.025,
+        highlight(SceneItem::Start, palette::START),
+    );
+    marker(
+        &mut gizmos,
+        goal,
+        0.025,
+        highlight(SceneItem::Goal, palette::GOAL),
+    );
+    let mut path = vec![start];
+    for (i, v) in scene.via_points_m.iter().enumerate() {
+        let p = world_from_base(*v);
+        marker(
+            &mut gizmos,
+            p,
+            0.018,
+            highlight(SceneItem::ViaPoint(i), palette::VIA),
+        );
+        path.push(p);
+    }
+    path.push(goal);
+    gizmos.linestrip(path, Color::srgba(0.3, 0.3, 0.3, 0.5));
+    for (i, o) in scene.obstacles.iter().enumerate() {
+        let p = world_from_base(o.center_m);
+        let color = highlight(SceneItem::Obstacle(i), palette::SAFETY);
+        gizmos
+            .sphere(p, o.safety_radius_m as f32, color)
+            .resolution(24);
+        gizmos.line(p, Vec3::new(p.x, 0.0, p.z), color);
+    }
+}
+
+/// Marks the mesh of an obstacle, respawned when the scene changes.
+#[derive(Component, Debug)]
+pub struct ObstacleVisual;
+
+fn sync_obstacle_meshes(
+    mut commands: Commands,
+    layout: Res<SceneLayout>,
+    existing: Query<Entity, With<ObstacleVisual>>,
+    mut meshes: ResMut<Assets<Mesh>>,
+    mut materials: ResMut<Assets<StandardMaterial>>,
+    mut shown_revision: Local<Option<u64>>,
+    mut material: Local<Option<Handle<StandardMaterial>>>,
+) {
+    if *shown_revision == Some(layout.revision) {
+        return;
+    }
+    *shown_revision = Some(layout.revision);
+    for entity in &existing {
+        commands.entity(entity).despawn();
+    }
+    let material = material
+        .get_or_insert_with(|| {
+            materials.add(StandardMaterial {
+                base_color: palette::OBSTACLE,
+                perceptual_roughness: 0.6,
+                ..default()
+            })
+        })
+        .clone();
+    for (i, o) in layout.scene.obstacles.iter().enumerate() {
+        commands.spawn((
+            Name::new(format!("obstacle {i}")),
+            ObstacleVisual,
+            Transform::from_translation(world_from_base(o.center_m)),
+            Mesh3d(meshes.add(Sphere::new(o.radius_m as f32).mesh().uv(32, 16))),
+            MeshMaterial3d(material.clone()),
+        ));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_ray_from_above_hits_the_table_where_it_points() {
+        let table = TableBounds {
+            top_center: Vec3::new(0.2, 0.0, 0.0),
+            half_size: Vec2::new(0.8, 0.6),
+        };
+        let origin = Vec3::new(1.0, 2.0, 1.0);
+        let aim = Vec3::new(0.5, 0.0, -0.2);
+        let hit = table_hit(origin, (aim - origin).normalize(), &table).unwrap();
+        assert!(hit.distance(aim) < 1e-5, "{hit}");
+        // Off the table, parallel, and pointing away all miss.
+        let off = Vec3::new(1.5, 0.0, 0.0);
+        assert!(table_hit(origin, (off - origin).normalize(), &table).is_none());
+        assert!(table_hit(origin, Vec3::X, &table).is_none());
+        assert!(table_hit(origin, Vec3::Y, &table).is_none());
+    }
+}

@@ -1,0 +1,310 @@
+//! The tool panel (bevy_egui): mode, channel, scene tool, recording and replay, readouts
+//! of `f_e`, `f_c`, effort and the limiter, and live plots of force, stiffness and effort
+//! over the last seconds. Windowed only.
+
+use std::collections::VecDeque;
+
+use bevy::prelude::*;
+use bevy_egui::input::EguiWantsInput;
+use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
+use egui_plot::{Legend, Line, Plot};
+use impedance_lfd_core::robot::control::ControllerKind;
+use nalgebra::Matrix3;
+
+use super::human::{KeyboardForce, VirtualHuman};
+use super::recording::{Recorder, RecordingSystems, Replay, toggle_recording, toggle_replay};
+use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
+use super::state::{
+    ControlMode, EndEffectorState, HumanChannel, HumanEffort, HumanIntent, JointState,
+    LimiterStatus, SceneLayout, UiCapture,
+};
+use super::{FrameSystems, SimSystems};
+
+/// How many seconds the live plots show.
+pub const PLOT_WINDOW_S: f64 = 10.0;
+/// Rate of the plotted samples, Hz.
+pub const PLOT_RATE_HZ: f64 = 50.0;
+
+/// One plotted instant.
+#[derive(Debug, Clone, Copy)]
+pub struct TraceSample {
+    pub t_s: f64,
+    pub f_e_n: f64,
+    pub f_c_n: f64,
+    pub f_teacher_n: f64,
+    /// Principal stiffnesses, N/m, ascending.
+    pub stiffness_n_per_m: [f64; 3],
+    pub effort_ns: f64,
+}
+
+/// The last [`PLOT_WINDOW_S`] seconds of readouts.
+#[derive(Resource, Debug, Default)]
+pub struct LiveTraces {
+    pub samples: VecDeque<TraceSample>,
+}
+
+/// The eigenvalues of a symmetric 3x3 stiffness (N/m), ascending.
+pub fn principal_stiffnesses(k: &[[f64; 3]; 3]) -> [f64; 3] {
+    let m = Matrix3::from_fn(|i, j| 0.5 * (k[i][j] + k[j][i]));
+    let mut values: Vec<f64> = m.symmetric_eigenvalues().iter().copied().collect();
+    values.sort_by(f64::total_cmp);
+    [values[0], values[1], values[2]]
+}
+
+pub(super) fn plugin(app: &mut App) {
+    if !app.is_plugin_added::<EguiPlugin>() {
+        app.add_plugins(EguiPlugin::default());
+    }
+    app.init_resource::<LiveTraces>()
+        .add_systems(
+            FixedUpdate,
+            collect_traces
+                .in_set(SimSystems::Record)
+                .after(RecordingSystems::Sample),
+        )
+        .add_systems(Update, capture_input.before(FrameSystems::Input))
+        .add_systems(EguiPrimaryContextPass, panel);
+}
+
+fn collect_traces(
+    effort: Res<HumanEffort>,
+    end_effector: Res<EndEffectorState>,
+    intent: Res<HumanIntent>,
+    mut traces: ResMut<LiveTraces>,
+) {
+    let t = effort.elapsed_s;
+    if traces
+        .samples
+        .back()
+        .is_some_and(|last| t - last.t_s < 1.0 / PLOT_RATE_HZ - 1e-9)
+    {
+        return;
+    }
+    traces.samples.push_back(TraceSample {
+        t_s: t,
+        f_e_n: end_effector.f_e.length() as f64,
+        f_c_n: end_effector.f_c.length() as f64,
+        f_teacher_n: intent.teacher_force.length() as f64,
+        stiffness_n_per_m: principal_stiffnesses(&end_effector.stiffness),
+        effort_ns: effort.effort_ns,
+    });
+    while traces
+        .samples
+        .front()
+        .is_some_and(|first| t - first.t_s > PLOT_WINDOW_S)
+    {
+        traces.samples.pop_front();
+    }
+}
+
+fn capture_input(wants: Option<Res<EguiWantsInput>>, mut capture: ResMut<UiCapture>) {
+    if let Some(wants) = wants {
+        capture.pointer = wants.wants_any_pointer_input();
+        capture.keyboard = wants.wants_any_keyboard_input();
+    }
+}
+
+fn vector_label(v: Vec3) -> String {
+    format!(
+        "|{:6.2}| N  ({:6.2}, {:6.2}, {:6.2})",
+        v.length(),
+        v.x,
+        v.y,
+        v.z
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn panel(
+    mut contexts: EguiContexts,
+    mut mode: ResMut<ControlMode>,
+    mut intent: ResMut<HumanIntent>,
+    mut keyboard: ResMut<KeyboardForce>,
+    mut human: ResMut<VirtualHuman>,
+    mut editor: ResMut<SceneEditor>,
+    mut layout: ResMut<SceneLayout>,
+    mut recorder: ResMut<Recorder>,
+    mut replay: ResMut<Replay>,
+    joints: Res<JointState>,
+    end_effector: Res<EndEffectorState>,
+    effort: Res<HumanEffort>,
+    limiter: Res<LimiterStatus>,
+    traces: Res<LiveTraces>,
+) -> Result {
+    let ctx = contexts.ctx_mut()?;
+    egui::Window::new("impedance-lfd")
+        .default_pos([8.0, 8.0])
+        .default_width(340.0)
+        .show(ctx, |ui| {
+            ui.heading("Controller");
+            egui::ComboBox::from_label("mode")
+                .selected_text(mode.0.name())
+                .show_ui(ui, |ui| {
+                    for kind in ControllerKind::ALL {
+                        ui.selectable_value(&mut mode.0, kind, kind.name());
+                    }
+                });
+
+            ui.separator();
+            ui.heading("Human");
+            ui.horizontal(|ui| {
+                ui.label("channel (Tab):");
+                for channel in [HumanChannel::Teacher, HumanChannel::Partner] {
+                    ui.radio_value(&mut intent.active_channel, channel, channel.name());
+                }
+            });
+            let (low, high) = KeyboardForce::RANGE_N;
+            ui.add(
+                egui::Slider::new(&mut keyboard.magnitude_n, low..=high).text("key force N (+/-)"),
+            );
+            ui.checkbox(&mut human.active, "virtual human (script)");
+            ui.label(format!(
+                "source: {}   clipped: {} (max {:.0} N requested)",
+                intent.source.name(),
+                intent.clipped_count,
+                intent.max_requested_n
+            ));
+
+            ui.separator();
+            ui.heading("Scene");
+            ui.horizontal_wrapped(|ui| {
+                for tool in SceneTool::ALL {
+                    ui.radio_value(&mut editor.tool, tool, tool.name());
+                }
+            });
+            ui.add(
+                egui::Slider::new(&mut editor.placement_height_m, 0.05..=0.8)
+                    .text("placement height m"),
+            );
+            ui.add(
+                egui::Slider::new(&mut editor.obstacle_radius_m, 0.01..=0.2)
+                    .text("obstacle radius m"),
+            );
+            ui.horizontal(|ui| {
+                if ui.button("save (F5)").clicked() {
+                    save_scene_now(&mut editor, &layout);
+                }
+                if ui.button("load (F9)").clicked() {
+                    load_scene_now(&mut editor, &mut layout);
+                }
+                ui.label(format!(
+                    "{} obstacles, {} via points, rev {}",
+                    layout.scene.obstacles.len(),
+                    layout.scene.via_points_m.len(),
+                    layout.revision
+                ));
+            });
+            if !editor.status.is_empty() {
+                ui.small(editor.status.as_str());
+            }
+
+            ui.separator();
+            ui.heading("Recording");
+            ui.horizontal(|ui| {
+                let label = if recorder.is_recording() {
+                    "stop (R)"
+                } else {
+                    "record (R)"
+                };
+                if ui.button(label).clicked() {
+                    toggle_recording(&mut recorder, &intent, &joints, &mode, &layout);
+                }
+                let label = if replay.playing {
+                    "stop replay (P)"
+                } else {
+                    "replay (P)"
+                };
+                if ui.button(label).clicked() {
+                    toggle_replay(&mut replay, &recorder);
+                }
+            });
+            match recorder.current_name() {
+                Some(name) => ui.label(format!(
+                    "recording {name}: {} samples at {:.0} Hz",
+                    recorder.samples(),
+                    recorder.rate_hz
+                )),
+                None => ui.label(match &recorder.last_saved {
+                    Some(path) => format!("saved {}", path.display()),
+                    None => format!("idle; files go to {}", recorder.dir.display()),
+                }),
+            };
+            for error in [&recorder.last_error, &replay.last_error]
+                .into_iter()
+                .flatten()
+            {
+                ui.colored_label(egui::Color32::from_rgb(200, 40, 40), error.as_str());
+            }
+
+            ui.separator();
+            ui.heading("Readouts");
+            egui::Grid::new("readouts").num_columns(2).show(ui, |ui| {
+                ui.label("f_e");
+                ui.monospace(vector_label(end_effector.f_e));
+                ui.end_row();
+                ui.label("f_c");
+                ui.monospace(vector_label(end_effector.f_c));
+                ui.end_row();
+                ui.label("effort");
+                ui.monospace(format!(
+                    "{:.3} N s over {:.1} s",
+                    effort.effort_ns, effort.elapsed_s
+                ));
+                ui.end_row();
+                ui.label("limiter");
+                ui.monospace(format!(
+                    "{} | clips {} | peak {:.1} N m {}",
+                    if limiter.active { "LIMITING" } else { "ok" },
+                    limiter.clips,
+                    limiter.peak_torque_nm,
+                    limiter.reason
+                ));
+                ui.end_row();
+                let k = principal_stiffnesses(&end_effector.stiffness);
+                ui.label("stiffness");
+                ui.monospace(format!("{:.0} / {:.0} / {:.0} N/m", k[0], k[1], k[2]));
+                ui.end_row();
+            });
+
+            let series = |f: &dyn Fn(&TraceSample) -> f64| -> Vec<[f64; 2]> {
+                traces.samples.iter().map(|s| [s.t_s, f(s)]).collect()
+            };
+            ui.label("force (N)");
+            Plot::new("force plot")
+                .height(90.0)
+                .legend(Legend::default())
+                .allow_drag(false)
+                .allow_zoom(false)
+                .allow_scroll(false)
+                .include_y(0.0)
+                .show(ui, |plot| {
+                    plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
+                    plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
+                    plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
+                });
+            ui.label("principal stiffness (N/m)");
+            Plot::new("stiffness plot")
+                .height(90.0)
+                .legend(Legend::default())
+                .allow_drag(false)
+                .allow_zoom(false)
+                .allow_scroll(false)
+                .include_y(0.0)
+                .show(ui, |plot| {
+                    for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
+                        plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
+                    }
+                });
+            ui.label("effort (N s)");
+            Plot::new("effort plot")
+                .height(70.0)
+                .allow_drag(false)
+                .allow_zoom(false)
+                .allow_scroll(false)
+                .include_y(0.0)
+                .show(ui, |plot| {
+                    plot.line(Line::new("effort", series(&|s| s.effort_ns)));
+                });
+        });
+    Ok(())
+}

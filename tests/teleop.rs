@@ -1,0 +1,636 @@
+//! ECS tests of the teleoperation plugins on the headless builder: input -> intent ->
+//! force for each source and channel, clipping, the scripted human's formula, recording
+//! round trip and crash safety, replay, and scene editing by simulated clicks.
+//!
+//! The end effector is whatever writes `EndEffectorState` (the robot plugin, or nothing
+//! here); the tests read the state each source saw and compare the force with the formula
+//! evaluated independently on it, so they hold whether or not the arm moves.
+
+use std::path::PathBuf;
+
+use bevy::input::ButtonState;
+use bevy::input::keyboard::{Key, KeyboardInput};
+use bevy::input::mouse::MouseButtonInput;
+use bevy::prelude::*;
+use impedance_lfd::app::human::{
+    KeyboardForce, MouseSpring, TimedWaypoint, VirtualHuman, spring_force,
+};
+use impedance_lfd::app::recording::{Recorder, RecordingSystems, Replay};
+use impedance_lfd::app::scene_edit::{
+    SceneEditor, SceneItem, SceneTool, load_scene, save_scene, transport_scene,
+};
+use impedance_lfd::app::state::{
+    EndEffectorState, ForceSource, HumanChannel, HumanEffort, HumanIntent, JointState, PointerRay,
+    SceneLayout, base_from_world, base_vector_from_world,
+};
+use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
+use impedance_lfd::core_lib::fsutil::scratch_dir;
+use impedance_lfd::core_lib::recording::{
+    FLUSH_INTERVAL, load_recording, read_samples, recover_partial,
+};
+
+const DT: f64 = 0.001;
+
+fn key_message(key_code: KeyCode, logical_key: Key, state: ButtonState) -> KeyboardInput {
+    KeyboardInput {
+        key_code,
+        logical_key,
+        state,
+        text: None,
+        repeat: false,
+        window: Entity::PLACEHOLDER,
+    }
+}
+
+/// Presses and releases a key through the input messages, as a window would.
+fn tap_key(app: &mut App, key_code: KeyCode, logical_key: Key) {
+    app.world_mut().write_message(key_message(
+        key_code,
+        logical_key.clone(),
+        ButtonState::Pressed,
+    ));
+    app.update();
+    app.world_mut()
+        .write_message(key_message(key_code, logical_key, ButtonState::Released));
+    app.update();
+}
+
+fn mouse(app: &mut App, state: ButtonState) {
+    app.world_mut().write_message(MouseButtonInput {
+        button: MouseButton::Left,
+        state,
+        window: Entity::PLACEHOLDER,
+    });
+}
+
+fn keys(app: &mut App) -> Mut<'_, ButtonInput<KeyCode>> {
+    app.world_mut().resource_mut::<ButtonInput<KeyCode>>()
+}
+
+fn intent(app: &App) -> HumanIntent {
+    app.world().resource::<HumanIntent>().clone()
+}
+
+fn assert_close(a: Vec3, b: Vec3, tolerance: f32, what: &str) {
+    assert!(
+        a.distance(b) <= tolerance,
+        "{what}: {a} vs {b} (tolerance {tolerance})"
+    );
+}
+
+#[test]
+fn held_arrow_keys_push_with_the_set_magnitude_on_the_teacher_channel() {
+    let mut app = headless_app(1);
+    prime_headless(&mut app);
+    let magnitude = app.world().resource::<KeyboardForce>().magnitude_n;
+
+    keys(&mut app).press(KeyCode::ArrowRight);
+    app.update();
+    let i = intent(&app);
+    assert_eq!(i.source, ForceSource::Keyboard);
+    assert_eq!(i.active_channel, HumanChannel::Teacher);
+    assert_close(i.teacher_force, Vec3::X * magnitude, 1e-5, "right arrow");
+    assert_eq!(i.partner_force, Vec3::ZERO);
+
+    // Two axes at once keep the magnitude: the direction is normalised.
+    keys(&mut app).press(KeyCode::PageUp);
+    app.update();
+    let f = intent(&app).teacher_force;
+    assert_close(
+        f,
+        Vec3::new(1.0, 1.0, 0.0).normalize() * magnitude,
+        1e-5,
+        "right + up",
+    );
+
+    // Opposite keys cancel; releasing everything stops the force.
+    keys(&mut app).press(KeyCode::PageDown);
+    app.update();
+    assert_close(
+        intent(&app).teacher_force,
+        Vec3::X * magnitude,
+        1e-5,
+        "cancel",
+    );
+    keys(&mut app).release_all();
+    app.update();
+    let i = intent(&app);
+    assert_eq!(i.teacher_force, Vec3::ZERO);
+    assert_eq!(i.source, ForceSource::None);
+}
+
+#[test]
+fn tab_switches_the_keyboard_to_the_partner_channel_and_back() {
+    let mut app = headless_app(1);
+    prime_headless(&mut app);
+    tap_key(&mut app, KeyCode::Tab, Key::Tab);
+    assert_eq!(intent(&app).active_channel, HumanChannel::Partner);
+
+    keys(&mut app).press(KeyCode::ArrowDown);
+    app.update();
+    let i = intent(&app);
+    let magnitude = app.world().resource::<KeyboardForce>().magnitude_n;
+    assert_close(i.partner_force, Vec3::Z * magnitude, 1e-5, "partner push");
+    assert_eq!(
+        i.teacher_force,
+        Vec3::ZERO,
+        "the teacher channel stays free"
+    );
+    keys(&mut app).release_all();
+
+    tap_key(&mut app, KeyCode::Tab, Key::Tab);
+    assert_eq!(intent(&app).active_channel, HumanChannel::Teacher);
+}
+
+#[test]
+fn an_absurd_keyboard_force_is_clipped_once_per_step_and_counted() {
+    let steps = 5;
+    let mut app = headless_app(steps);
+    prime_headless(&mut app);
+    app.world_mut().resource_mut::<KeyboardForce>().magnitude_n = 1000.0;
+    keys(&mut app).press(KeyCode::ArrowLeft);
+    app.update();
+    let i = intent(&app);
+    assert_close(
+        i.teacher_force,
+        -Vec3::X * HumanIntent::MAX_FORCE_N,
+        1e-3,
+        "clipped",
+    );
+    assert_eq!(i.clipped_count, steps as u64, "one clip per physics step");
+    assert_eq!(i.max_requested_n, 1000.0);
+
+    // Within the limit nothing more is counted.
+    app.world_mut().resource_mut::<KeyboardForce>().magnitude_n = 20.0;
+    app.update();
+    assert_eq!(intent(&app).clipped_count, steps as u64);
+}
+
+/// The minimum-jerk point between `a` and `b` at fraction `u`, written out independently
+/// of the app's implementation: `a + (b - a) (6 u^5 - 15 u^4 + 10 u^3)`.
+fn minimum_jerk_reference(a: Vec3, b: Vec3, u: f64) -> Vec3 {
+    let s = 6.0 * u.powi(5) - 15.0 * u.powi(4) + 10.0 * u.powi(3);
+    a + (b - a) * s as f32
+}
+
+#[test]
+fn the_virtual_human_pushes_with_its_arm_impedance_toward_the_intended_path() {
+    let mut app = headless_app(1);
+    let a = Vec3::new(0.45, 0.3, 0.3);
+    let b = Vec3::new(0.45, 0.3, -0.3);
+    let (k_h, d_h) = (150.0_f32, 20.0_f32);
+    app.insert_resource(VirtualHuman::new(
+        vec![
+            TimedWaypoint {
+                t_s: 0.0,
+                position: a,
+            },
+            TimedWaypoint {
+                t_s: 0.2,
+                position: b,
+            },
+        ],
+        k_h,
+        d_h,
+        HumanChannel::Partner,
+    ));
+    prime_headless(&mut app);
+    {
+        // Without an arm the end effector stays where it is told to be.
+        let mut ee = app.world_mut().resource_mut::<EndEffectorState>();
+        ee.position = Vec3::new(0.4, 0.32, 0.25);
+        ee.velocity = Vec3::new(0.0, 0.0, -0.1);
+    }
+    let mut checked = 0;
+    for step in 0..300 {
+        let seen = app.world().resource::<EndEffectorState>().clone();
+        app.update();
+        let t = step as f64 * DT;
+        let desired = if t >= 0.2 {
+            b
+        } else {
+            minimum_jerk_reference(a, b, t / 0.2)
+        };
+        let expected = k_h * (desired - seen.position) - d_h * seen.velocity;
+        let i = intent(&app);
+        assert_eq!(i.source, ForceSource::Script);
+        assert_eq!(i.teacher_force, Vec3::ZERO);
+        if expected.length() < HumanIntent::MAX_FORCE_N {
+            assert_close(i.partner_force, expected, 1e-3, &format!("t = {t}"));
+            checked += 1;
+        }
+    }
+    assert!(checked > 100, "only {checked} steps were below the clip");
+    let human = app.world().resource::<VirtualHuman>();
+    assert!((human.elapsed_s - 0.3).abs() < 1e-9);
+    assert!(human.finished());
+}
+
+/// The mouse spring, applied alone to a free point mass, is critically damped: the mass
+/// released at rest 0.1 m from the target follows `e(t) = e0 (1 + w t) exp(-w t)` with
+/// `w = sqrt(k / m)`, and never overshoots.
+#[test]
+fn the_mouse_spring_is_critically_damped_on_its_effective_mass() {
+    let spring = MouseSpring::default();
+    let (k, m) = (spring.stiffness_n_per_m, spring.effective_mass_kg);
+    let target = Vec3::new(0.3, 0.5, 0.0);
+    let e0 = 0.1_f32;
+    let mut p = target + Vec3::X * e0;
+    let mut v = Vec3::ZERO;
+    let h = 1e-5_f32;
+    let w = (k / m).sqrt();
+    for step in 1..=100_000 {
+        let a = spring_force(k, m, target, p, v) / m;
+        v += a * h;
+        p += v * h;
+        let t = step as f32 * h;
+        let exact = e0 * (1.0 + w * t) * (-w * t).exp();
+        let e = p.x - target.x;
+        assert!(e > -1e-6, "overshoot at t = {t}: {e}");
+        assert!((e - exact).abs() < 2e-4, "t = {t}: {e} vs {exact}");
+        assert!((p.y - target.y).abs() < 1e-7 && p.z.abs() < 1e-7);
+    }
+}
+
+#[test]
+fn dragging_the_end_effector_pulls_it_toward_the_cursor_on_a_camera_facing_plane() {
+    let mut app = headless_app(1);
+    prime_headless(&mut app);
+    let ee = app.world().resource::<EndEffectorState>().position;
+    // The camera looks along -Z; the cursor ray passes through the end effector.
+    let forward = Vec3::NEG_Z;
+    let ray_through = |p: Vec3| Ray3d::new(p - forward * 2.0, Dir3::new(forward).unwrap());
+    app.world_mut().insert_resource(PointerRay {
+        ray: Some(ray_through(ee)),
+        camera_forward: Some(forward),
+    });
+    mouse(&mut app, ButtonState::Pressed);
+    app.update();
+    // The cursor moves 0.1 m right and 0.05 m up; the target stays on the plane z = ee.z.
+    let cursor = ee + Vec3::new(0.1, 0.05, 0.7);
+    app.world_mut().resource_mut::<PointerRay>().ray = Some(ray_through(cursor));
+    app.update();
+    let spring = app.world().resource::<MouseSpring>().clone();
+    let target = Vec3::new(cursor.x, cursor.y, ee.z);
+    for _ in 0..5 {
+        let seen = app.world().resource::<EndEffectorState>().clone();
+        app.update();
+        let critical = 2.0 * (spring.stiffness_n_per_m * spring.effective_mass_kg).sqrt();
+        let expected =
+            spring.stiffness_n_per_m * (target - seen.position) - critical * seen.velocity;
+        let i = intent(&app);
+        assert_eq!(i.source, ForceSource::Mouse);
+        assert_close(i.teacher_force, expected, 1e-3, "spring force");
+    }
+    mouse(&mut app, ButtonState::Released);
+    app.update();
+    app.update();
+    let i = intent(&app);
+    assert_eq!(i.teacher_force, Vec3::ZERO, "released");
+    assert_eq!(i.source, ForceSource::None);
+}
+
+// ---------------------------------------------------------------------------------------
+// Recording
+
+/// A scripted end effector (used only while nothing else writes one): a known motion and
+/// a known wrist force, plus a 7-joint state.
+#[derive(Resource, Default)]
+struct ScriptedArm {
+    steps: u64,
+}
+
+fn drive_end_effector(
+    mut arm: ResMut<ScriptedArm>,
+    mut ee: ResMut<EndEffectorState>,
+    mut joints: ResMut<JointState>,
+) {
+    let t = arm.steps as f32 * DT as f32;
+    arm.steps += 1;
+    ee.position = Vec3::new(0.4 + 0.1 * t, 0.3 + 0.05 * t * t, -0.1);
+    ee.velocity = Vec3::new(0.1, 0.1 * t, 0.0);
+    ee.f_e = Vec3::new(3.0, 4.0 * (5.0 * t).cos(), 0.0);
+    joints.q = (0..7).map(|j| j as f64 * 0.1 + t as f64).collect();
+    joints.qd = vec![1.0; 7];
+    joints.tau = (0..7).map(|j| -(j as f64)).collect();
+}
+
+/// What the recorder saw in each physics step (read after it, so it is the same state).
+#[derive(Resource, Default)]
+struct Seen {
+    steps: Vec<(EndEffectorState, JointState, Vec3)>,
+}
+
+fn log_what_the_recorder_saw(
+    ee: Res<EndEffectorState>,
+    joints: Res<JointState>,
+    intent: Res<HumanIntent>,
+    mut seen: ResMut<Seen>,
+) {
+    seen.steps
+        .push((ee.clone(), joints.clone(), intent.teacher_force));
+}
+
+fn recording_app(dir: PathBuf, steps_per_update: u32) -> App {
+    let mut app = headless_app(steps_per_update);
+    app.insert_resource(Recorder::new(dir, 100.0))
+        .init_resource::<ScriptedArm>()
+        .init_resource::<Seen>()
+        .add_systems(
+            FixedUpdate,
+            (
+                drive_end_effector
+                    .in_set(SimSystems::Record)
+                    .before(RecordingSystems::Sample),
+                log_what_the_recorder_saw
+                    .in_set(SimSystems::Record)
+                    .after(RecordingSystems::Sample),
+            ),
+        );
+    prime_headless(&mut app);
+    app
+}
+
+fn assert_close3(a: [f64; 3], b: [f64; 3], tolerance: f64, what: &str) {
+    for i in 0..3 {
+        assert!(
+            (a[i] - b[i]).abs() <= tolerance,
+            "{what}: {a:?} vs {b:?} (tolerance {tolerance})"
+        );
+    }
+}
+
+/// Checks recorded samples against the per-step log, `first_step` being the step at which
+/// the recording started: sample `i` is step `first_step + 10 i`.
+fn check_samples_against_log(
+    samples: &[impedance_lfd::core_lib::recording::RecordingSample],
+    seen: &Seen,
+    first_step: usize,
+) {
+    for (i, s) in samples.iter().enumerate() {
+        let step = first_step + 10 * i;
+        let (ee, joints, teacher) = &seen.steps[step];
+        assert!((s.t_s - i as f64 * 0.01).abs() < 1e-12, "t of sample {i}");
+        assert_close3(s.x, base_from_world(ee.position), 1e-7, "x");
+        assert_close3(s.xd, base_vector_from_world(ee.velocity), 1e-7, "xd");
+        assert_close3(s.f_e, base_vector_from_world(ee.f_e), 1e-6, "f_e");
+        assert_close3(
+            s.f_teacher,
+            base_vector_from_world(*teacher),
+            1e-6,
+            "f_teacher",
+        );
+        // xdd: the backward difference of the velocity over one physics step (zero at the
+        // first sample, which has no previous step).
+        let xdd = if i == 0 {
+            [0.0; 3]
+        } else {
+            let before = base_vector_from_world(seen.steps[step - 1].0.velocity);
+            let now = base_vector_from_world(ee.velocity);
+            [0, 1, 2].map(|k| (now[k] - before[k]) / DT)
+        };
+        assert_close3(s.xdd, xdd, 1e-3, &format!("xdd of sample {i}"));
+        assert_eq!(s.q, joints.q);
+        assert_eq!(s.qd, joints.qd);
+        assert_eq!(s.tau, joints.tau);
+        assert_eq!(s.mode, "zero-gravity");
+    }
+}
+
+#[test]
+fn a_recording_started_and_stopped_with_r_round_trips_and_replays_its_forces() {
+    let dir = scratch_dir("teleop-roundtrip").unwrap();
+    let mut app = recording_app(dir.clone(), 1);
+    keys(&mut app).press(KeyCode::ArrowRight);
+    app.update();
+    // R starts the recording in this frame's Update, after this frame's physics step.
+    tap_key(&mut app, KeyCode::KeyR, Key::Character("r".into()));
+    // The first recorded step is the one of the release frame, the last one logged.
+    let first_step = app.world().resource::<Seen>().steps.len() - 1;
+    assert!(app.world().resource::<Recorder>().is_recording());
+    for _ in 0..248 {
+        app.update();
+    }
+    tap_key(&mut app, KeyCode::KeyR, Key::Character("r".into()));
+    keys(&mut app).release_all();
+    let recorder = app.world().resource::<Recorder>();
+    assert!(!recorder.is_recording());
+    let csv = recorder.last_saved.clone().expect("a recording was saved");
+    assert_eq!(csv, dir.join("demo-001.csv"));
+    assert!(!dir.join("demo-001.csv.part").exists());
+
+    let recording = load_recording(&csv).unwrap();
+    let seen = app.world().resource::<Seen>();
+    let recorded_steps = seen.steps.len() - first_step - 1;
+    assert_eq!(recording.samples.len(), recorded_steps.div_ceil(10));
+    assert!(recording.samples.len() >= 25);
+    assert_eq!(recording.sidecar.joints, 7);
+    assert_eq!(recording.sidecar.mode, "zero-gravity");
+    assert_eq!(recording.sidecar.rate_hz, 100.0);
+    assert_eq!(recording.sidecar.scene, transport_scene());
+    check_samples_against_log(&recording.samples, seen, first_step);
+    let pushed = recording.samples[3].f_teacher;
+    assert!(
+        (pushed[0] - 10.0).abs() < 1e-6,
+        "the key push was recorded: {pushed:?}"
+    );
+
+    // Replay: the recorded forces come back as the human's intent.
+    app.world_mut().resource_mut::<Replay>().play(&csv).unwrap();
+    for i in 0..20 {
+        app.update();
+        let intent = intent(&app);
+        assert_eq!(intent.source, ForceSource::Replay, "step {i}");
+        assert_close(
+            intent.teacher_force,
+            Vec3::X * 10.0,
+            1e-4,
+            "replayed teacher",
+        );
+        let t = i as f64 * DT;
+        let (a, b) = (&recording.samples[i / 10], &recording.samples[i / 10 + 1]);
+        let u = (t - a.t_s) / (b.t_s - a.t_s);
+        let f_e = [0, 1, 2].map(|k| a.f_e[k] + (b.f_e[k] - a.f_e[k]) * u);
+        let world = impedance_lfd::app::state::world_vector_from_base(f_e);
+        assert_close(intent.partner_force, world, 1e-4, "replayed f_e");
+    }
+}
+
+#[test]
+fn a_killed_recording_keeps_every_sample_up_to_its_last_flush() {
+    let dir = scratch_dir("teleop-crash").unwrap();
+    let mut app = recording_app(dir.clone(), 10);
+    let joints = 7;
+    {
+        let world = app.world_mut();
+        let scene = world.resource::<SceneLayout>().scene.clone();
+        let mut recorder = world.resource_mut::<Recorder>();
+        recorder
+            .start("killed", joints, "zero-gravity", "script", &scene)
+            .unwrap();
+    }
+    let first_step = app.world().resource::<Seen>().steps.len();
+    for _ in 0..5 {
+        app.update();
+    }
+    // Let the flush interval pass, so the next sample flushes everything before it.
+    std::thread::sleep(FLUSH_INTERVAL + std::time::Duration::from_millis(20));
+    app.update();
+    let flushed = app.world().resource::<Recorder>().samples();
+    assert_eq!(flushed, 6, "one sample per update of 10 steps");
+    for _ in 0..3 {
+        app.update();
+    }
+    let written = app.world().resource::<Recorder>().samples();
+    let (writer, sidecar) = app
+        .world_mut()
+        .resource_mut::<Recorder>()
+        .abandon()
+        .unwrap();
+    let part = writer.partial_path().to_owned();
+    // A crash: the buffered tail never reaches the file.
+    std::mem::forget(writer);
+    let on_disk = read_samples(&part, joints, true).unwrap();
+    assert!(
+        on_disk.len() >= flushed && on_disk.len() <= written,
+        "{} samples on disk, {flushed} flushed, {written} written",
+        on_disk.len()
+    );
+
+    let csv = recover_partial(&part, sidecar).unwrap();
+    assert!(!part.exists());
+    let recovered = load_recording(&csv).unwrap();
+    assert_eq!(recovered.samples, on_disk);
+    assert_eq!(recovered.sidecar.samples, on_disk.len());
+    assert_eq!(recovered.sidecar.source, "script");
+    check_samples_against_log(
+        &recovered.samples,
+        app.world().resource::<Seen>(),
+        first_step,
+    );
+}
+
+#[test]
+fn the_effort_is_the_time_integral_of_the_wrist_force() {
+    let dir = scratch_dir("teleop-effort").unwrap();
+    let mut app = recording_app(dir, 10);
+    for _ in 0..30 {
+        app.update();
+    }
+    let seen = app.world().resource::<Seen>();
+    let expected: f64 = seen
+        .steps
+        .iter()
+        .map(|s| s.0.f_e.length() as f64 * DT)
+        .sum();
+    let effort = app.world().resource::<HumanEffort>();
+    assert!((effort.elapsed_s - 0.3).abs() < 1e-9);
+    assert!(
+        (effort.effort_ns - expected).abs() < 1e-9,
+        "{} vs {expected}",
+        effort.effort_ns
+    );
+    assert!(expected > 1.0, "the scripted wrist force is about 3-5 N");
+}
+
+// ---------------------------------------------------------------------------------------
+// Scene editing
+
+fn ray_down_at(x: f32, z: f32) -> PointerRay {
+    PointerRay {
+        ray: Some(Ray3d::new(Vec3::new(x, 2.0, z), Dir3::NEG_Y)),
+        camera_forward: Some(Vec3::NEG_Y),
+    }
+}
+
+#[test]
+fn clicking_the_table_places_an_obstacle_dragging_moves_it_delete_removes_it() {
+    let mut app = headless_app(1);
+    prime_headless(&mut app);
+    let layout = app.world().resource::<SceneLayout>().clone();
+    assert_eq!(
+        layout.scene,
+        transport_scene(),
+        "the app starts with the transport task"
+    );
+    let revision = layout.revision;
+    let height = app.world().resource::<SceneEditor>().placement_height_m;
+    assert_eq!(
+        app.world().resource::<SceneEditor>().tool,
+        SceneTool::Obstacle
+    );
+
+    app.world_mut().insert_resource(ray_down_at(0.3, 0.4));
+    mouse(&mut app, ButtonState::Pressed);
+    app.update();
+    let layout = app.world().resource::<SceneLayout>().clone();
+    assert_eq!(layout.revision, revision + 1, "a click bumps the revision");
+    assert_eq!(layout.scene.obstacles.len(), 2);
+    let placed = layout.scene.obstacles[1].clone();
+    // World (0.3, 0, 0.4) on the table is base (0.3, -0.4, 0), lifted by the height.
+    assert_close3(placed.center_m, [0.3, -0.4, height], 1e-6, "placed");
+    assert!(placed.safety_radius_m > placed.radius_m);
+
+    // Held and moved: the obstacle follows at its height.
+    app.world_mut().insert_resource(ray_down_at(0.35, 0.45));
+    app.update();
+    let layout = app.world().resource::<SceneLayout>().clone();
+    assert_eq!(layout.revision, revision + 2);
+    assert_close3(
+        layout.scene.obstacles[1].center_m,
+        [0.35, -0.45, height],
+        1e-6,
+        "dragged",
+    );
+    // Off the table it stays where it was.
+    app.world_mut().insert_resource(ray_down_at(3.0, 0.45));
+    app.update();
+    let layout = app.world().resource::<SceneLayout>().clone();
+    assert_eq!(layout.revision, revision + 2);
+    mouse(&mut app, ButtonState::Released);
+    app.update();
+
+    // Hover it and press Delete.
+    app.world_mut().insert_resource(ray_down_at(0.35, 0.45));
+    app.update();
+    assert_eq!(
+        app.world().resource::<SceneEditor>().hovered,
+        Some(SceneItem::Obstacle(1))
+    );
+    tap_key(&mut app, KeyCode::Delete, Key::Delete);
+    let layout = app.world().resource::<SceneLayout>().clone();
+    assert_eq!(layout.revision, revision + 3);
+    assert_eq!(layout.scene.obstacles.len(), 1);
+
+    // G then a click moves the goal.
+    tap_key(&mut app, KeyCode::KeyG, Key::Character("g".into()));
+    app.world_mut().insert_resource(ray_down_at(0.6, -0.2));
+    mouse(&mut app, ButtonState::Pressed);
+    app.update();
+    mouse(&mut app, ButtonState::Released);
+    app.update();
+    let layout = app.world().resource::<SceneLayout>().clone();
+    assert_eq!(layout.revision, revision + 4);
+    assert_close3(layout.scene.goal_m, [0.6, 0.2, height], 1e-6, "goal");
+}
+
+#[test]
+fn a_scene_saved_as_json_loads_back_and_bad_files_name_the_problem() {
+    let dir = scratch_dir("teleop-scene").unwrap();
+    let path = dir.join("scene.json");
+    let mut scene = transport_scene();
+    scene.via_points_m.push([0.5, 0.1, 0.35]);
+    save_scene(&path, &scene).unwrap();
+    assert_eq!(load_scene(&path).unwrap(), scene);
+
+    std::fs::write(&path, "{\n  \"start_m\": [0, 0,\n").unwrap();
+    let err = load_scene(&path).unwrap_err().to_string();
+    assert!(err.contains("scene.json: line 3"), "{err}");
+
+    let text = serde_json::to_string(&scene)
+        .unwrap()
+        .replace("\"safety_radius_m\":0.1", "\"safety_radius_m\":0.01");
+    std::fs::write(&path, text).unwrap();
+    let err = load_scene(&path).unwrap_err().to_string();
+    assert!(err.contains("scene.json: obstacles[0]"), "{err}");
+}
