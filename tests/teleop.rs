@@ -629,8 +629,38 @@ fn a_scene_saved_as_json_loads_back_and_bad_files_name_the_problem() {
 
     let text = serde_json::to_string(&scene)
         .unwrap()
-        .replace("\"safety_radius_m\":0.1", "\"safety_radius_m\":0.01");
+        .replace("\"safety_radius_m\":0.07", "\"safety_radius_m\":0.01");
     std::fs::write(&path, text).unwrap();
     let err = load_scene(&path).unwrap_err().to_string();
     assert!(err.contains("scene.json: obstacles[0]"), "{err}");
+}
+
+#[test]
+fn the_virtual_human_walks_the_scene_from_start_to_goal_at_its_speed() {
+    let scene = transport_scene();
+    let speed = 0.15;
+    let human = VirtualHuman::default().along_scene(&scene, speed, 1.0, HumanChannel::Teacher);
+    let start = impedance_lfd::app::state::world_from_base(scene.start_m);
+    let goal = impedance_lfd::app::state::world_from_base(scene.goal_m);
+    let travel = start.distance(goal) as f64 / speed;
+    assert!(human.active && human.channel == HumanChannel::Teacher);
+    assert_close(human.desired_position(0.5).unwrap(), start, 1e-6, "holding");
+    assert_close(human.desired_position(1.0).unwrap(), start, 1e-6, "leaving");
+    // The minimum-jerk move is symmetric: half way in time is half way in space.
+    let middle = human.desired_position(1.0 + travel / 2.0).unwrap();
+    assert_close(middle, (start + goal) / 2.0, 1e-5, "middle");
+    let quarter = human.desired_position(1.0 + travel / 4.0).unwrap();
+    assert_close(
+        quarter,
+        minimum_jerk_reference(start, goal, 0.25),
+        1e-5,
+        "quarter",
+    );
+    assert_close(
+        human.desired_position(1.0 + travel).unwrap(),
+        goal,
+        1e-6,
+        "arrived",
+    );
+    assert_close(human.desired_position(100.0).unwrap(), goal, 1e-6, "stays");
 }

@@ -15,8 +15,11 @@ use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
 use bevy::window::PrimaryWindow;
 
+use impedance_lfd_core::recording::TaskScene;
+
 use super::state::{
-    EndEffectorState, ForceSource, HumanChannel, HumanIntent, PointerRay, UiCapture,
+    EndEffectorState, ForceSource, HumanChannel, HumanIntent, PointerRay, SceneLayout, UiCapture,
+    world_from_base,
 };
 use super::{FrameSystems, SimSystems};
 
@@ -242,6 +245,47 @@ impl VirtualHuman {
         }
     }
 
+    /// A script along the task scene: it holds still at the start for `hold_s`, then
+    /// walks the straight segments start -> via points -> goal at `speed_m_per_s` (each
+    /// segment a minimum-jerk move of its length / speed), on `channel`. The arm impedance
+    /// is kept. The path goes straight through any obstacle: avoiding it is the robot's
+    /// business, so the human behaves the same whatever controller runs.
+    pub fn along_scene(
+        &self,
+        scene: &TaskScene,
+        speed_m_per_s: f64,
+        hold_s: f64,
+        channel: HumanChannel,
+    ) -> Self {
+        let mut points = vec![world_from_base(scene.start_m)];
+        points.extend(scene.via_points_m.iter().map(|v| world_from_base(*v)));
+        points.push(world_from_base(scene.goal_m));
+        let mut t = hold_s.max(0.0);
+        let mut path = vec![TimedWaypoint {
+            t_s: 0.0,
+            position: points[0],
+        }];
+        for pair in points.windows(2) {
+            path.push(TimedWaypoint {
+                t_s: t,
+                position: pair[0],
+            });
+            t += pair[0].distance(pair[1]) as f64 / speed_m_per_s.max(1e-3);
+            path.push(TimedWaypoint {
+                t_s: t,
+                position: pair[1],
+            });
+        }
+        path.dedup_by(|b, a| a.t_s == b.t_s && a.position == b.position);
+        Self {
+            path,
+            channel,
+            active: true,
+            elapsed_s: 0.0,
+            ..self.clone()
+        }
+    }
+
     /// Whether the script time is past the last waypoint.
     pub fn finished(&self) -> bool {
         self.path.last().is_none_or(|w| self.elapsed_s >= w.t_s)
@@ -308,7 +352,11 @@ pub(super) fn plugin(app: &mut App) {
             Update,
             (
                 update_pointer_ray,
-                (toggle_channel, adjust_keyboard_magnitude),
+                (
+                    toggle_channel,
+                    adjust_keyboard_magnitude,
+                    toggle_virtual_human,
+                ),
                 grab_with_mouse,
             )
                 .chain()
@@ -417,6 +465,36 @@ fn toggle_channel(
 ) {
     if !capture.keyboard && keys.just_pressed(KeyCode::Tab) {
         intent.active_channel = intent.active_channel.toggled();
+    }
+}
+
+/// The virtual human's walking speed along the scene when started from the app, m/s.
+pub const VIRTUAL_HUMAN_SPEED_M_PER_S: f64 = 0.15;
+
+/// Starts the virtual human along the current scene (from its start, on the active
+/// channel), or stops it.
+pub fn toggle_virtual_human_along(
+    human: &mut VirtualHuman,
+    scene: &TaskScene,
+    channel: HumanChannel,
+) {
+    if human.active {
+        human.active = false;
+    } else {
+        *human = human.along_scene(scene, VIRTUAL_HUMAN_SPEED_M_PER_S, 1.0, channel);
+    }
+}
+
+/// H starts or stops the virtual human.
+fn toggle_virtual_human(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    layout: Res<SceneLayout>,
+    intent: Res<HumanIntent>,
+    mut human: ResMut<VirtualHuman>,
+) {
+    if !capture.keyboard && keys.just_pressed(KeyCode::KeyH) {
+        toggle_virtual_human_along(&mut human, &layout.scene, intent.active_channel);
     }
 }
 

@@ -408,8 +408,20 @@ pub fn toggle_replay(replay: &mut Replay, recorder: &Recorder) {
         replay.playing = false;
         return;
     }
-    let Some(path) = recorder.last_saved.clone().or_else(|| replay.path.clone()) else {
-        replay.last_error = Some("nothing recorded yet".into());
+    let newest_in_dir = || {
+        std::fs::read_dir(&recorder.dir)
+            .ok()?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+            .max()
+    };
+    let Some(path) = recorder
+        .last_saved
+        .clone()
+        .or_else(|| replay.path.clone())
+        .or_else(newest_in_dir)
+    else {
+        replay.last_error = Some(format!("no recording in {}", recorder.dir.display()));
         return;
     };
     if let Err(e) = replay.play(&path) {

@@ -75,9 +75,9 @@ impl Default for SceneEditor {
     fn default() -> Self {
         Self {
             tool: SceneTool::Obstacle,
-            placement_height_m: 0.3,
-            obstacle_radius_m: 0.05,
-            safety_margin_m: 0.05,
+            placement_height_m: 0.2,
+            obstacle_radius_m: 0.04,
+            safety_margin_m: 0.03,
             hovered: None,
             dragging: None,
             scene_path: super::recording::default_demos_dir().join("scene.json"),
@@ -90,12 +90,12 @@ impl Default for SceneEditor {
 /// the object 0.6 m across the table in front of the robot, past one obstacle.
 pub fn transport_scene() -> TaskScene {
     TaskScene {
-        start_m: [0.45, -0.3, 0.3],
-        goal_m: [0.45, 0.3, 0.3],
+        start_m: [0.45, -0.3, 0.2],
+        goal_m: [0.45, 0.3, 0.2],
         obstacles: vec![SceneObstacle {
-            center_m: [0.5, 0.0, 0.3],
-            radius_m: 0.05,
-            safety_radius_m: 0.1,
+            center_m: [0.45, 0.0, 0.2],
+            radius_m: 0.04,
+            safety_radius_m: 0.07,
         }],
         via_points_m: Vec::new(),
     }

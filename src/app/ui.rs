@@ -4,6 +4,7 @@
 
 use std::collections::VecDeque;
 
+use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
 use bevy_egui::input::EguiWantsInput;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
@@ -11,12 +12,12 @@ use egui_plot::{Legend, Line, Plot};
 use impedance_lfd_core::robot::control::ControllerKind;
 use nalgebra::Matrix3;
 
-use super::human::{KeyboardForce, VirtualHuman};
+use super::human::{KeyboardForce, VirtualHuman, toggle_virtual_human_along};
 use super::recording::{Recorder, RecordingSystems, Replay, toggle_recording, toggle_replay};
 use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
 use super::state::{
     ControlMode, EndEffectorState, HumanChannel, HumanEffort, HumanIntent, JointState,
-    LimiterStatus, SceneLayout, UiCapture,
+    LimiterStatus, SceneLayout, UiCapture, world_vector_from_base,
 };
 use super::{FrameSystems, SimSystems};
 
@@ -63,7 +64,13 @@ pub(super) fn plugin(app: &mut App) {
                 .after(RecordingSystems::Sample),
         )
         .add_systems(Update, capture_input.before(FrameSystems::Input))
-        .add_systems(EguiPrimaryContextPass, panel);
+        .add_systems(EguiPrimaryContextPass, panel)
+        .add_systems(
+            Update,
+            draw_stiffness_ellipsoid
+                .in_set(FrameSystems::Ui)
+                .run_if(resource_exists::<GizmoConfigStore>),
+        );
 }
 
 fn collect_traces(
@@ -94,6 +101,53 @@ fn collect_traces(
         .is_some_and(|first| t - first.t_s > PLOT_WINDOW_S)
     {
         traces.samples.pop_front();
+    }
+}
+
+/// Semi-axis length of the drawn stiffness ellipsoid per N/m of principal stiffness, m.
+pub const ELLIPSOID_M_PER_N_PER_M: f32 = 0.00025;
+
+/// The principal stiffnesses (N/m, ascending) and their unit axes in the world frame.
+pub fn stiffness_axes_world(k: &[[f64; 3]; 3]) -> [(f64, Vec3); 3] {
+    let m = Matrix3::from_fn(|i, j| 0.5 * (k[i][j] + k[j][i]));
+    let eigen = m.symmetric_eigen();
+    let mut axes: Vec<(f64, Vec3)> = (0..3)
+        .map(|i| {
+            let v = eigen.eigenvectors.column(i);
+            (
+                eigen.eigenvalues[i],
+                world_vector_from_base([v[0], v[1], v[2]]).normalize_or_zero(),
+            )
+        })
+        .collect();
+    axes.sort_by(|a, b| a.0.total_cmp(&b.0));
+    [axes[0], axes[1], axes[2]]
+}
+
+/// The stiffness ellipsoid at the end effector: its three principal sections, each
+/// semi-axis [`ELLIPSOID_M_PER_N_PER_M`] per N/m along a principal direction.
+fn draw_stiffness_ellipsoid(mut gizmos: Gizmos, end_effector: Res<EndEffectorState>) {
+    let axes = stiffness_axes_world(&end_effector.stiffness);
+    if axes.iter().all(|(k, _)| k.abs() < 1e-6) {
+        return;
+    }
+    let color = Color::srgba(0.1, 0.6, 0.9, 0.9);
+    for (a, b) in [(0, 1), (1, 2), (2, 0)] {
+        let (ka, ea) = axes[a];
+        let (kb, eb) = axes[b];
+        let normal = ea.cross(eb);
+        if normal.length_squared() < 0.5 {
+            continue;
+        }
+        let rotation = Quat::from_mat3(&Mat3::from_cols(ea, eb, normal.normalize()));
+        let half = Vec2::new(ka.max(0.0) as f32, kb.max(0.0) as f32) * ELLIPSOID_M_PER_N_PER_M;
+        gizmos
+            .ellipse(
+                Isometry3d::new(end_effector.position, rotation),
+                half,
+                color,
+            )
+            .resolution(48);
     }
 }
 
@@ -135,6 +189,7 @@ fn panel(
     egui::Window::new("impedance-lfd")
         .default_pos([8.0, 8.0])
         .default_width(340.0)
+        .vscroll(true)
         .show(ctx, |ui| {
             ui.heading("Controller");
             egui::ComboBox::from_label("mode")
@@ -157,7 +212,14 @@ fn panel(
             ui.add(
                 egui::Slider::new(&mut keyboard.magnitude_n, low..=high).text("key force N (+/-)"),
             );
-            ui.checkbox(&mut human.active, "virtual human (script)");
+            let mut scripted = human.active;
+            if ui
+                .checkbox(&mut scripted, "virtual human along the scene (H)")
+                .changed()
+            {
+                let channel = intent.active_channel;
+                toggle_virtual_human_along(&mut human, &layout.scene, channel);
+            }
             ui.label(format!(
                 "source: {}   clipped: {} (max {:.0} N requested)",
                 intent.source.name(),
@@ -269,41 +331,45 @@ fn panel(
             let series = |f: &dyn Fn(&TraceSample) -> f64| -> Vec<[f64; 2]> {
                 traces.samples.iter().map(|s| [s.t_s, f(s)]).collect()
             };
-            ui.label("force (N)");
-            Plot::new("force plot")
-                .height(90.0)
-                .legend(Legend::default())
-                .allow_drag(false)
-                .allow_zoom(false)
-                .allow_scroll(false)
-                .include_y(0.0)
-                .show(ui, |plot| {
-                    plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
-                    plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
-                    plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
-                });
-            ui.label("principal stiffness (N/m)");
-            Plot::new("stiffness plot")
-                .height(90.0)
-                .legend(Legend::default())
-                .allow_drag(false)
-                .allow_zoom(false)
-                .allow_scroll(false)
-                .include_y(0.0)
-                .show(ui, |plot| {
-                    for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
-                        plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
-                    }
-                });
-            ui.label("effort (N s)");
-            Plot::new("effort plot")
-                .height(70.0)
-                .allow_drag(false)
-                .allow_zoom(false)
-                .allow_scroll(false)
-                .include_y(0.0)
-                .show(ui, |plot| {
-                    plot.line(Line::new("effort", series(&|s| s.effort_ns)));
+            egui::CollapsingHeader::new("live plots (last 10 s)")
+                .default_open(true)
+                .show(ui, |ui| {
+                    ui.label("force (N)");
+                    Plot::new("force plot")
+                        .height(70.0)
+                        .legend(Legend::default())
+                        .allow_drag(false)
+                        .allow_zoom(false)
+                        .allow_scroll(false)
+                        .include_y(0.0)
+                        .show(ui, |plot| {
+                            plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
+                            plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
+                            plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
+                        });
+                    ui.label("principal stiffness (N/m)");
+                    Plot::new("stiffness plot")
+                        .height(70.0)
+                        .legend(Legend::default())
+                        .allow_drag(false)
+                        .allow_zoom(false)
+                        .allow_scroll(false)
+                        .include_y(0.0)
+                        .show(ui, |plot| {
+                            for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
+                                plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
+                            }
+                        });
+                    ui.label("effort (N s)");
+                    Plot::new("effort plot")
+                        .height(60.0)
+                        .allow_drag(false)
+                        .allow_zoom(false)
+                        .allow_scroll(false)
+                        .include_y(0.0)
+                        .show(ui, |plot| {
+                            plot.line(Line::new("effort", series(&|s| s.effort_ns)));
+                        });
                 });
         });
     Ok(())
