@@ -270,6 +270,8 @@ fn dragging_the_end_effector_pulls_it_toward_the_cursor_on_a_camera_facing_plane
     let cursor = ee + Vec3::new(0.1, 0.05, 0.7);
     app.world_mut().resource_mut::<PointerRay>().ray = Some(ray_through(cursor));
     app.update();
+    // A moving end effector (unless an arm overwrites it), so the damping term counts.
+    app.world_mut().resource_mut::<EndEffectorState>().velocity = Vec3::new(0.2, -0.1, 0.05);
     let spring = app.world().resource::<MouseSpring>().clone();
     let target = Vec3::new(cursor.x, cursor.y, ee.z);
     for _ in 0..5 {

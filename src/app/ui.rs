@@ -186,9 +186,11 @@ fn panel(
     traces: Res<LiveTraces>,
 ) -> Result {
     let ctx = contexts.ctx_mut()?;
+    let height = (ctx.content_rect().height() - 24.0).max(200.0);
     egui::Window::new("impedance-lfd")
         .default_pos([8.0, 8.0])
         .default_width(340.0)
+        .default_height(height)
         .vscroll(true)
         .show(ctx, |ui| {
             ui.heading("Controller");
@@ -199,6 +201,36 @@ fn panel(
                         ui.selectable_value(&mut mode.0, kind, kind.name());
                     }
                 });
+
+            ui.separator();
+            ui.heading("Readouts");
+            egui::Grid::new("readouts").num_columns(2).show(ui, |ui| {
+                ui.label("f_e");
+                ui.monospace(vector_label(end_effector.f_e));
+                ui.end_row();
+                ui.label("f_c");
+                ui.monospace(vector_label(end_effector.f_c));
+                ui.end_row();
+                ui.label("effort");
+                ui.monospace(format!(
+                    "{:.3} N s over {:.1} s",
+                    effort.effort_ns, effort.elapsed_s
+                ));
+                ui.end_row();
+                ui.label("limiter");
+                ui.monospace(format!(
+                    "{} | clips {} | peak {:.1} N m {}",
+                    if limiter.active { "LIMITING" } else { "ok" },
+                    limiter.clips,
+                    limiter.peak_torque_nm,
+                    limiter.reason
+                ));
+                ui.end_row();
+                let k = principal_stiffnesses(&end_effector.stiffness);
+                ui.label("stiffness");
+                ui.monospace(format!("{:.0} / {:.0} / {:.0} N/m", k[0], k[1], k[2]));
+                ui.end_row();
+            });
 
             ui.separator();
             ui.heading("Human");
@@ -297,36 +329,6 @@ fn panel(
             {
                 ui.colored_label(egui::Color32::from_rgb(200, 40, 40), error.as_str());
             }
-
-            ui.separator();
-            ui.heading("Readouts");
-            egui::Grid::new("readouts").num_columns(2).show(ui, |ui| {
-                ui.label("f_e");
-                ui.monospace(vector_label(end_effector.f_e));
-                ui.end_row();
-                ui.label("f_c");
-                ui.monospace(vector_label(end_effector.f_c));
-                ui.end_row();
-                ui.label("effort");
-                ui.monospace(format!(
-                    "{:.3} N s over {:.1} s",
-                    effort.effort_ns, effort.elapsed_s
-                ));
-                ui.end_row();
-                ui.label("limiter");
-                ui.monospace(format!(
-                    "{} | clips {} | peak {:.1} N m {}",
-                    if limiter.active { "LIMITING" } else { "ok" },
-                    limiter.clips,
-                    limiter.peak_torque_nm,
-                    limiter.reason
-                ));
-                ui.end_row();
-                let k = principal_stiffnesses(&end_effector.stiffness);
-                ui.label("stiffness");
-                ui.monospace(format!("{:.0} / {:.0} / {:.0} N/m", k[0], k[1], k[2]));
-                ui.end_row();
-            });
 
             let series = |f: &dyn Fn(&TraceSample) -> f64| -> Vec<[f64; 2]> {
                 traces.samples.iter().map(|s| [s.t_s, f(s)]).collect()
