@@ -15,7 +15,7 @@ use bevy::prelude::*;
 use impedance_lfd::app::human::{
     KeyboardForce, MouseSpring, TimedWaypoint, VirtualHuman, spring_force,
 };
-use impedance_lfd::app::recording::{Recorder, RecordingSystems, Replay};
+use impedance_lfd::app::recording::{Recorder, RecordingSystems, Replay, recover_stale_recordings};
 use impedance_lfd::app::scene_edit::{
     SceneEditor, SceneItem, SceneTool, load_scene, save_scene, transport_scene,
 };
@@ -510,6 +510,32 @@ fn a_killed_recording_keeps_every_sample_up_to_its_last_flush() {
         app.world().resource::<Seen>(),
         first_step,
     );
+
+    // A second killed recording, left for the next start of the app to find.
+    let scene = app.world().resource::<SceneLayout>().scene.clone();
+    app.world_mut()
+        .resource_mut::<Recorder>()
+        .start("left-behind", joints, "zero-gravity", "keyboard", &scene)
+        .unwrap();
+    for _ in 0..4 {
+        app.update();
+    }
+    let (mut writer, _) = app
+        .world_mut()
+        .resource_mut::<Recorder>()
+        .abandon()
+        .unwrap();
+    writer.flush().unwrap();
+    std::mem::forget(writer);
+    let (found, failed) = recover_stale_recordings(&dir, &scene);
+    assert!(failed.is_empty(), "{failed:?}");
+    assert_eq!(found, vec![dir.join("left-behind.csv")]);
+    let left = load_recording(&found[0]).unwrap();
+    assert_eq!(left.samples.len(), 4);
+    assert_eq!(left.sidecar.joints, joints);
+    assert!((left.sidecar.rate_hz - 100.0).abs() < 1e-9);
+    assert_eq!(left.sidecar.mode, "zero-gravity");
+    assert_eq!(left.sidecar.source, "recovered");
 }
 
 #[test]

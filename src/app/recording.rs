@@ -284,9 +284,103 @@ impl Replay {
     }
 }
 
+/// Turns every `NAME.csv.part` left in `dir` by a killed recording into a complete
+/// recording, with a sidecar rebuilt from what the file holds: the joint count from its
+/// header, the rate from its first two samples, the mode from its last sample; source
+/// `recovered` and the given scene. Returns the recovered CSVs; a file that cannot be
+/// recovered is reported by name and left in place.
+pub fn recover_stale_recordings(
+    dir: &Path,
+    scene: &impedance_lfd_core::recording::TaskScene,
+) -> (Vec<PathBuf>, Vec<String>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return (Vec::new(), Vec::new());
+    };
+    let mut parts: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.to_string_lossy().ends_with(".csv.part"))
+        .collect();
+    parts.sort();
+    let (mut recovered, mut failed) = (Vec::new(), Vec::new());
+    for part in parts {
+        match recover_one(&part, scene) {
+            Ok(csv) => recovered.push(csv),
+            Err(e) => failed.push(e.to_string()),
+        }
+    }
+    (recovered, failed)
+}
+
+fn recover_one(
+    part: &Path,
+    scene: &impedance_lfd_core::recording::TaskScene,
+) -> Result<PathBuf, RecordingError> {
+    use std::io::BufRead as _;
+    let file = std::fs::File::open(part).map_err(|source| RecordingError::Io {
+        path: part.to_owned(),
+        source,
+    })?;
+    let mut header = String::new();
+    std::io::BufReader::new(file)
+        .read_line(&mut header)
+        .map_err(|source| RecordingError::Io {
+            path: part.to_owned(),
+            source,
+        })?;
+    let joints = header
+        .trim_end()
+        .split(',')
+        .filter(|c| {
+            c.strip_prefix("tau")
+                .is_some_and(|n| n.parse::<usize>().is_ok())
+        })
+        .count();
+    let samples = impedance_lfd_core::recording::read_samples(part, joints, true)?;
+    let rate_hz = match samples.as_slice() {
+        [a, b, ..] if b.t_s > a.t_s => 1.0 / (b.t_s - a.t_s),
+        _ => DEFAULT_RATE_HZ,
+    };
+    let file_name = part.file_name().map(|n| n.to_string_lossy().into_owned());
+    let name = file_name
+        .as_deref()
+        .and_then(|n| n.strip_suffix(".csv.part"))
+        .unwrap_or("recovered")
+        .to_owned();
+    let sidecar = RecordingSidecar {
+        format_version: RECORDING_FORMAT_VERSION,
+        name,
+        rate_hz,
+        joints,
+        mode: samples.last().map_or_else(String::new, |s| s.mode.clone()),
+        source: "recovered".into(),
+        samples: samples.len(),
+        duration_s: 0.0,
+        scene: scene.clone(),
+        columns: columns(joints),
+    };
+    impedance_lfd_core::recording::recover_partial(part, sidecar)
+}
+
+/// At start-up, recordings a crash left behind become complete recordings.
+fn recover_at_startup(mut recorder: ResMut<Recorder>, layout: Res<SceneLayout>) {
+    let (recovered, failed) = recover_stale_recordings(&recorder.dir, &layout.scene);
+    for csv in &recovered {
+        info!("recovered the interrupted recording {}", csv.display());
+    }
+    if let Some(csv) = recovered.last() {
+        recorder.last_saved = Some(csv.clone());
+    }
+    if !failed.is_empty() {
+        let message = format!("cannot recover: {}", failed.join("; "));
+        warn!("{message}");
+        recorder.last_error = Some(message);
+    }
+}
+
 pub(super) fn plugin(app: &mut App) {
     app.init_resource::<Recorder>()
         .init_resource::<Replay>()
+        .add_systems(PostStartup, recover_at_startup)
         .configure_sets(
             FixedUpdate,
             RecordingSystems::Sample.in_set(SimSystems::Record),
