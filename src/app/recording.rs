@@ -451,6 +451,7 @@ fn sample_recording(
 }
 
 /// R toggles recording, P replays the last recording (or stops a replay).
+#[allow(clippy::too_many_arguments)]
 fn recording_keys(
     keys: Res<ButtonInput<KeyCode>>,
     capture: Res<UiCapture>,

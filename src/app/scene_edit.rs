@@ -363,13 +363,13 @@ fn edit_keys(
             editor.tool = tool;
         }
     }
-    if keys.just_pressed(KeyCode::Delete) || keys.just_pressed(KeyCode::Backspace) {
-        if let Some(item) = editor.hovered.take() {
-            if remove_item(&mut layout.scene, item) {
-                layout.revision += 1;
-                editor.dragging = None;
-            }
-        }
+    let delete = keys.just_pressed(KeyCode::Delete) || keys.just_pressed(KeyCode::Backspace);
+    if delete
+        && let Some(item) = editor.hovered.take()
+        && remove_item(&mut layout.scene, item)
+    {
+        layout.revision += 1;
+        editor.dragging = None;
     }
 }
 
