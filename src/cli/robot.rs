@@ -10,9 +10,8 @@ use nalgebra::{DMatrix, Matrix3, Vector3};
 use serde::Serialize;
 
 use impedance_lfd::core_lib::robot::{
-    ArmSim, CartesianGains, Chain, ConstantImpedance, ControllerKind, Integrator, LearnedParts,
-    PANDA_READY, SafeController, SafetyLimits, SphereModulation, StraightLineReference,
-    build_controller,
+    ArmSim, CartesianGains, Chain, ConstantImpedance, ControllerKind, Integrator, LearnedParts, PANDA_READY,
+    SafeController, SafetyLimits, SphereModulation, StraightLineReference, build_controller,
 };
 
 use super::output::{Table, print_json};
@@ -104,11 +103,7 @@ pub fn run(command: RobotCommand) -> anyhow::Result<()> {
 }
 
 fn load_chain(urdf: Option<PathBuf>, tip: Option<&str>) -> anyhow::Result<Chain> {
-    let path = urdf.unwrap_or_else(|| {
-        impedance_lfd::assets_dir()
-            .join("robots")
-            .join("panda.urdf")
-    });
+    let path = urdf.unwrap_or_else(|| impedance_lfd::assets_dir().join("robots").join("panda.urdf"));
     let chain = Chain::from_urdf_file(&path, tip)?;
     for w in &chain.warnings {
         eprintln!("warning: {}: {w}", path.display());
@@ -124,18 +119,14 @@ fn parse_list(flag: &str, text: &str) -> anyhow::Result<Vec<f64>> {
     text.split(',')
         .enumerate()
         .map(|(i, s)| {
-            s.trim().parse::<f64>().with_context(|| {
-                format!("{flag}: entry {} ({:?}) is not a number", i + 1, s.trim())
-            })
+            s.trim()
+                .parse::<f64>()
+                .with_context(|| format!("{flag}: entry {} ({:?}) is not a number", i + 1, s.trim()))
         })
         .collect()
 }
 
-fn parse_q(
-    chain: &Chain,
-    q: Option<&str>,
-    default: impl FnOnce(usize) -> Vec<f64>,
-) -> anyhow::Result<Vec<f64>> {
+fn parse_q(chain: &Chain, q: Option<&str>, default: impl FnOnce(usize) -> Vec<f64>) -> anyhow::Result<Vec<f64>> {
     let values = match q {
         Some(text) => parse_list("--q", text)?,
         None => default(chain.dof()),
@@ -153,22 +144,13 @@ fn parse_q(
 
 fn parse_vec3(flag: &str, text: &str) -> anyhow::Result<Vector3<f64>> {
     let v = parse_list(flag, text)?;
-    anyhow::ensure!(
-        v.len() == 3,
-        "{flag}: expected 3 comma-separated numbers, got {}",
-        v.len()
-    );
-    anyhow::ensure!(
-        v.iter().all(|x| x.is_finite()),
-        "{flag}: {v:?} has a non-finite entry"
-    );
+    anyhow::ensure!(v.len() == 3, "{flag}: expected 3 comma-separated numbers, got {}", v.len());
+    anyhow::ensure!(v.iter().all(|x| x.is_finite()), "{flag}: {v:?} has a non-finite entry");
     Ok(Vector3::new(v[0], v[1], v[2]))
 }
 
 fn rows(m: &DMatrix<f64>) -> Vec<Vec<f64>> {
-    (0..m.nrows())
-        .map(|r| m.row(r).iter().copied().collect())
-        .collect()
+    (0..m.nrows()).map(|r| m.row(r).iter().copied().collect()).collect()
 }
 
 #[derive(Serialize)]
@@ -189,12 +171,7 @@ struct Inspection {
     warnings: Vec<String>,
 }
 
-fn inspect(
-    urdf: Option<PathBuf>,
-    tip: Option<String>,
-    q: Option<String>,
-    json: bool,
-) -> anyhow::Result<()> {
+fn inspect(urdf: Option<PathBuf>, tip: Option<String>, q: Option<String>, json: bool) -> anyhow::Result<()> {
     let chain = load_chain(urdf, tip.as_deref())?;
     let q = parse_q(&chain, q.as_deref(), |n| vec![0.0; n])?;
     let n = chain.dof();
@@ -231,9 +208,7 @@ fn inspect(
         "{} : {} -> {} ({} joints, moving mass {:.4} kg), gravity {:?} m/s^2",
         report.robot, report.root_link, report.tip_link, n, report.moving_mass_kg, report.gravity
     );
-    let mut joints = Table::new([
-        "joint", "type", "q", "lower", "upper", "effort", "damping", "g(q)",
-    ]);
+    let mut joints = Table::new(["joint", "type", "q", "lower", "upper", "effort", "damping", "g(q)"]);
     for (i, j) in chain.joints.iter().enumerate() {
         joints.row([
             j.name.clone(),
@@ -248,10 +223,7 @@ fn inspect(
     }
     joints.print();
     println!("\nee_position (m): [{:.6}, {:.6}, {:.6}]", t.x, t.y, t.z);
-    println!(
-        "ee_quaternion_xyzw: [{:.6}, {:.6}, {:.6}, {:.6}]",
-        r.i, r.j, r.k, r.w
-    );
+    println!("ee_quaternion_xyzw: [{:.6}, {:.6}, {:.6}, {:.6}]", r.i, r.j, r.k, r.w);
     print_matrix("jacobian (rows vx vy vz wx wy wz)", &jac);
     print_matrix("mass_matrix M(q) (kg m^2)", &mass);
     Ok(())
@@ -318,11 +290,7 @@ fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
         )))?;
     }
     let q0 = parse_q(&chain, args.q.as_deref(), |n| {
-        if n == 7 {
-            PANDA_READY.to_vec()
-        } else {
-            vec![0.0; n]
-        }
+        if n == 7 { PANDA_READY.to_vec() } else { vec![0.0; n] }
     })?;
     let mut sim = ArmSim::new(chain.clone(), &q0, 1e-3)?;
     sim.integrator = match args.integrator.as_str() {
@@ -334,14 +302,10 @@ fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
     let parts = LearnedParts {
         reference: Box::new(StraightLineReference::new(ee_start + goal_offset, 0.1)),
         policy: Box::new(ConstantImpedance::new(Matrix3::identity() * 300.0, 2.0)),
-        modulation: Some(Box::new(SphereModulation::new(
-            ee_start + goal_offset / 2.0,
-            0.04,
-        ))),
+        modulation: Some(Box::new(SphereModulation::new(ee_start + goal_offset / 2.0, 0.04))),
     };
     let controller = build_controller(kind, &chain, CartesianGains::default(), Some(parts))?;
-    let mut controller =
-        SafeController::new(&chain, controller, SafetyLimits::from_chain(&chain), &q0)?;
+    let mut controller = SafeController::new(&chain, controller, SafetyLimits::from_chain(&chain), &q0)?;
     let steps = (args.seconds / sim.dt_s).round() as u64;
     let mut safe_stop = None;
     let start = Instant::now();

@@ -13,39 +13,17 @@ fn matrix(value: &serde_json::Value) -> Vec<Vec<f64>> {
         .as_array()
         .expect("rows")
         .iter()
-        .map(|r| {
-            r.as_array()
-                .expect("row")
-                .iter()
-                .map(|v| v.as_f64().unwrap())
-                .collect()
-        })
+        .map(|r| r.as_array().expect("row").iter().map(|v| v.as_f64().unwrap()).collect())
         .collect()
 }
 
 #[test]
 fn inspect_panda_at_zero_matches_the_published_kinematics() {
     let panda = asset("panda.urdf");
-    let v = run_json(&[
-        "robot",
-        "inspect",
-        "--urdf",
-        &panda,
-        "--q",
-        "0,0,0,0,0,0,0",
-        "--json",
-    ]);
-    let p: Vec<f64> = v["ee_position"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
+    let v = run_json(&["robot", "inspect", "--urdf", &panda, "--q", "0,0,0,0,0,0,0", "--json"]);
+    let p: Vec<f64> = v["ee_position"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
     // a7 = 0.088; d1 + d3 + d5 - d_flange - d_tcp = 0.333 + 0.316 + 0.384 - 0.107 - 0.1034.
-    assert!(
-        (p[0] - 0.088).abs() < 1e-9 && p[1].abs() < 1e-9 && (p[2] - 0.8226).abs() < 1e-9,
-        "{p:?}"
-    );
+    assert!((p[0] - 0.088).abs() < 1e-9 && p[1].abs() < 1e-9 && (p[2] - 0.8226).abs() < 1e-9, "{p:?}");
     let quat = v["ee_quaternion_xyzw"].as_array().unwrap();
     assert_eq!(quat.len(), 4);
     let jac = matrix(&v["jacobian"]);
@@ -61,69 +39,28 @@ fn inspect_panda_at_zero_matches_the_published_kinematics() {
             assert!((m[i][j] - m[j][i]).abs() < 1e-12);
         }
     }
-    let g: Vec<f64> = v["gravity_torques"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
+    let g: Vec<f64> = v["gravity_torques"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
     assert_eq!(g.len(), 7);
-    assert!(
-        g[0].abs() < 1e-9,
-        "gravity does not load the vertical axis: {g:?}"
-    );
+    assert!(g[0].abs() < 1e-9, "gravity does not load the vertical axis: {g:?}");
     assert_eq!(v["tip_link"], "panda_hand_tcp");
 }
 
 #[test]
 fn inspect_defaults_to_the_shipped_panda_and_accepts_negative_q() {
-    let v = run_json(&[
-        "robot",
-        "inspect",
-        "--q",
-        "0,-0.785,0,-2.356,0,1.571,0.785",
-        "--json",
-    ]);
+    let v = run_json(&["robot", "inspect", "--q", "0,-0.785,0,-2.356,0,1.571,0.785", "--json"]);
     assert_eq!(v["robot"], "panda");
     let g = v["gravity_torques"].as_array().unwrap();
-    assert!(
-        g[1].as_f64().unwrap().abs() > 1.0,
-        "the shoulder carries the arm: {g:?}"
-    );
+    assert!(g[1].as_f64().unwrap().abs() > 1.0, "the shoulder carries the arm: {g:?}");
 }
 
 #[test]
 fn inspect_fixture_with_a_prismatic_joint_and_a_finger_branch() {
     let urdf = asset("test_arm.urdf");
-    let v = run_json(&[
-        "robot",
-        "inspect",
-        "--urdf",
-        &urdf,
-        "--q",
-        "0.1,0.05,-0.3,1.0",
-        "--json",
-    ]);
+    let v = run_json(&["robot", "inspect", "--urdf", &urdf, "--q", "0.1,0.05,-0.3,1.0", "--json"]);
     assert_eq!(v["tip_link"], "tcp");
     assert_eq!(matrix(&v["jacobian"])[0].len(), 4);
-    assert!(
-        v["warnings"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|w| w.as_str().unwrap().contains("turntable.stl"))
-    );
-    let finger = run_json(&[
-        "robot",
-        "inspect",
-        "--urdf",
-        &urdf,
-        "--tip",
-        "finger",
-        "--q",
-        "0,0,0,0,0.01",
-        "--json",
-    ]);
+    assert!(v["warnings"].as_array().unwrap().iter().any(|w| w.as_str().unwrap().contains("turntable.stl")));
+    let finger = run_json(&["robot", "inspect", "--urdf", &urdf, "--tip", "finger", "--q", "0,0,0,0,0.01", "--json"]);
     assert_eq!(matrix(&finger["mass_matrix"]).len(), 5);
 }
 
@@ -133,36 +70,24 @@ fn inspect_rejects_bad_input_cleanly() {
     let not_xml = dir.join("not_xml.urdf");
     std::fs::write(&not_xml, "robot: panda\njoints: 7\n").unwrap();
     let err = run_failing(&["robot", "inspect", "--urdf", not_xml.to_str().unwrap()]);
-    assert!(
-        err.contains("not XML") && err.contains("not_xml.urdf"),
-        "{err}"
-    );
+    assert!(err.contains("not XML") && err.contains("not_xml.urdf"), "{err}");
 
     let err = run_failing(&["robot", "inspect", "--urdf", "/nonexistent/arm.urdf"]);
     assert!(err.contains("/nonexistent/arm.urdf"), "{err}");
 
     let missing_link = dir.join("missing_link.urdf");
-    let text = std::fs::read_to_string(asset("test_arm.urdf"))
-        .unwrap()
-        .replace(r#"<child link="column"/>"#, r#"<child link="colum"/>"#);
+    let text = std::fs::read_to_string(asset("test_arm.urdf")).unwrap().replace(
+        r#"<child link="column"/>"#,
+        r#"<child link="colum"/>"#,
+    );
     std::fs::write(&missing_link, text).unwrap();
     let err = run_failing(&["robot", "inspect", "--urdf", missing_link.to_str().unwrap()]);
     assert!(err.contains("'lift'") && err.contains("'colum'"), "{err}");
 
     let panda = asset("panda.urdf");
     let err = run_failing(&["robot", "inspect", "--urdf", &panda, "--q", "0,0,0"]);
-    assert!(
-        err.contains("expected 7") && err.contains("panda_joint1"),
-        "{err}"
-    );
-    let err = run_failing(&[
-        "robot",
-        "inspect",
-        "--urdf",
-        &panda,
-        "--q",
-        "0,0,NaN,0,0,0,0",
-    ]);
+    assert!(err.contains("expected 7") && err.contains("panda_joint1"), "{err}");
+    let err = run_failing(&["robot", "inspect", "--urdf", &panda, "--q", "0,0,NaN,0,0,0,0"]);
     assert!(err.contains("--q[2]") && err.contains("NaN"), "{err}");
     let err = run_failing(&["robot", "inspect", "--urdf", &panda, "--q", "0,0,x,0,0,0,0"]);
     assert!(err.contains("entry 3"), "{err}");
@@ -174,15 +99,7 @@ fn inspect_rejects_bad_input_cleanly() {
 #[test]
 fn simulate_runs_each_controller_behind_the_limiter() {
     for controller in ["zero-gravity", "fixed", "learned", "learned-avoid"] {
-        let v = run_json(&[
-            "robot",
-            "simulate",
-            "--controller",
-            controller,
-            "--seconds",
-            "0.5",
-            "--json",
-        ]);
+        let v = run_json(&["robot", "simulate", "--controller", controller, "--seconds", "0.5", "--json"]);
         assert_eq!(v["controller"], controller);
         assert_eq!(v["steps"], 500);
         assert!(v["safe_stop"].is_null(), "{v}");

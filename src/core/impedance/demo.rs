@@ -11,39 +11,15 @@ pub enum DemoError {
     #[error("no demonstrations given")]
     Empty,
     #[error("demonstration {demo} has {found} samples, at least {needed} needed")]
-    TooFewSamples {
-        demo: usize,
-        found: usize,
-        needed: usize,
-    },
+    TooFewSamples { demo: usize, found: usize, needed: usize },
     #[error("demonstration {demo}: field `{field}` has {found} samples, `x` has {expected}")]
-    LengthMismatch {
-        demo: usize,
-        field: &'static str,
-        expected: usize,
-        found: usize,
-    },
-    #[error(
-        "demonstration {demo}, sample {sample}: field `{field}` has dimension {found}, expected {expected}"
-    )]
-    DimensionMismatch {
-        demo: usize,
-        sample: usize,
-        field: &'static str,
-        expected: usize,
-        found: usize,
-    },
+    LengthMismatch { demo: usize, field: &'static str, expected: usize, found: usize },
+    #[error("demonstration {demo}, sample {sample}: field `{field}` has dimension {found}, expected {expected}")]
+    DimensionMismatch { demo: usize, sample: usize, field: &'static str, expected: usize, found: usize },
     #[error("demonstration {demo}, sample {sample}: field `{field}` is not finite")]
-    NonFinite {
-        demo: usize,
-        sample: usize,
-        field: &'static str,
-    },
+    NonFinite { demo: usize, sample: usize, field: &'static str },
     #[error("dimension {found} is not supported here (supported: {supported})")]
-    UnsupportedDimension {
-        found: usize,
-        supported: &'static str,
-    },
+    UnsupportedDimension { found: usize, supported: &'static str },
 }
 
 /// One demonstration, a plain struct of arrays. Units: m, m/s, m/s^2 and N per unit mass
@@ -91,12 +67,7 @@ impl Demonstration {
 
     /// Network input `(x, xd, f_e)` of sample `k`.
     pub fn input(&self, k: usize) -> Vec<f64> {
-        self.x[k]
-            .iter()
-            .chain(self.xd[k].iter())
-            .chain(self.f_e[k].iter())
-            .copied()
-            .collect()
+        self.x[k].iter().chain(self.xd[k].iter()).chain(self.f_e[k].iter()).copied().collect()
     }
 }
 
@@ -108,44 +79,20 @@ pub fn validate(demos: &[Demonstration], min_samples: usize) -> Result<usize, De
     for (d, demo) in demos.iter().enumerate() {
         let n = demo.len();
         if n < min_samples.max(1) {
-            return Err(DemoError::TooFewSamples {
-                demo: d,
-                found: n,
-                needed: min_samples.max(1),
-            });
+            return Err(DemoError::TooFewSamples { demo: d, found: n, needed: min_samples.max(1) });
         }
-        let fields: [(&'static str, &Vec<DVector<f64>>); 5] = [
-            ("x", &demo.x),
-            ("xd", &demo.xd),
-            ("xdd", &demo.xdd),
-            ("f_e", &demo.f_e),
-            ("x_r", &demo.x_r),
-        ];
+        let fields: [(&'static str, &Vec<DVector<f64>>); 5] =
+            [("x", &demo.x), ("xd", &demo.xd), ("xdd", &demo.xdd), ("f_e", &demo.f_e), ("x_r", &demo.x_r)];
         for (field, values) in fields {
             if values.len() != n {
-                return Err(DemoError::LengthMismatch {
-                    demo: d,
-                    field,
-                    expected: n,
-                    found: values.len(),
-                });
+                return Err(DemoError::LengthMismatch { demo: d, field, expected: n, found: values.len() });
             }
             for (sample, v) in values.iter().enumerate() {
                 if v.len() != dim || dim == 0 {
-                    return Err(DemoError::DimensionMismatch {
-                        demo: d,
-                        sample,
-                        field,
-                        expected: dim,
-                        found: v.len(),
-                    });
+                    return Err(DemoError::DimensionMismatch { demo: d, sample, field, expected: dim, found: v.len() });
                 }
                 if v.iter().any(|c| !c.is_finite()) {
-                    return Err(DemoError::NonFinite {
-                        demo: d,
-                        sample,
-                        field,
-                    });
+                    return Err(DemoError::NonFinite { demo: d, sample, field });
                 }
             }
         }
@@ -155,14 +102,7 @@ pub fn validate(demos: &[Demonstration], min_samples: usize) -> Result<usize, De
 
 /// Checks that the dimension is 2 or 3 (the encoder's Cholesky head and `sqrtm`).
 pub fn require_2d_or_3d(dim: usize) -> Result<(), DemoError> {
-    if dim == 2 || dim == 3 {
-        Ok(())
-    } else {
-        Err(DemoError::UnsupportedDimension {
-            found: dim,
-            supported: "2 or 3",
-        })
-    }
+    if dim == 2 || dim == 3 { Ok(()) } else { Err(DemoError::UnsupportedDimension { found: dim, supported: "2 or 3" }) }
 }
 
 #[cfg(test)]
@@ -184,36 +124,16 @@ mod tests {
     fn validation_names_the_bad_field() {
         assert_eq!(validate(&[demo(5)], 2), Ok(2));
         assert_eq!(validate(&[], 2), Err(DemoError::Empty));
-        assert!(matches!(
-            validate(&[demo(1)], 2),
-            Err(DemoError::TooFewSamples { demo: 0, .. })
-        ));
+        assert!(matches!(validate(&[demo(1)], 2), Err(DemoError::TooFewSamples { demo: 0, .. })));
         let mut d = demo(5);
         d.f_e[3][1] = f64::NAN;
-        assert_eq!(
-            validate(&[demo(4), d], 2),
-            Err(DemoError::NonFinite {
-                demo: 1,
-                sample: 3,
-                field: "f_e"
-            })
-        );
+        assert_eq!(validate(&[demo(4), d], 2), Err(DemoError::NonFinite { demo: 1, sample: 3, field: "f_e" }));
         let mut d = demo(5);
         d.xd.pop();
-        assert!(matches!(
-            validate(&[d], 2),
-            Err(DemoError::LengthMismatch { field: "xd", .. })
-        ));
+        assert!(matches!(validate(&[d], 2), Err(DemoError::LengthMismatch { field: "xd", .. })));
         let mut d = demo(5);
         d.x_r[2] = DVector::from_vec(vec![0.0]);
-        assert!(matches!(
-            validate(&[d], 2),
-            Err(DemoError::DimensionMismatch {
-                field: "x_r",
-                sample: 2,
-                ..
-            })
-        ));
+        assert!(matches!(validate(&[d], 2), Err(DemoError::DimensionMismatch { field: "x_r", sample: 2, .. })));
         assert_eq!(demo(3).control_force(0), DVector::from_vec(vec![0.5, -0.5]));
         assert_eq!(demo(3).input(1), vec![1.0, -1.0, 0.0, 0.0, 0.5, -0.5]);
     }

@@ -42,11 +42,7 @@ pub fn mandel(k: &DMatrix<f64>) -> Vec<f64> {
     let mut out = Vec::with_capacity(d * (d + 1) / 2);
     for j in 0..d {
         for i in 0..=j {
-            out.push(if i == j {
-                k[(i, j)]
-            } else {
-                std::f64::consts::SQRT_2 * k[(i, j)]
-            });
+            out.push(if i == j { k[(i, j)] } else { std::f64::consts::SQRT_2 * k[(i, j)] });
         }
     }
     out
@@ -122,12 +118,7 @@ pub fn rotation2(angle: f64) -> Matrix2<f64> {
 /// Boundary of the stiffness ellipse of a 2x2 SPD `K`: the image `K u` of the unit
 /// circle (Mussa-Ivaldi et al. 1985, ref. [33]), `n` points, scaled by `scale`, centred
 /// at `centre`.
-pub fn stiffness_ellipse(
-    k: &Matrix2<f64>,
-    centre: (f64, f64),
-    scale: f64,
-    n: usize,
-) -> Vec<(f64, f64)> {
+pub fn stiffness_ellipse(k: &Matrix2<f64>, centre: (f64, f64), scale: f64, n: usize) -> Vec<(f64, f64)> {
     (0..=n)
         .map(|i| {
             let a = std::f64::consts::TAU * i as f64 / n as f64;
@@ -166,14 +157,10 @@ mod tests {
         assert!((DMatrix::from_column_slice(2, 2, r2.as_slice()) - e2).amax() < 1e-12);
         // An ill-conditioned 3x3 (eigenvalues 300, 10, 0.01), rotated.
         let q = nalgebra::Rotation3::from_euler_angles(0.3, -0.7, 1.1).into_inner();
-        let k3 =
-            q * Matrix3::from_diagonal(&nalgebra::Vector3::new(300.0, 10.0, 0.01)) * q.transpose();
+        let k3 = q * Matrix3::from_diagonal(&nalgebra::Vector3::new(300.0, 10.0, 0.01)) * q.transpose();
         let r3 = sqrtm3(&k3);
         let e3 = sqrtm_eig(&DMatrix::from_column_slice(3, 3, k3.as_slice()));
-        assert!(
-            (DMatrix::from_column_slice(3, 3, r3.as_slice()) - e3).amax() < 1e-9,
-            "{r3}"
-        );
+        assert!((DMatrix::from_column_slice(3, 3, r3.as_slice()) - e3).amax() < 1e-9, "{r3}");
         assert!((r3 * r3 - k3).amax() < 1e-8);
     }
 

@@ -17,11 +17,7 @@ pub enum AnalyticError {
     #[error("analytic map: dimension {dim} is not supported (1..={MAX_ANALYTIC_DIM})")]
     Dimension { dim: usize },
     #[error("analytic map: matrix is {rows}x{cols}, expected {dim}x{dim}")]
-    Shape {
-        rows: usize,
-        cols: usize,
-        dim: usize,
-    },
+    Shape { rows: usize, cols: usize, dim: usize },
     #[error("analytic map: matrix is singular or not finite")]
     Singular,
     #[error("analytic map: {field} = {value} is invalid: {reason}")]
@@ -123,12 +119,7 @@ impl LinearMap {
     }
 }
 
-fn mat_vec(
-    m: &[[f64; MAX_ANALYTIC_DIM]; MAX_ANALYTIC_DIM],
-    dim: usize,
-    v: &[f64],
-    out: &mut [f64],
-) {
+fn mat_vec(m: &[[f64; MAX_ANALYTIC_DIM]; MAX_ANALYTIC_DIM], dim: usize, v: &[f64], out: &mut [f64]) {
     for i in 0..dim {
         out[i] = (0..dim).map(|j| m[i][j] * v[j]).sum();
     }
@@ -215,11 +206,7 @@ impl TanhMap {
 
 /// Solves the small dense system `m z = b` in place (Gaussian elimination with partial
 /// pivoting); returns false if singular.
-fn solve_small(
-    m: &mut [[f64; MAX_ANALYTIC_DIM]; MAX_ANALYTIC_DIM],
-    b: &mut [f64],
-    dim: usize,
-) -> bool {
+fn solve_small(m: &mut [[f64; MAX_ANALYTIC_DIM]; MAX_ANALYTIC_DIM], b: &mut [f64], dim: usize) -> bool {
     for col in 0..dim {
         let piv = (col..dim)
             .max_by(|&i, &j| m[i][col].abs().total_cmp(&m[j][col].abs()))
@@ -418,10 +405,7 @@ mod tests {
         let mut back = vec![0.0; m.dim()];
         m.to_latent(x, &mut y);
         m.from_latent(&y, &mut back);
-        x.iter()
-            .zip(&back)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max)
+        x.iter().zip(&back).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max)
     }
 
     #[test]
@@ -452,10 +436,7 @@ mod tests {
             TanhMap::new(&a, 0.6, 10.0, 1.0),
             Err(AnalyticError::Parameter { field: "c", .. })
         ));
-        assert!(matches!(
-            IdentityMap::new(4, 1.0),
-            Err(AnalyticError::Dimension { dim: 4 })
-        ));
+        assert!(matches!(IdentityMap::new(4, 1.0), Err(AnalyticError::Dimension { dim: 4 })));
         assert!(IdentityMap::new(2, f64::NAN).is_err());
     }
 }

@@ -17,8 +17,8 @@ use plotters::prelude::*;
 use super::LatentMotion;
 use super::kmp::KmpError;
 use super::modulation::{
-    self, DataRegion, ModulatedMotion, ModulationError, ModulationOptions, ModulationRequest,
-    Obstacle, RegionPolicy, RolloutOptions, Trajectory,
+    self, DataRegion, ModulatedMotion, ModulationError, ModulationOptions, ModulationRequest, Obstacle, RegionPolicy,
+    RolloutOptions, Trajectory,
 };
 use crate::lasa::LasaShape;
 use crate::plot::{FONT_FAMILY, PlotError, render_png};
@@ -33,16 +33,12 @@ pub enum FigureError {
     #[error("figure: {0}")]
     Kmp(#[from] KmpError),
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("shape '{name}': {reason}")]
     Shape { name: String, reason: String },
 }
 
-type Chart<'a, 'b> =
-    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 type DrawResult = Result<(), Box<dyn Error>>;
 
 const DEMO_GREY: RGBColor = RGBColor(120, 120, 120);
@@ -58,12 +54,7 @@ pub fn smoothness_cp(points: &[Vec<f64>]) -> f64 {
     }
     let sum: f64 = points
         .windows(2)
-        .map(|w| {
-            w[0].iter()
-                .zip(&w[1])
-                .map(|(a, b)| (b - a) * (b - a))
-                .sum::<f64>()
-        })
+        .map(|w| w[0].iter().zip(&w[1]).map(|(a, b)| (b - a) * (b - a)).sum::<f64>())
         .sum();
     sum / points.len() as f64
 }
@@ -108,9 +99,7 @@ impl Bounds {
     /// Widened so one data unit has the same length on both axes in a `w x h` plot area.
     fn equal_aspect(self, w: f64, h: f64) -> Self {
         let (cx, cy) = (0.5 * (self.x0 + self.x1), 0.5 * (self.y0 + self.y1));
-        let scale = ((self.x1 - self.x0) / w)
-            .max((self.y1 - self.y0) / h)
-            .max(1e-12);
+        let scale = ((self.x1 - self.x0) / w).max((self.y1 - self.y0) / h).max(1e-12);
         Self {
             x0: cx - 0.5 * scale * w,
             x1: cx + 0.5 * scale * w,
@@ -161,19 +150,10 @@ fn heat(v: f64) -> RGBColor {
 
 /// Marching squares: segments of the level set `f = level` of a grid sampled at
 /// `xs[i], ys[j]` (`values[j][i]`).
-fn contour_segments(
-    xs: &[f64],
-    ys: &[f64],
-    values: &[Vec<f64>],
-    level: f64,
-) -> Vec<[(f64, f64); 2]> {
+fn contour_segments(xs: &[f64], ys: &[f64], values: &[Vec<f64>], level: f64) -> Vec<[(f64, f64); 2]> {
     let mut out = Vec::new();
     let lerp = |a: (f64, f64, f64), b: (f64, f64, f64)| -> (f64, f64) {
-        let t = if (b.2 - a.2).abs() > 0.0 {
-            (level - a.2) / (b.2 - a.2)
-        } else {
-            0.5
-        };
+        let t = if (b.2 - a.2).abs() > 0.0 { (level - a.2) / (b.2 - a.2) } else { 0.5 };
         (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
     };
     for j in 0..ys.len().saturating_sub(1) {
@@ -222,11 +202,7 @@ fn chart<'a, 'b>(
         .x_label_area_size(40)
         .y_label_area_size(55)
         .build_cartesian_2d(b.x0..b.x1, b.y0..b.y1)?;
-    let (xd, yd) = if latent {
-        ("y1", "y2")
-    } else {
-        ("x1 (mm)", "x2 (mm)")
-    };
+    let (xd, yd) = if latent { ("y1", "y2") } else { ("x1 (mm)", "x2 (mm)") };
     chart
         .configure_mesh()
         .disable_mesh()
@@ -256,45 +232,23 @@ fn dashed(chart: &mut Chart<'_, '_>, pts: &[[f64; 2]], color: RGBColor) -> DrawR
     Ok(())
 }
 
-fn dot_at(
-    chart: &mut Chart<'_, '_>,
-    p: [f64; 2],
-    color: RGBColor,
-    size: u32,
-    filled: bool,
-) -> DrawResult {
-    let style = if filled {
-        color.filled()
-    } else {
-        color.stroke_width(2)
-    };
+fn dot_at(chart: &mut Chart<'_, '_>, p: [f64; 2], color: RGBColor, size: u32, filled: bool) -> DrawResult {
+    let style = if filled { color.filled() } else { color.stroke_width(2) };
     chart.draw_series(std::iter::once(Circle::new((p[0], p[1]), size, style)))?;
     Ok(())
 }
 
 fn cross_at(chart: &mut Chart<'_, '_>, p: [f64; 2], color: RGBColor) -> DrawResult {
-    chart.draw_series(std::iter::once(Cross::new(
-        (p[0], p[1]),
-        6,
-        color.stroke_width(2),
-    )))?;
+    chart.draw_series(std::iter::once(Cross::new((p[0], p[1]), 6, color.stroke_width(2))))?;
     Ok(())
 }
 
 /// The heat map of `V(G(x))` (square-root scaled) and Lyapunov contours in task space.
-fn energy_background(
-    chart: &mut Chart<'_, '_>,
-    model: &dyn LatentMotion,
-    levels: &[f64],
-) -> DrawResult {
+fn energy_background(chart: &mut Chart<'_, '_>, model: &dyn LatentMotion, levels: &[f64]) -> DrawResult {
     let (xr, yr) = (chart.x_range(), chart.y_range());
     let n = 110;
-    let xs: Vec<f64> = (0..=n)
-        .map(|i| xr.start + (xr.end - xr.start) * i as f64 / n as f64)
-        .collect();
-    let ys: Vec<f64> = (0..=n)
-        .map(|j| yr.start + (yr.end - yr.start) * j as f64 / n as f64)
-        .collect();
+    let xs: Vec<f64> = (0..=n).map(|i| xr.start + (xr.end - xr.start) * i as f64 / n as f64).collect();
+    let ys: Vec<f64> = (0..=n).map(|j| yr.start + (yr.end - yr.start) * j as f64 / n as f64).collect();
     let radius: Vec<Vec<f64>> = ys
         .iter()
         .map(|&y| {
@@ -306,30 +260,18 @@ fn energy_background(
                 .collect()
         })
         .collect();
-    let max = radius
-        .iter()
-        .flatten()
-        .copied()
-        .filter(|v| v.is_finite())
-        .fold(0.0, f64::max)
-        .max(1e-12);
+    let max = radius.iter().flatten().copied().filter(|v| v.is_finite()).fold(0.0, f64::max).max(1e-12);
     let mut cells = Vec::with_capacity(n * n);
     for j in 0..n {
         for i in 0..n {
             let v = radius[j][i] / max;
-            cells.push(Rectangle::new(
-                [(xs[i], ys[j]), (xs[i + 1], ys[j + 1])],
-                heat(v).filled(),
-            ));
+            cells.push(Rectangle::new([(xs[i], ys[j]), (xs[i + 1], ys[j + 1])], heat(v).filled()));
         }
     }
     chart.draw_series(cells)?;
     for &level in levels {
         for seg in contour_segments(&xs, &ys, &radius, level) {
-            chart.draw_series(std::iter::once(PathElement::new(
-                seg.to_vec(),
-                CONTOUR_YELLOW.stroke_width(1),
-            )))?;
+            chart.draw_series(std::iter::once(PathElement::new(seg.to_vec(), CONTOUR_YELLOW.stroke_width(1))))?;
         }
     }
     Ok(())
@@ -384,10 +326,7 @@ impl<'m> Scene<'m> {
         if model.dim() != 2 {
             return Err(FigureError::Shape {
                 name: shape.name.clone(),
-                reason: format!(
-                    "the figures need a 2-D model, this one is {}-D",
-                    model.dim()
-                ),
+                reason: format!("the figures need a 2-D model, this one is {}-D", model.dim()),
             });
         }
         let demos: Vec<Vec<[f64; 2]>> = shape
@@ -418,12 +357,7 @@ impl<'m> Scene<'m> {
         })
     }
 
-    fn modulate(
-        &self,
-        start: [f64; 2],
-        vias: &[Vec<f64>],
-        obstacles: &[Obstacle],
-    ) -> Result<ModulatedMotion, FigureError> {
+    fn modulate(&self, start: [f64; 2], vias: &[Vec<f64>], obstacles: &[Obstacle]) -> Result<ModulatedMotion, FigureError> {
         Ok(modulation::modulate(
             self.model,
             &ModulationRequest {
@@ -490,10 +424,7 @@ impl<'m> Scene<'m> {
         let b = d[(k + 3).min(d.len() - 1)];
         let (tx, ty) = (b[0] - a[0], b[1] - a[1]);
         let n = (tx * tx + ty * ty).sqrt().max(1e-12);
-        vec![
-            d[k][0] - ty / n * offset * self.extent,
-            d[k][1] + tx / n * offset * self.extent,
-        ]
+        vec![d[k][0] - ty / n * offset * self.extent, d[k][1] + tx / n * offset * self.extent]
     }
 
     fn draw_demos(&self, chart: &mut Chart<'_, '_>, color: RGBColor) -> DrawResult {
@@ -521,11 +452,7 @@ fn arc_index(d: &[[f64; 2]], frac: f64) -> usize {
         })
         .collect();
     let total = lens.last().copied().unwrap_or(0.0);
-    lens.iter()
-        .position(|&l| l >= frac * total)
-        .map(|i| i + 1)
-        .unwrap_or(0)
-        .min(d.len() - 1)
+    lens.iter().position(|&l| l >= frac * total).map(|i| i + 1).unwrap_or(0).min(d.len() - 1)
 }
 
 // ---------------------------------------------------------------------------------------
@@ -542,11 +469,7 @@ pub struct FigureSet {
 /// `<shape>_reproduction.png`, `<shape>_latent.png`, `<shape>_via.png`,
 /// `<shape>_obstacles.png`, `<shape>_streamlines.png`. Table 1 is separate
 /// ([`table1`], [`write_table1`]) because it needs the KMP baseline.
-pub fn write_motion_figures(
-    model: &dyn LatentMotion,
-    shape: &LasaShape,
-    out_dir: &Path,
-) -> Result<FigureSet, FigureError> {
+pub fn write_motion_figures(model: &dyn LatentMotion, shape: &LasaShape, out_dir: &Path) -> Result<FigureSet, FigureError> {
     std::fs::create_dir_all(out_dir).map_err(|source| FigureError::Io {
         path: out_dir.to_owned(),
         source,
@@ -569,10 +492,7 @@ pub fn write_motion_figures(
     let path = out_dir.join(format!("{name}_streamlines.png"));
     streamline_figure(&scene, &path)?;
     files.push(path);
-    Ok(FigureSet {
-        files,
-        table1: None,
-    })
+    Ok(FigureSet { files, table1: None })
 }
 
 fn reproductions(scene: &Scene<'_>) -> Result<Vec<Trajectory>, FigureError> {
@@ -589,15 +509,7 @@ fn reproduction_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError
     let refs: Vec<&Trajectory> = repro.iter().collect();
     let bounds = scene.task_bounds(&refs);
     render_png(path, 760, 680, |root| {
-        let mut c = chart(
-            root,
-            &format!(
-                "{}: demonstrations (dashed) and reproductions",
-                scene.shape.name
-            ),
-            bounds,
-            false,
-        )?;
+        let mut c = chart(root, &format!("{}: demonstrations (dashed) and reproductions", scene.shape.name), bounds, false)?;
         scene.draw_demos(&mut c, DEMO_GREY)?;
         for t in &repro {
             line(&mut c, &t.points_2d(), REPRO_RED, 2)?;
@@ -620,12 +532,7 @@ fn latent_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError> {
     let levels = scene.levels();
     render_png(path, 1300, 620, |root| {
         let panels = root.split_evenly((1, 2));
-        let mut c = chart(
-            &panels[0],
-            "task space: V(G(x)) and its contours",
-            tb,
-            false,
-        )?;
+        let mut c = chart(&panels[0], "task space: V(G(x)) and its contours", tb, false)?;
         energy_background(&mut c, scene.model, &levels)?;
         scene.draw_demos(&mut c, WHITE)?;
         for t in &repro {
@@ -664,13 +571,7 @@ fn draw_via_panel(
         for (i, v) in vias.iter().enumerate() {
             let y = latent2(scene.model, [v[0], v[1]]);
             let reachable = motions.iter().all(|m| m.via[i].reachable);
-            dot_at(
-                &mut c,
-                y,
-                if reachable { REPRO_RED } else { BLACK },
-                6,
-                reachable,
-            )?;
+            dot_at(&mut c, y, if reachable { REPRO_RED } else { BLACK }, 6, reachable)?;
         }
     } else {
         let mut c = chart(panel, title, scene.task_bounds(&refs), false)?;
@@ -681,13 +582,7 @@ fn draw_via_panel(
         }
         for (i, v) in vias.iter().enumerate() {
             let reachable = motions.iter().all(|m| m.via[i].reachable);
-            dot_at(
-                &mut c,
-                [v[0], v[1]],
-                if reachable { REPRO_RED } else { BLACK },
-                6,
-                reachable,
-            )?;
+            dot_at(&mut c, [v[0], v[1]], if reachable { REPRO_RED } else { BLACK }, 6, reachable)?;
         }
     }
     Ok(())
@@ -697,10 +592,7 @@ fn draw_via_panel(
 /// 25 % and 60 %, moved sideways so the motion has to bend.
 fn figure_vias(scene: &Scene<'_>) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
     let one = vec![scene.point_near_demo(0.35, 0.08)];
-    let two = vec![
-        scene.point_near_demo(0.25, -0.07),
-        scene.point_near_demo(0.6, 0.07),
-    ];
+    let two = vec![scene.point_near_demo(0.25, -0.07), scene.point_near_demo(0.6, 0.07)];
     (one, two)
 }
 
@@ -708,61 +600,20 @@ fn figure_vias(scene: &Scene<'_>) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
 /// unreachable from some start (energy above the start's) is drawn hollow and black.
 fn via_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError> {
     let (one, two) = figure_vias(scene);
-    let m1: Vec<ModulatedMotion> = scene
-        .starts
-        .iter()
-        .map(|s| scene.modulate(*s, &one, &[]))
-        .collect::<Result<_, _>>()?;
-    let m2: Vec<ModulatedMotion> = scene
-        .starts
-        .iter()
-        .map(|s| scene.modulate(*s, &two, &[]))
-        .collect::<Result<_, _>>()?;
+    let m1: Vec<ModulatedMotion> = scene.starts.iter().map(|s| scene.modulate(*s, &one, &[])).collect::<Result<_, _>>()?;
+    let m2: Vec<ModulatedMotion> = scene.starts.iter().map(|s| scene.modulate(*s, &two, &[])).collect::<Result<_, _>>()?;
     let worst = |ms: &[ModulatedMotion]| {
         ms.iter()
-            .flat_map(|m| {
-                m.via
-                    .iter()
-                    .filter(|v| v.reachable)
-                    .map(|v| v.pass_distance)
-            })
+            .flat_map(|m| m.via.iter().filter(|v| v.reachable).map(|v| v.pass_distance))
             .fold(0.0, f64::max)
     };
     let (w1, w2) = (worst(&m1), worst(&m2));
     render_png(path, 1300, 1200, |root| {
         let panels = root.split_evenly((2, 2));
-        draw_via_panel(
-            scene,
-            &panels[0],
-            &format!("one via point (passed within {w1:.1e} mm)"),
-            &m1,
-            &one,
-            false,
-        )?;
-        draw_via_panel(
-            scene,
-            &panels[1],
-            "one via point, latent space",
-            &m1,
-            &one,
-            true,
-        )?;
-        draw_via_panel(
-            scene,
-            &panels[2],
-            &format!("two via points (passed within {w2:.1e} mm)"),
-            &m2,
-            &two,
-            false,
-        )?;
-        draw_via_panel(
-            scene,
-            &panels[3],
-            "two via points, latent space",
-            &m2,
-            &two,
-            true,
-        )?;
+        draw_via_panel(scene, &panels[0], &format!("one via point (passed within {w1:.1e} mm)"), &m1, &one, false)?;
+        draw_via_panel(scene, &panels[1], "one via point, latent space", &m1, &one, true)?;
+        draw_via_panel(scene, &panels[2], &format!("two via points (passed within {w2:.1e} mm)"), &m2, &two, false)?;
+        draw_via_panel(scene, &panels[3], "two via points, latent space", &m2, &two, true)?;
         Ok(())
     })?;
     Ok(())
@@ -770,10 +621,7 @@ fn via_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError> {
 
 /// Obstacles placed on the reproduction from demo 0's start, at fractions of its arc length.
 fn figure_obstacles(scene: &Scene<'_>) -> Result<(Vec<Obstacle>, Vec<Obstacle>), FigureError> {
-    let nominal = scene
-        .modulate(scene.starts[0], &[], &[])?
-        .trajectory
-        .points_2d();
+    let nominal = scene.modulate(scene.starts[0], &[], &[])?.trajectory.points_2d();
     let r = 0.06 * scene.extent;
     let at = |frac: f64, r: f64| Obstacle {
         center: nominal[arc_index(&nominal, frac)].to_vec(),
@@ -798,10 +646,7 @@ fn draw_obstacle_panel(
         latent_contours(&mut c, &levels)?;
         scene.draw_latent_demos(&mut c, WHITE)?;
         for o in obstacles {
-            let img: Vec<[f64; 2]> = circle(&o.center, o.radius)
-                .into_iter()
-                .map(|p| latent2(scene.model, p))
-                .collect();
+            let img: Vec<[f64; 2]> = circle(&o.center, o.radius).into_iter().map(|p| latent2(scene.model, p)).collect();
             line(&mut c, &img, BLACK, 2)?;
         }
         for m in motions {
@@ -842,46 +687,14 @@ fn obstacle_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError> {
         Ok(out)
     };
     let (m1, m2) = (run(&one)?, run(&two)?);
-    let clearance = |ms: &[ModulatedMotion]| {
-        ms.iter()
-            .filter_map(|m| m.min_clearance)
-            .fold(f64::INFINITY, f64::min)
-    };
+    let clearance = |ms: &[ModulatedMotion]| ms.iter().filter_map(|m| m.min_clearance).fold(f64::INFINITY, f64::min);
     let (c1, c2) = (clearance(&m1), clearance(&m2));
     render_png(path, 1300, 1200, |root| {
         let panels = root.split_evenly((2, 2));
-        draw_obstacle_panel(
-            scene,
-            &panels[0],
-            &format!("one obstacle (min clearance {c1:.2} mm)"),
-            &m1,
-            &one,
-            false,
-        )?;
-        draw_obstacle_panel(
-            scene,
-            &panels[1],
-            "one obstacle, latent space",
-            &m1,
-            &one,
-            true,
-        )?;
-        draw_obstacle_panel(
-            scene,
-            &panels[2],
-            &format!("two obstacles (min clearance {c2:.2} mm)"),
-            &m2,
-            &two,
-            false,
-        )?;
-        draw_obstacle_panel(
-            scene,
-            &panels[3],
-            "two obstacles, latent space",
-            &m2,
-            &two,
-            true,
-        )?;
+        draw_obstacle_panel(scene, &panels[0], &format!("one obstacle (min clearance {c1:.2} mm)"), &m1, &one, false)?;
+        draw_obstacle_panel(scene, &panels[1], "one obstacle, latent space", &m1, &one, true)?;
+        draw_obstacle_panel(scene, &panels[2], &format!("two obstacles (min clearance {c2:.2} mm)"), &m2, &two, false)?;
+        draw_obstacle_panel(scene, &panels[3], "two obstacles, latent space", &m2, &two, true)?;
         Ok(())
     })?;
     Ok(())
@@ -905,22 +718,13 @@ fn streamline_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError> 
                 region.min[0] + (region.max[0] - region.min[0]) * (i as f64 + 0.5) / n as f64,
                 region.min[1] + (region.max[1] - region.min[1]) * (j as f64 + 0.5) / n as f64,
             ];
-            streams.push(modulation::rollout(
-                scene.model,
-                &s,
-                &scene.options.rollout,
-            )?);
+            streams.push(modulation::rollout(scene.model, &s, &scene.options.rollout)?);
         }
     }
     let model = scene.model;
     let alpha = model.alpha();
     render_png(path, 900, 800, |root| {
-        let mut c = chart(
-            root,
-            &format!("{}: learned vector field and streamlines", scene.shape.name),
-            bounds,
-            false,
-        )?;
+        let mut c = chart(root, &format!("{}: learned vector field and streamlines", scene.shape.name), bounds, false)?;
         let (xr, yr) = (c.x_range(), c.y_range());
         let cells = 24;
         let step = ((xr.end - xr.start) / cells as f64).min((yr.end - yr.start) / cells as f64);
@@ -954,22 +758,10 @@ fn streamline_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError> 
             let len = 0.75 * step;
             let tip = [p[0] + len * d[0], p[1] + len * d[1]];
             let color = heat((v / vmax).sqrt());
-            let back = [
-                tip[0] - 0.3 * len * (d[0] - 0.5 * d[1]),
-                tip[1] - 0.3 * len * (d[1] + 0.5 * d[0]),
-            ];
-            let back2 = [
-                tip[0] - 0.3 * len * (d[0] + 0.5 * d[1]),
-                tip[1] - 0.3 * len * (d[1] - 0.5 * d[0]),
-            ];
-            c.draw_series(std::iter::once(PathElement::new(
-                vec![pt(p), pt(&tip)],
-                color.stroke_width(2),
-            )))?;
-            c.draw_series(std::iter::once(PathElement::new(
-                vec![pt(&back), pt(&tip), pt(&back2)],
-                color.stroke_width(2),
-            )))?;
+            let back = [tip[0] - 0.3 * len * (d[0] - 0.5 * d[1]), tip[1] - 0.3 * len * (d[1] + 0.5 * d[0])];
+            let back2 = [tip[0] - 0.3 * len * (d[0] + 0.5 * d[1]), tip[1] - 0.3 * len * (d[1] - 0.5 * d[0])];
+            c.draw_series(std::iter::once(PathElement::new(vec![pt(p), pt(&tip)], color.stroke_width(2))))?;
+            c.draw_series(std::iter::once(PathElement::new(vec![pt(&back), pt(&tip), pt(&back2)], color.stroke_width(2))))?;
         }
         cross_at(&mut c, [0.0, 0.0], REPRO_RED)?;
         Ok(())

@@ -26,9 +26,7 @@ pub enum KmpError {
         value: f64,
         reason: &'static str,
     },
-    #[error(
-        "KMP: the kernel system is not positive definite (reference times repeated with zero covariance?)"
-    )]
+    #[error("KMP: the kernel system is not positive definite (reference times repeated with zero covariance?)")]
     NotPositiveDefinite,
     #[error("KMP: query time {value} is not finite")]
     BadTime { value: f64 },
@@ -116,12 +114,7 @@ impl Kmp {
                     ),
                 });
             }
-            if !p.t.is_finite()
-                || p.mean
-                    .iter()
-                    .chain(p.covariance.iter())
-                    .any(|v| !v.is_finite())
-            {
+            if !p.t.is_finite() || p.mean.iter().chain(p.covariance.iter()).any(|v| !v.is_finite()) {
                 return Err(KmpError::BadReference {
                     index,
                     reason: "time, mean or covariance is not finite".into(),
@@ -144,12 +137,7 @@ impl Kmp {
     }
 
     /// `K + reg Sigma` over the reference.
-    fn system(
-        reference: &[ReferencePoint],
-        dim: usize,
-        options: &KmpOptions,
-        reg: f64,
-    ) -> DMatrix<f64> {
+    fn system(reference: &[ReferencePoint], dim: usize, options: &KmpOptions, reg: f64) -> DMatrix<f64> {
         let n = reference.len();
         let mut m = DMatrix::zeros(n * dim, n * dim);
         for i in 0..n {
@@ -234,10 +222,7 @@ impl Kmp {
 
     /// Means at every time in `times`, as rows.
     pub fn predict(&self, times: &[f64]) -> Result<Vec<Vec<f64>>, KmpError> {
-        times
-            .iter()
-            .map(|&t| self.mean(t).map(|m| m.iter().copied().collect()))
-            .collect()
+        times.iter().map(|&t| self.mean(t).map(|m| m.iter().copied().collect())).collect()
     }
 
     /// The predictive covariance at `t`.
@@ -246,12 +231,7 @@ impl Kmp {
             return Err(KmpError::BadTime { value: t });
         }
         let n = self.reference.len();
-        let system = Self::system(
-            &self.reference,
-            self.dim,
-            &self.options,
-            self.options.lambda_c,
-        );
+        let system = Self::system(&self.reference, self.dim, &self.options, self.options.lambda_c);
         let chol = system.cholesky().ok_or(KmpError::NotPositiveDefinite)?;
         let mut kstar = DMatrix::zeros(n * self.dim, self.dim);
         for (i, p) in self.reference.iter().enumerate() {
@@ -281,10 +261,7 @@ mod tests {
                 let t = duration * i as f64 / (n - 1) as f64;
                 ReferencePoint {
                     t,
-                    mean: DVector::from_vec(vec![
-                        100.0 * (1.0 - t / duration),
-                        30.0 * (t * 2.0).sin(),
-                    ]),
+                    mean: DVector::from_vec(vec![100.0 * (1.0 - t / duration), 30.0 * (t * 2.0).sin()]),
                     covariance: DMatrix::identity(2, 2) * 4.0,
                 }
             })
@@ -307,8 +284,7 @@ mod tests {
             big[(2 * i, 2 * i)] += 4.0;
             big[(2 * i + 1, 2 * i + 1)] += 4.0;
         }
-        let mu =
-            DVector::from_iterator(2 * n, reference.iter().flat_map(|p| p.mean.iter().copied()));
+        let mu = DVector::from_iterator(2 * n, reference.iter().flat_map(|p| p.mean.iter().copied()));
         let inv = big.try_inverse().unwrap();
         let t = 0.77;
         let mut kstar = DMatrix::zeros(2, 2 * n);
@@ -326,11 +302,7 @@ mod tests {
     fn a_via_point_is_passed_at_its_time() {
         let kmp = Kmp::new(line_reference(50, 2.0), KmpOptions::default()).unwrap();
         let grid = |i: usize| 2.0 * i as f64 / 49.0;
-        for (t, x) in [
-            (grid(15), vec![40.0, -20.0]),
-            (0.0, vec![120.0, 10.0]),
-            (grid(34), vec![10.0, 50.0]),
-        ] {
+        for (t, x) in [(grid(15), vec![40.0, -20.0]), (0.0, vec![120.0, 10.0]), (grid(34), vec![10.0, 50.0])] {
             let moved = kmp.with_via_points(&[(t, x.clone())]).unwrap();
             let m = moved.mean(t).unwrap();
             let miss = ((m[0] - x[0]).powi(2) + (m[1] - x[1]).powi(2)).sqrt();
@@ -350,21 +322,12 @@ mod tests {
 
     #[test]
     fn bad_input_is_an_error() {
-        assert_eq!(
-            Kmp::new(vec![], KmpOptions::default()).unwrap_err(),
-            KmpError::EmptyReference
-        );
+        assert_eq!(Kmp::new(vec![], KmpOptions::default()).unwrap_err(), KmpError::EmptyReference);
         let mut r = line_reference(5, 2.0);
         r[2].mean[1] = f64::NAN;
-        assert!(matches!(
-            Kmp::new(r, KmpOptions::default()),
-            Err(KmpError::BadReference { index: 2, .. })
-        ));
+        assert!(matches!(Kmp::new(r, KmpOptions::default()), Err(KmpError::BadReference { index: 2, .. })));
         let kmp = Kmp::new(line_reference(5, 2.0), KmpOptions::default()).unwrap();
-        assert!(matches!(
-            kmp.with_via_points(&[(0.1, vec![1.0])]),
-            Err(KmpError::BadVia { index: 0, .. })
-        ));
+        assert!(matches!(kmp.with_via_points(&[(0.1, vec![1.0])]), Err(KmpError::BadVia { index: 0, .. })));
         assert!(matches!(
             kmp.with_via_points(&[(f64::NAN, vec![1.0, 2.0])]),
             Err(KmpError::BadVia { .. })

@@ -87,9 +87,7 @@ pub enum ModulationError {
         min: Vec<f64>,
         max: Vec<f64>,
     },
-    #[error(
-        "{what} {point:?} lies inside the safety boundary of obstacle {obstacle} (centre {center:?}, radius {radius})"
-    )]
+    #[error("{what} {point:?} lies inside the safety boundary of obstacle {obstacle} (centre {center:?}, radius {radius})")]
     InsideObstacle {
         what: String,
         point: Vec<f64>,
@@ -142,11 +140,7 @@ fn norm(a: &[f64]) -> f64 {
     dot(a, a).sqrt()
 }
 fn dist(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f64>()
-        .sqrt()
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
 }
 fn latent(model: &dyn LatentMotion, x: &[f64]) -> Vec<f64> {
     let mut y = vec![0.0; model.dim()];
@@ -163,11 +157,7 @@ fn point_segment_distance(p: &[f64], a: &[f64], b: &[f64]) -> f64 {
     let ab: Vec<f64> = a.iter().zip(b).map(|(a, b)| b - a).collect();
     let ap: Vec<f64> = a.iter().zip(p).map(|(a, p)| p - a).collect();
     let l2 = dot(&ab, &ab);
-    let s = if l2 > 0.0 {
-        (dot(&ap, &ab) / l2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let s = if l2 > 0.0 { (dot(&ap, &ab) / l2).clamp(0.0, 1.0) } else { 0.0 };
     let mut d2 = 0.0;
     for i in 0..p.len() {
         let c = a[i] + s * ab[i] - p[i];
@@ -255,17 +245,11 @@ impl Trajectory {
     }
     /// Task-space samples of a 2-D trajectory as `[x, y]` pairs.
     pub fn points_2d(&self) -> Vec<[f64; 2]> {
-        self.x
-            .chunks(self.dim)
-            .map(|p| [p[0], p.get(1).copied().unwrap_or(0.0)])
-            .collect()
+        self.x.chunks(self.dim).map(|p| [p[0], p.get(1).copied().unwrap_or(0.0)]).collect()
     }
     /// Latent samples of a 2-D trajectory as pairs.
     pub fn latent_2d(&self) -> Vec<[f64; 2]> {
-        self.y
-            .chunks(self.dim)
-            .map(|p| [p[0], p.get(1).copied().unwrap_or(0.0)])
-            .collect()
+        self.y.chunks(self.dim).map(|p| [p[0], p.get(1).copied().unwrap_or(0.0)]).collect()
     }
     /// Smallest distance from `p` to the polyline through the samples.
     pub fn distance_to(&self, p: &[f64]) -> f64 {
@@ -283,11 +267,7 @@ impl Trajectory {
 }
 
 /// The nominal motion `x(t) = G^{-1}(G(x0) e^{-alpha t})` (eq. 5) from any start.
-pub fn rollout(
-    model: &dyn LatentMotion,
-    x0: &[f64],
-    options: &RolloutOptions,
-) -> Result<Trajectory, ModulationError> {
+pub fn rollout(model: &dyn LatentMotion, x0: &[f64], options: &RolloutOptions) -> Result<Trajectory, ModulationError> {
     let dim = model.dim();
     check_point("start", x0, dim)?;
     options.validate()?;
@@ -296,9 +276,7 @@ pub fn rollout(
     rollout_into(model, x0, options.dt_s, &mut x, Some(&mut y))?;
     Ok(Trajectory {
         dim,
-        t: (0..options.samples)
-            .map(|k| k as f64 * options.dt_s)
-            .collect(),
+        t: (0..options.samples).map(|k| k as f64 * options.dt_s).collect(),
         x,
         y,
     })
@@ -496,12 +474,7 @@ struct LatentPath {
 }
 
 impl LatentPath {
-    fn build(
-        model: &dyn LatentMotion,
-        y0: &[f64],
-        targets: &[Target],
-        alpha_beta: f64,
-    ) -> LatentPath {
+    fn build(model: &dyn LatentMotion, y0: &[f64], targets: &[Target], alpha_beta: f64) -> LatentPath {
         let alpha = model.alpha();
         let mut pieces = Vec::with_capacity(targets.len() + 1);
         let mut events = Vec::with_capacity(targets.len());
@@ -572,10 +545,7 @@ impl LatentPath {
     }
 
     fn eval(&self, t: f64, y: &mut [f64]) {
-        let idx = self
-            .pieces
-            .partition_point(|(t0, _)| *t0 <= t)
-            .saturating_sub(1);
+        let idx = self.pieces.partition_point(|(t0, _)| *t0 <= t).saturating_sub(1);
         let (t0, piece) = &self.pieces[idx];
         let tau = self.alpha * (t - t0);
         match piece {
@@ -592,18 +562,14 @@ impl LatentPath {
 
     /// Index of the piece active at time `t`.
     fn piece_at(&self, t: f64) -> usize {
-        self.pieces
-            .partition_point(|(t0, _)| *t0 <= t)
-            .saturating_sub(1)
+        self.pieces.partition_point(|(t0, _)| *t0 <= t).saturating_sub(1)
     }
 
     fn sample(&self, model: &dyn LatentMotion, options: &RolloutOptions) -> Trajectory {
         let dim = model.dim();
         let mut x = vec![0.0; options.samples * dim];
         let mut y = vec![0.0; options.samples * dim];
-        let t: Vec<f64> = (0..options.samples)
-            .map(|k| k as f64 * options.dt_s)
-            .collect();
+        let t: Vec<f64> = (0..options.samples).map(|k| k as f64 * options.dt_s).collect();
         for (k, &tk) in t.iter().enumerate() {
             let yk = &mut y[k * dim..(k + 1) * dim];
             self.eval(tk, yk);
@@ -638,10 +604,7 @@ impl DataRegion {
     /// The bounding box of `points` grown on each side by `margin_fraction` of its extent in
     /// that axis (at least `margin_fraction / 2` of the largest extent, so a flat shape keeps
     /// some room across it).
-    pub fn from_points<'p>(
-        points: impl IntoIterator<Item = &'p [f64]>,
-        margin_fraction: f64,
-    ) -> Option<Self> {
+    pub fn from_points<'p>(points: impl IntoIterator<Item = &'p [f64]>, margin_fraction: f64) -> Option<Self> {
         let mut min: Vec<f64> = Vec::new();
         let mut max: Vec<f64> = Vec::new();
         for p in points {
@@ -674,10 +637,7 @@ impl DataRegion {
     }
 
     pub fn contains(&self, p: &[f64]) -> bool {
-        p.len() == self.min.len()
-            && p.iter()
-                .zip(self.min.iter().zip(&self.max))
-                .all(|(v, (a, b))| *v >= *a && *v <= *b)
+        p.len() == self.min.len() && p.iter().zip(self.min.iter().zip(&self.max)).all(|(v, (a, b))| *v >= *a && *v <= *b)
     }
 }
 
@@ -843,21 +803,13 @@ pub struct ModulatedMotion {
 impl ModulatedMotion {
     /// Indices of the via points that could not be targeted.
     pub fn unreachable(&self) -> Vec<usize> {
-        self.via
-            .iter()
-            .enumerate()
-            .filter(|(_, v)| !v.reachable)
-            .map(|(i, _)| i)
-            .collect()
+        self.via.iter().enumerate().filter(|(_, v)| !v.reachable).map(|(i, _)| i).collect()
     }
 }
 
 /// Generates a motion from `request.start` that passes the reachable via points (eq. 11-13)
 /// and avoids the obstacles (eq. 14, Algorithm 1), without retraining. See the module docs.
-pub fn modulate(
-    model: &dyn LatentMotion,
-    request: &ModulationRequest<'_>,
-) -> Result<ModulatedMotion, ModulationError> {
+pub fn modulate(model: &dyn LatentMotion, request: &ModulationRequest<'_>) -> Result<ModulatedMotion, ModulationError> {
     let dim = model.dim();
     let options = &request.options;
     options.validate()?;
@@ -891,9 +843,7 @@ pub fn modulate(
                     max: region.max.clone(),
                 }),
                 RegionPolicy::Warn => {
-                    warnings.push(format!(
-                        "{what} {p:?} is outside the data region; the motion there is extrapolated"
-                    ));
+                    warnings.push(format!("{what} {p:?} is outside the data region; the motion there is extrapolated"));
                     Ok(())
                 }
             }
@@ -977,8 +927,7 @@ pub fn modulate(
     // Overlapping boundaries are planned around as one enclosing ball.
     let mut keep_out: Vec<Vec<f64>> = vec![request.start.to_vec(), goal.clone()];
     keep_out.extend(request.via_points.iter().cloned());
-    let (planning, cluster_of) =
-        merge_overlapping(request.obstacles, options.obstacle.margin, &keep_out);
+    let (planning, cluster_of) = merge_overlapping(request.obstacles, options.obstacle.margin, &keep_out);
     let mut obstacle_level = vec![0usize; planning.len()];
     let mut obstacle_failed = vec![false; planning.len()];
     let mut obstacle_wrapped = vec![false; planning.len()];
@@ -1024,15 +973,8 @@ pub fn modulate(
                 obstacle_failed[j] = true;
                 continue;
             }
-            let anchor_y = if lo == 0 {
-                y0.clone()
-            } else {
-                path.events[lo - 1].y.clone()
-            };
-            let next_y = targets
-                .get(hi)
-                .map(|t| t.y.clone())
-                .unwrap_or_else(|| vec![0.0; dim]);
+            let anchor_y = if lo == 0 { y0.clone() } else { path.events[lo - 1].y.clone() };
+            let next_y = targets.get(hi).map(|t| t.y.clone()).unwrap_or_else(|| vec![0.0; dim]);
             let wrap = plan_wrap(
                 model,
                 &trajectory,
@@ -1075,11 +1017,7 @@ pub fn modulate(
     }
     for v in &mut via {
         let along = trajectory.distance_to(&v.point);
-        v.pass_distance = if v.pass_distance.is_nan() {
-            along
-        } else {
-            v.pass_distance.min(along)
-        };
+        v.pass_distance = if v.pass_distance.is_nan() { along } else { v.pass_distance.min(along) };
     }
     let obstacles: Vec<ObstacleOutcome> = request
         .obstacles
@@ -1137,12 +1075,7 @@ fn enclose(a: &Obstacle, b: &Obstacle) -> Obstacle {
     let radius = 0.5 * (d + a.radius + b.radius);
     let shift = (radius - a.radius) / d;
     Obstacle {
-        center: a
-            .center
-            .iter()
-            .zip(&b.center)
-            .map(|(a, b)| a + shift * (b - a))
-            .collect(),
+        center: a.center.iter().zip(&b.center).map(|(a, b)| a + shift * (b - a)).collect(),
         radius,
     }
 }
@@ -1150,31 +1083,18 @@ fn enclose(a: &Obstacle, b: &Obstacle) -> Obstacle {
 /// Groups obstacles whose inflated boundaries overlap and replaces each group by a ball
 /// enclosing it, unless that ball would swallow one of `keep_out` (start, goal, via points):
 /// then the group stays separate. Returns the planning balls and, per obstacle, its ball.
-fn merge_overlapping(
-    obstacles: &[Obstacle],
-    margin: f64,
-    keep_out: &[Vec<f64>],
-) -> (Vec<Obstacle>, Vec<usize>) {
-    let mut balls: Vec<(Obstacle, Vec<usize>)> = obstacles
-        .iter()
-        .cloned()
-        .enumerate()
-        .map(|(i, o)| (o, vec![i]))
-        .collect();
+fn merge_overlapping(obstacles: &[Obstacle], margin: f64, keep_out: &[Vec<f64>]) -> (Vec<Obstacle>, Vec<usize>) {
+    let mut balls: Vec<(Obstacle, Vec<usize>)> = obstacles.iter().cloned().enumerate().map(|(i, o)| (o, vec![i])).collect();
     'merge: loop {
         for a in 0..balls.len() {
             for b in a + 1..balls.len() {
                 let (oa, ob) = (&balls[a].0, &balls[b].0);
-                let gap =
-                    dist(&oa.center, &ob.center) - (oa.radius + ob.radius) * (1.0 + 2.0 * margin);
+                let gap = dist(&oa.center, &ob.center) - (oa.radius + ob.radius) * (1.0 + 2.0 * margin);
                 if gap >= 0.0 {
                     continue;
                 }
                 let merged = enclose(oa, ob);
-                if keep_out
-                    .iter()
-                    .any(|p| dist(p, &merged.center) <= merged.radius * (1.0 + margin))
-                {
+                if keep_out.iter().any(|p| dist(p, &merged.center) <= merged.radius * (1.0 + margin)) {
                     continue;
                 }
                 let members: Vec<usize> = balls[a].1.iter().chain(&balls[b].1).copied().collect();
@@ -1196,11 +1116,7 @@ fn merge_overlapping(
 
 /// The first sample segment (ending at sample `k`) that touches a safety ball not yet given
 /// up on, with the obstacle's index.
-fn first_violation(
-    trajectory: &Trajectory,
-    obstacles: &[Obstacle],
-    failed: &[bool],
-) -> Option<(usize, usize)> {
+fn first_violation(trajectory: &Trajectory, obstacles: &[Obstacle], failed: &[bool]) -> Option<(usize, usize)> {
     for k in 1..trajectory.len() {
         let a = trajectory.point(k - 1);
         let b = trajectory.point(k);
@@ -1217,11 +1133,7 @@ fn first_violation(
 /// target `p`): an existing wrap of `j` next to the piece (to be refined), or the empty
 /// range `p..p` (insert a new wrap).
 fn group_around(targets: &[Target], p: usize, j: usize) -> (usize, usize) {
-    let is_j = |i: usize| {
-        targets
-            .get(i)
-            .is_some_and(|t| t.source == TargetSource::Obstacle(j))
-    };
+    let is_j = |i: usize| targets.get(i).is_some_and(|t| t.source == TargetSource::Obstacle(j));
     let seed = if is_j(p) {
         Some(p)
     } else if p > 0 && is_j(p - 1) {
@@ -1259,13 +1171,7 @@ fn wrap_plane(trajectory: &Trajectory, o: &Obstacle) -> (Vec<f64>, Vec<f64>) {
         let ab: Vec<f64> = a.iter().zip(b).map(|(a, b)| b - a).collect();
         let l2 = dot(&ab, &ab);
         let s = if l2 > 0.0 {
-            (a.iter()
-                .zip(&o.center)
-                .zip(&ab)
-                .map(|((a, c), d)| (c - a) * d)
-                .sum::<f64>()
-                / l2)
-                .clamp(0.0, 1.0)
+            (a.iter().zip(&o.center).zip(&ab).map(|((a, c), d)| (c - a) * d).sum::<f64>() / l2).clamp(0.0, 1.0)
         } else {
             0.0
         };
@@ -1372,18 +1278,14 @@ fn plan_wrap(
     // Inflate, but keep the anchor and the next target outside the inflated boundary.
     let margin = (options.margin * 2f64.powi(level as i32)).min(0.5);
     let room = |p: &[f64]| 0.5 * (dist(p, &o.center) - o.radius);
-    let inflated = (o.radius * (1.0 + margin))
-        .min(o.radius + room(&anchor_x))
-        .min(o.radius + room(&next_x));
+    let inflated = (o.radius * (1.0 + margin)).min(o.radius + room(&anchor_x)).min(o.radius + room(&next_x));
     if inflated <= o.radius {
         return None;
     }
     let (b1, b2) = wrap_plane(trajectory, o);
     let point = |theta: f64| -> Vec<f64> {
         let (s, c) = theta.sin_cos();
-        (0..dim)
-            .map(|i| o.center[i] + inflated * (c * b1[i] + s * b2[i]))
-            .collect()
+        (0..dim).map(|i| o.center[i] + inflated * (c * b1[i] + s * b2[i])).collect()
     };
     let eps = 1.0 - options.gamma;
     // eq. (14), generalised to the line toward `next_y` (exit) and from the anchor (entry).
@@ -1391,15 +1293,9 @@ fn plan_wrap(
         let x = point(theta);
         let y = latent(model, &x);
         let ahead: Vec<f64> = if entry {
-            y.iter()
-                .zip(anchor_y)
-                .map(|(y, a)| y + eps * (y - a))
-                .collect()
+            y.iter().zip(anchor_y).map(|(y, a)| y + eps * (y - a)).collect()
         } else {
-            y.iter()
-                .zip(next_y)
-                .map(|(y, n)| y + eps * (n - y))
-                .collect()
+            y.iter().zip(next_y).map(|(y, n)| y + eps * (n - y)).collect()
         };
         let xa = task(model, &ahead);
         let d: Vec<f64> = xa.iter().zip(&x).map(|(a, x)| a - x).collect();
@@ -1428,14 +1324,8 @@ fn plan_wrap(
     };
     let mut best: Option<(bool, f64, f64, f64)> = None; // (energy ok, total, q, p)
     for dir in [1.0, -1.0] {
-        let q = entry
-            .iter()
-            .copied()
-            .min_by(|a, b| along(*a, dir).total_cmp(&along(*b, dir)))?;
-        let p = exit
-            .iter()
-            .copied()
-            .min_by(|a, b| along(*a, -dir).total_cmp(&along(*b, -dir)))?;
+        let q = entry.iter().copied().min_by(|a, b| along(*a, dir).total_cmp(&along(*b, dir)))?;
+        let p = exit.iter().copied().min_by(|a, b| along(*a, -dir).total_cmp(&along(*b, -dir)))?;
         let total = along(q, dir) + along(p, -dir);
         if total >= TAU {
             continue;
@@ -1446,12 +1336,7 @@ fn plan_wrap(
             Some((bok, btotal, _, _)) => (ok && !bok) || (ok == bok && total < btotal),
         };
         if better {
-            best = Some((
-                ok,
-                total,
-                FRAC_PI_2 + dir * along(q, dir),
-                FRAC_PI_2 - dir * along(p, -dir),
-            ));
+            best = Some((ok, total, FRAC_PI_2 + dir * along(q, dir), FRAC_PI_2 - dir * along(p, -dir)));
         }
     }
     let (_, total, q, p) = best?;
@@ -1461,11 +1346,7 @@ fn plan_wrap(
     let step = (options.arc_step_rad / 2f64.powi(level as i32)).min(chord_limit);
     let pieces = (total / step).ceil().max(1.0) as usize;
     let dir = (p - q).signum();
-    Some(
-        (0..=pieces)
-            .map(|i| point(q + dir * total * i as f64 / pieces as f64))
-            .collect(),
-    )
+    Some((0..=pieces).map(|i| point(q + dir * total * i as f64 / pieces as f64)).collect())
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1524,12 +1405,7 @@ pub fn reproduce(
     }
     let region = DataRegion::from_shape(shape);
     let starts: Vec<[f64; 2]> = if request.starts.is_empty() {
-        shape
-            .demos
-            .iter()
-            .filter_map(|d| d.pos.first())
-            .map(|p| [p.x, p.y])
-            .collect()
+        shape.demos.iter().filter_map(|d| d.pos.first()).map(|p| [p.x, p.y]).collect()
     } else {
         request.starts.clone()
     };

@@ -14,18 +14,11 @@ fn maps_2d() -> Vec<(&'static str, Box<dyn LatentMotion>)> {
         ("identity", Box::new(IdentityMap::new(2, 1.0).unwrap())),
         ("linear spd", Box::new(LinearMap::new(&a, 1.5).unwrap())),
         ("tanh", Box::new(TanhMap::new(&b, 0.6, 40.0, 1.0).unwrap())),
-        (
-            "coupling",
-            Box::new(CouplingMap::example_2d(50.0, 1.0).unwrap()),
-        ),
+        ("coupling", Box::new(CouplingMap::example_2d(50.0, 1.0).unwrap())),
     ]
 }
 
-fn request<'a>(
-    start: &'a [f64],
-    vias: &'a [Vec<f64>],
-    obstacles: &'a [Obstacle],
-) -> ModulationRequest<'a> {
+fn request<'a>(start: &'a [f64], vias: &'a [Vec<f64>], obstacles: &'a [Obstacle]) -> ModulationRequest<'a> {
     ModulationRequest {
         start,
         via_points: vias,
@@ -49,15 +42,7 @@ fn energy(model: &dyn LatentMotion, x: &[f64]) -> f64 {
 #[test]
 fn nominal_rollout_is_the_closed_form() {
     let m = IdentityMap::new(2, 2.0).unwrap();
-    let traj = rollout(
-        &m,
-        &[30.0, -40.0],
-        &RolloutOptions {
-            dt_s: 0.01,
-            samples: 300,
-        },
-    )
-    .unwrap();
+    let traj = rollout(&m, &[30.0, -40.0], &RolloutOptions { dt_s: 0.01, samples: 300 }).unwrap();
     for k in [0, 1, 57, 299] {
         let s = (-2.0 * 0.01 * k as f64).exp();
         assert!((traj.point(k)[0] - 30.0 * s).abs() < 1e-12);
@@ -66,20 +51,12 @@ fn nominal_rollout_is_the_closed_form() {
     // The modulated path with nothing to do is the nominal one.
     let c = CouplingMap::example_2d(50.0, 1.0).unwrap();
     let start = [-120.0, 60.0];
-    let opts = RolloutOptions {
-        dt_s: 0.01,
-        samples: 500,
-    };
+    let opts = RolloutOptions { dt_s: 0.01, samples: 500 };
     let nominal = rollout(&c, &start, &opts).unwrap();
     let mut req = request(&start, &[], &[]);
     req.options.rollout = opts;
     let same = modulate(&c, &req).unwrap();
-    let worst = nominal
-        .x
-        .iter()
-        .zip(&same.trajectory.x)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f64::max);
+    let worst = nominal.x.iter().zip(&same.trajectory.x).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
     assert!(worst < 1e-9, "{worst}");
 }
 
@@ -88,27 +65,11 @@ fn a_shifted_goal_moves_the_attractor() {
     let c = CouplingMap::example_2d(50.0, 1.0).unwrap();
     let goal = [25.0, -10.0];
     let shifted = GoalShift::new(&c, &goal).unwrap();
-    let traj = rollout(
-        &shifted,
-        &[-100.0, 80.0],
-        &RolloutOptions {
-            dt_s: 0.01,
-            samples: 1500,
-        },
-    )
-    .unwrap();
+    let traj = rollout(&shifted, &[-100.0, 80.0], &RolloutOptions { dt_s: 0.01, samples: 1500 }).unwrap();
     let end = traj.point(traj.len() - 1);
     assert!(dist(end, &goal) < 1e-3, "{end:?}");
     // And it is the original motion translated.
-    let orig = rollout(
-        &c,
-        &[-125.0, 90.0],
-        &RolloutOptions {
-            dt_s: 0.01,
-            samples: 1500,
-        },
-    )
-    .unwrap();
+    let orig = rollout(&c, &[-125.0, 90.0], &RolloutOptions { dt_s: 0.01, samples: 1500 }).unwrap();
     for k in [0, 100, 700] {
         assert!((traj.point(k)[0] - orig.point(k)[0] - 25.0).abs() < 1e-9);
         assert!((traj.point(k)[1] - orig.point(k)[1] + 10.0).abs() < 1e-9);
@@ -143,10 +104,7 @@ fn latent_pieces_solve_eq_13() {
         let scale = 1.3 * norm(&y) / norm(&d);
         for i in 0..2 {
             let expected = scale * d[i];
-            assert!(
-                (fd[i] - expected).abs() < 1e-5 * expected.abs().max(1.0),
-                "t {t}: {fd:?} vs {expected}"
-            );
+            assert!((fd[i] - expected).abs() < 1e-5 * expected.abs().max(1.0), "t {t}: {fd:?} vs {expected}");
         }
     }
     // After the event: yd = -alpha y.
@@ -166,14 +124,8 @@ fn reachable_via_points_are_passed_within_a_micrometre_on_every_map() {
     let mut tried = 0;
     for (name, m) in maps_2d() {
         for _ in 0..40 {
-            let start = vec![
-                rng.random_range(-150.0..150.0),
-                rng.random_range(-150.0..150.0),
-            ];
-            let via = vec![
-                rng.random_range(-120.0..120.0),
-                rng.random_range(-120.0..120.0),
-            ];
+            let start = vec![rng.random_range(-150.0..150.0), rng.random_range(-150.0..150.0)];
+            let via = vec![rng.random_range(-120.0..120.0), rng.random_range(-120.0..120.0)];
             if energy(m.as_ref(), &via) >= 0.95 * energy(m.as_ref(), &start) || norm(&via) < 5.0 {
                 continue;
             }
@@ -181,20 +133,12 @@ fn reachable_via_points_are_passed_within_a_micrometre_on_every_map() {
             let vias = vec![via.clone()];
             let out = modulate(m.as_ref(), &request(&start, &vias, &[])).unwrap();
             assert!(out.via[0].reachable);
-            assert!(
-                out.via[0].pass_distance < 1e-3,
-                "{name}: {start:?} -> {via:?}: {}",
-                out.via[0].pass_distance
-            );
+            assert!(out.via[0].pass_distance < 1e-3, "{name}: {start:?} -> {via:?}: {}", out.via[0].pass_distance);
             // Independent check: the sampled polyline passes it within 1 mm, and a dense
             // resampling finds it within the reported distance plus chord error.
             let polyline = out.trajectory.distance_to(&via);
             assert!(polyline < 1.0, "{name}: polyline passes at {polyline}");
-            assert!(
-                out.trajectory.final_error() < 0.1,
-                "{name}: ends {}",
-                out.trajectory.final_error()
-            );
+            assert!(out.trajectory.final_error() < 0.1, "{name}: ends {}", out.trajectory.final_error());
         }
     }
     assert!(tried > 60, "only {tried} cases");
@@ -214,17 +158,9 @@ fn several_via_points_are_passed_in_order_of_energy() {
             .map(|v| (v.energy, v.pass_time_s.unwrap()))
             .collect();
         order.sort_by(|a, b| b.0.total_cmp(&a.0));
-        assert!(
-            order.windows(2).all(|w| w[0].1 <= w[1].1),
-            "{name}: {order:?}"
-        );
+        assert!(order.windows(2).all(|w| w[0].1 <= w[1].1), "{name}: {order:?}");
         for v in out.via.iter().filter(|v| v.reachable) {
-            assert!(
-                v.pass_distance < 1e-3,
-                "{name}: {:?} passed at {}",
-                v.point,
-                v.pass_distance
-            );
+            assert!(v.pass_distance < 1e-3, "{name}: {:?} passed at {}", v.point, v.pass_distance);
         }
     }
 }
@@ -234,15 +170,7 @@ fn the_energy_switch_reading_passes_via_points_ahead_of_the_motion() {
     // METHOD.md's switching rule, V(y) <= V_v, with via points near the nominal path.
     for (name, m) in maps_2d() {
         let start = vec![-130.0, 70.0];
-        let nominal = rollout(
-            m.as_ref(),
-            &start,
-            &RolloutOptions {
-                dt_s: 0.01,
-                samples: 1000,
-            },
-        )
-        .unwrap();
+        let nominal = rollout(m.as_ref(), &start, &RolloutOptions { dt_s: 0.01, samples: 1000 }).unwrap();
         let p = nominal.point(60).to_vec();
         let via = vec![p[0] + 6.0, p[1] - 4.0];
         let vias = vec![via.clone()];
@@ -250,11 +178,7 @@ fn the_energy_switch_reading_passes_via_points_ahead_of_the_motion() {
         req.options.via.switch = ViaSwitch::Energy;
         let out = modulate(m.as_ref(), &req).unwrap();
         assert!(out.via[0].reachable);
-        assert!(
-            out.via[0].pass_distance < 1e-2,
-            "{name}: {}",
-            out.via[0].pass_distance
-        );
+        assert!(out.via[0].pass_distance < 1e-2, "{name}: {}", out.via[0].pass_distance);
     }
 }
 
@@ -264,25 +188,14 @@ fn a_via_point_above_the_start_energy_is_reported_unreachable() {
         let start = vec![-40.0, 30.0];
         let far = vec![140.0, -130.0];
         let near = vec![-20.0, 10.0];
-        assert!(
-            energy(m.as_ref(), &far) > energy(m.as_ref(), &start),
-            "{name}"
-        );
+        assert!(energy(m.as_ref(), &far) > energy(m.as_ref(), &start), "{name}");
         let vias = vec![far.clone(), near.clone()];
         let out = modulate(m.as_ref(), &request(&start, &vias, &[])).unwrap();
         assert_eq!(out.unreachable(), vec![0], "{name}");
         assert!(!out.via[0].reachable && out.via[0].pass_time_s.is_none());
-        assert!(
-            out.via[0].pass_distance > 50.0,
-            "{name}: reported {}",
-            out.via[0].pass_distance
-        );
+        assert!(out.via[0].pass_distance > 50.0, "{name}: reported {}", out.via[0].pass_distance);
         assert!(out.via[1].reachable && out.via[1].pass_distance < 1e-3);
-        assert!(
-            out.warnings
-                .iter()
-                .any(|w| w.contains("via point 0") && w.contains("unreachable"))
-        );
+        assert!(out.warnings.iter().any(|w| w.contains("via point 0") && w.contains("unreachable")));
     }
 }
 
@@ -301,28 +214,13 @@ fn clearance_of(out: &ModulatedMotion, obstacles: &[Obstacle]) -> f64 {
 fn one_obstacle_on_the_nominal_path_is_avoided() {
     for (name, m) in maps_2d() {
         let start = vec![-140.0, 90.0];
-        let nominal = rollout(
-            m.as_ref(),
-            &start,
-            &RolloutOptions {
-                dt_s: 0.01,
-                samples: 1200,
-            },
-        )
-        .unwrap();
+        let nominal = rollout(m.as_ref(), &start, &RolloutOptions { dt_s: 0.01, samples: 1200 }).unwrap();
         let c = nominal.point(70).to_vec();
-        let obstacles = vec![Obstacle {
-            center: c,
-            radius: 12.0,
-        }];
+        let obstacles = vec![Obstacle { center: c, radius: 12.0 }];
         let out = modulate(m.as_ref(), &request(&start, &[], &obstacles)).unwrap();
         let clearance = clearance_of(&out, &obstacles);
         assert!(out.obstacles[0].modulated, "{name}");
-        assert!(
-            clearance >= 0.0,
-            "{name}: clearance {clearance}, warnings {:?}",
-            out.warnings
-        );
+        assert!(clearance >= 0.0, "{name}: clearance {clearance}, warnings {:?}", out.warnings);
         assert!((out.min_clearance.unwrap() - clearance).abs() < 1e-12);
         // Not a wild detour: it stays within a few radii.
         assert!(clearance < 12.0, "{name}: clearance {clearance}");
@@ -334,15 +232,7 @@ fn one_obstacle_on_the_nominal_path_is_avoided() {
 fn two_obstacles_and_a_via_point_together() {
     for (name, m) in maps_2d() {
         let start = vec![-140.0, 90.0];
-        let nominal = rollout(
-            m.as_ref(),
-            &start,
-            &RolloutOptions {
-                dt_s: 0.01,
-                samples: 1200,
-            },
-        )
-        .unwrap();
+        let nominal = rollout(m.as_ref(), &start, &RolloutOptions { dt_s: 0.01, samples: 1200 }).unwrap();
         let obstacles = vec![
             Obstacle {
                 center: nominal.point(40).to_vec(),
@@ -369,32 +259,18 @@ fn random_obstacles_are_never_entered() {
     let mut failures = Vec::new();
     for (name, m) in maps_2d() {
         for _ in 0..60 {
-            let start = vec![
-                rng.random_range(-150.0..150.0),
-                rng.random_range(-150.0..150.0),
-            ];
+            let start = vec![rng.random_range(-150.0..150.0), rng.random_range(-150.0..150.0)];
             if norm(&start) < 60.0 {
                 continue;
             }
             let n_obs = rng.random_range(1..=2);
-            let nominal = rollout(
-                m.as_ref(),
-                &start,
-                &RolloutOptions {
-                    dt_s: 0.01,
-                    samples: 1200,
-                },
-            )
-            .unwrap();
+            let nominal = rollout(m.as_ref(), &start, &RolloutOptions { dt_s: 0.01, samples: 1200 }).unwrap();
             let obstacles: Vec<Obstacle> = (0..n_obs)
                 .map(|_| {
                     let k = rng.random_range(20..200);
                     let p = nominal.point(k);
                     Obstacle {
-                        center: vec![
-                            p[0] + rng.random_range(-8.0..8.0),
-                            p[1] + rng.random_range(-8.0..8.0),
-                        ],
+                        center: vec![p[0] + rng.random_range(-8.0..8.0), p[1] + rng.random_range(-8.0..8.0)],
                         radius: rng.random_range(3.0..15.0),
                     }
                 })
@@ -406,21 +282,14 @@ fn random_obstacles_are_never_entered() {
                     cases += 1;
                     let c = clearance_of(&out, &obstacles);
                     if c < 0.0 {
-                        failures.push(format!(
-                            "{name}: start {start:?} obstacles {obstacles:?}: {c}"
-                        ));
+                        failures.push(format!("{name}: start {start:?} obstacles {obstacles:?}: {c}"));
                     }
                 }
             }
         }
     }
     assert!(cases > 150, "only {cases} valid cases");
-    assert!(
-        failures.is_empty(),
-        "{} of {cases} entered:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
+    assert!(failures.is_empty(), "{} of {cases} entered:\n{}", failures.len(), failures.join("\n"));
 }
 
 #[test]
@@ -431,15 +300,7 @@ fn spheres_are_avoided_in_3d() {
     ];
     for m in &maps {
         for start in [vec![-120.0, 60.0, 40.0], vec![100.0, -80.0, 90.0]] {
-            let nominal = rollout(
-                m.as_ref(),
-                &start,
-                &RolloutOptions {
-                    dt_s: 0.01,
-                    samples: 1200,
-                },
-            )
-            .unwrap();
+            let nominal = rollout(m.as_ref(), &start, &RolloutOptions { dt_s: 0.01, samples: 1200 }).unwrap();
             // Exactly on the path: the deflection direction is a free choice.
             let obstacles = vec![
                 Obstacle {
@@ -470,16 +331,10 @@ fn bad_input_gives_clear_errors() {
     let start = [100.0, 100.0];
     let nan = [f64::NAN, 1.0];
     let err = modulate(&m, &request(&nan, &[], &[])).unwrap_err();
-    assert!(
-        matches!(err, ModulationError::NotFinite { index: 0, .. }),
-        "{err}"
-    );
+    assert!(matches!(err, ModulationError::NotFinite { index: 0, .. }), "{err}");
     assert!(err.to_string().contains("start"));
     let err = modulate(&m, &request(&start, &[vec![1.0, 2.0, 3.0]], &[])).unwrap_err();
-    assert!(
-        matches!(err, ModulationError::Dimension { got: 3, .. })
-            && err.to_string().contains("via point 0")
-    );
+    assert!(matches!(err, ModulationError::Dimension { got: 3, .. }) && err.to_string().contains("via point 0"));
     let err = modulate(&m, &request(&start, &[vec![1.0, f64::INFINITY]], &[])).unwrap_err();
     assert!(matches!(err, ModulationError::NotFinite { index: 1, .. }));
     for radius in [0.0, -3.0, f64::NAN] {
@@ -491,19 +346,14 @@ fn bad_input_gives_clear_errors() {
             },
         ];
         let err = modulate(&m, &request(&start, &[], &obs)).unwrap_err();
-        assert!(
-            matches!(err, ModulationError::BadRadius { index: 1, .. }),
-            "{err}"
-        );
+        assert!(matches!(err, ModulationError::BadRadius { index: 1, .. }), "{err}");
     }
     let around_start = vec![Obstacle {
         center: vec![98.0, 99.0],
         radius: 5.0,
     }];
     let err = modulate(&m, &request(&start, &[], &around_start)).unwrap_err();
-    assert!(
-        matches!(err, ModulationError::InsideObstacle { .. }) && err.to_string().contains("start")
-    );
+    assert!(matches!(err, ModulationError::InsideObstacle { .. }) && err.to_string().contains("start"));
     let around_goal = vec![Obstacle {
         center: vec![1.0, 1.0],
         radius: 5.0,
@@ -515,16 +365,10 @@ fn bad_input_gives_clear_errors() {
     // Options.
     let mut req = request(&start, &[], &[]);
     req.options.rollout.dt_s = 0.0;
-    assert!(matches!(
-        modulate(&m, &req),
-        Err(ModulationError::BadOption { field: "dt_s", .. })
-    ));
+    assert!(matches!(modulate(&m, &req), Err(ModulationError::BadOption { field: "dt_s", .. })));
     let mut req = request(&start, &[], &[]);
     req.options.obstacle.gamma = 1.0;
-    assert!(matches!(
-        modulate(&m, &req),
-        Err(ModulationError::BadOption { field: "gamma", .. })
-    ));
+    assert!(matches!(modulate(&m, &req), Err(ModulationError::BadOption { field: "gamma", .. })));
     // Outside the data region: an error by default, a warning on request.
     let region = DataRegion {
         min: vec![-10.0, -10.0],
@@ -534,18 +378,10 @@ fn bad_input_gives_clear_errors() {
     let mut req = request(&start, &vias, &[]);
     req.region = Some(&region);
     let err = modulate(&m, &req).unwrap_err();
-    assert!(
-        matches!(err, ModulationError::OutsideDataRegion { .. })
-            && err.to_string().contains("via point 0"),
-        "{err}"
-    );
+    assert!(matches!(err, ModulationError::OutsideDataRegion { .. }) && err.to_string().contains("via point 0"), "{err}");
     req.options.region_policy = RegionPolicy::Warn;
     let out = modulate(&m, &req).unwrap();
-    assert!(
-        out.warnings
-            .iter()
-            .any(|w| w.contains("outside the data region"))
-    );
+    assert!(out.warnings.iter().any(|w| w.contains("outside the data region")));
     // 1-D models cannot take obstacles.
     let one = IdentityMap::new(1, 1.0).unwrap();
     let obs = vec![Obstacle {
@@ -560,11 +396,7 @@ fn bad_input_gives_clear_errors() {
 
 #[test]
 fn the_reproduce_report_has_the_issue_fields() {
-    let shape = crate::lasa::load_shape(
-        "GShape",
-        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa"),
-    )
-    .unwrap();
+    let shape = crate::lasa::load_shape("GShape", &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa")).unwrap();
     let m = CouplingMap::example_2d(50.0, 1.0).unwrap();
     let start = shape.demos[0].pos[0];
     let req = ReproduceRequest {
@@ -579,13 +411,7 @@ fn the_reproduce_report_has_the_issue_fields() {
     let report = reproduce(&m, &shape, &req).unwrap();
     let json = serde_json::to_value(&report).unwrap();
     let t = &json["trajectories"][0];
-    for key in [
-        "start",
-        "points",
-        "via_pass_mm",
-        "via_unreachable",
-        "min_clearance_mm",
-    ] {
+    for key in ["start", "points", "via_pass_mm", "via_unreachable", "min_clearance_mm"] {
         assert!(t.get(key).is_some(), "missing {key}");
     }
     assert!(t["min_clearance_mm"].is_null());
@@ -595,8 +421,5 @@ fn the_reproduce_report_has_the_issue_fields() {
         starts: vec![[5000.0, 0.0]],
         ..req.clone()
     };
-    assert!(matches!(
-        reproduce(&m, &shape, &far),
-        Err(ModulationError::OutsideDataRegion { .. })
-    ));
+    assert!(matches!(reproduce(&m, &shape, &far), Err(ModulationError::OutsideDataRegion { .. })));
 }

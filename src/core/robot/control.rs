@@ -94,12 +94,7 @@ pub trait Controller: Send {
     /// switch: targets are taken from the current pose.
     fn reset(&mut self, chain: &Chain, q: &[f64]);
     /// Computes the command for this tick. Must not allocate.
-    fn compute(
-        &mut self,
-        chain: &Chain,
-        input: &ControlInput,
-        out: &mut ControlOutput,
-    ) -> Result<(), ControlError>;
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError>;
 }
 
 /// The CLI names of the controllers.
@@ -112,12 +107,7 @@ pub enum ControllerKind {
 }
 
 impl ControllerKind {
-    pub const ALL: [Self; 4] = [
-        Self::ZeroGravity,
-        Self::Fixed,
-        Self::Learned,
-        Self::LearnedAvoid,
-    ];
+    pub const ALL: [Self; 4] = [Self::ZeroGravity, Self::Fixed, Self::Learned, Self::LearnedAvoid];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -222,11 +212,7 @@ impl ReferenceSource for StraightLineReference {
         let to_goal = self.goal - self.current;
         let step = self.speed_m_per_s * dt_s;
         let d = to_goal.norm();
-        self.current = if d <= step {
-            self.goal
-        } else {
-            self.current + to_goal * (step / d)
-        };
+        self.current = if d <= step { self.goal } else { self.current + to_goal * (step / d) };
         self.current
     }
 }
@@ -245,13 +231,7 @@ impl ConstantImpedance {
 }
 
 impl ImpedancePolicy for ConstantImpedance {
-    fn impedance(
-        &mut self,
-        _: &Vector3<f64>,
-        _: &Vector3<f64>,
-        _: &Vector3<f64>,
-        _: &Vector3<f64>,
-    ) -> Impedance {
+    fn impedance(&mut self, _: &Vector3<f64>, _: &Vector3<f64>, _: &Vector3<f64>, _: &Vector3<f64>) -> Impedance {
         self.0
     }
 }
@@ -289,11 +269,7 @@ impl ReferenceModulation for SphereModulation {
         }
         // Direction of travel of the nominal reference (or towards it from x).
         let travel = x_r - previous;
-        let travel = if travel.norm() > 1e-12 {
-            travel
-        } else {
-            x_r - x
-        };
+        let travel = if travel.norm() > 1e-12 { travel } else { x_r - x };
         let m = travel.try_normalize(1e-12).unwrap_or_else(Vector3::x);
         let along = d.dot(&m);
         let side = *self.side.get_or_insert_with(|| {
@@ -301,13 +277,10 @@ impl ReferenceModulation for SphereModulation {
             perp.try_normalize(1e-9).unwrap_or_else(|| {
                 // Through the centre: any direction normal to the travel, preferring up.
                 let up = Vector3::z() - m * m.z;
-                up.try_normalize(1e-6)
-                    .unwrap_or_else(|| m.cross(&Vector3::x()).normalize())
+                up.try_normalize(1e-6).unwrap_or_else(|| m.cross(&Vector3::x()).normalize())
             })
         });
-        let lift = (self.radius_m * self.radius_m - along * along)
-            .max(0.0)
-            .sqrt();
+        let lift = (self.radius_m * self.radius_m - along * along).max(0.0).sqrt();
         self.centre + m * along + side * lift
     }
 }
@@ -401,13 +374,7 @@ impl CartesianState {
 
     /// Adds the null-space posture torque
     /// `(I - J^T (J J^T + l^2 I)^-1 J) (k (q_0 - q) - 2 sqrt(k) qd)` (franka_ros).
-    fn add_nullspace(
-        &mut self,
-        gains: &CartesianGains,
-        q0: &[f64],
-        input: &ControlInput,
-        tau: &mut [f64],
-    ) {
+    fn add_nullspace(&mut self, gains: &CartesianGains, q0: &[f64], input: &ControlInput, tau: &mut [f64]) {
         let k = gains.nullspace_nm_per_rad;
         let d = 2.0 * k.sqrt();
         let n = tau.len();
@@ -465,21 +432,9 @@ impl Controller for ZeroGravity {
         ControllerKind::ZeroGravity.name()
     }
     fn reset(&mut self, _chain: &Chain, _q: &[f64]) {}
-    fn compute(
-        &mut self,
-        chain: &Chain,
-        input: &ControlInput,
-        out: &mut ControlOutput,
-    ) -> Result<(), ControlError> {
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
         out.clear();
-        chain.rnea(
-            input.q,
-            &self.zeros,
-            &self.zeros,
-            true,
-            &mut self.ws,
-            &mut out.tau_rest,
-        );
+        chain.rnea(input.q, &self.zeros, &self.zeros, true, &mut self.ws, &mut out.tau_rest);
         Ok(())
     }
 }
@@ -519,22 +474,13 @@ impl Controller for FixedImpedance {
         self.target_orientation = tip.rotation;
         self.q_nullspace.copy_from_slice(q);
     }
-    fn compute(
-        &mut self,
-        chain: &Chain,
-        input: &ControlInput,
-        out: &mut ControlOutput,
-    ) -> Result<(), ControlError> {
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
         out.clear();
         let c = &mut self.cart;
         c.update(chain, input, true);
-        let (k, kr) = (
-            self.gains.translational_n_per_m,
-            self.gains.rotational_nm_per_rad,
-        );
+        let (k, kr) = (self.gains.translational_n_per_m, self.gains.rotational_nm_per_rad);
         let force = (self.target_position - c.x) * k - c.xd * (2.0 * k.sqrt());
-        let moment =
-            orientation_error(&self.target_orientation, &c.rot) * kr - c.omega * (2.0 * kr.sqrt());
+        let moment = orientation_error(&self.target_orientation, &c.rot) * kr - c.omega * (2.0 * kr.sqrt());
         c.add_jt_force(&force, &mut out.tau_task);
         c.add_jt_moment(&moment, &mut out.tau_rest);
         c.add_nullspace(&self.gains, &self.q_nullspace, input, &mut out.tau_rest);
@@ -598,26 +544,18 @@ impl Controller for LearnedImpedance {
         self.q_nullspace.copy_from_slice(q);
         self.reference.reset(&tip.translation.vector);
     }
-    fn compute(
-        &mut self,
-        chain: &Chain,
-        input: &ControlInput,
-        out: &mut ControlOutput,
-    ) -> Result<(), ControlError> {
+    fn compute(&mut self, chain: &Chain, input: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
         out.clear();
         let c = &mut self.cart;
         c.update(chain, input, true);
-        let mut x_r = self
-            .reference
-            .next_reference(&c.x, input.time_s, input.dt_s);
+        let mut x_r = self.reference.next_reference(&c.x, input.time_s, input.dt_s);
         if let Some(m) = self.modulation.as_mut() {
             x_r = m.modulate(&x_r, &c.x);
         }
         let imp = self.policy.impedance(&x_r, &c.x, &c.xd, &input.f_ext_n);
         let force = imp.force(&x_r, &c.x, &c.xd);
         let kr = self.gains.rotational_nm_per_rad;
-        let moment =
-            orientation_error(&self.target_orientation, &c.rot) * kr - c.omega * (2.0 * kr.sqrt());
+        let moment = orientation_error(&self.target_orientation, &c.rot) * kr - c.omega * (2.0 * kr.sqrt());
         c.add_jt_force(&force, &mut out.tau_task);
         c.add_jt_moment(&moment, &mut out.tau_rest);
         c.add_nullspace(&self.gains, &self.q_nullspace, input, &mut out.tau_rest);
@@ -652,22 +590,14 @@ pub fn build_controller(
         ControllerKind::Fixed => Box::new(FixedImpedance::new(chain, gains)),
         ControllerKind::Learned | ControllerKind::LearnedAvoid => {
             let parts = parts.ok_or_else(|| {
-                ControlError::Policy(format!(
-                    "controller '{kind}' needs a reference source and an impedance policy"
-                ))
+                ControlError::Policy(format!("controller '{kind}' needs a reference source and an impedance policy"))
             })?;
             let modulation = if kind == ControllerKind::LearnedAvoid {
                 parts.modulation
             } else {
                 None
             };
-            Box::new(LearnedImpedance::new(
-                chain,
-                gains,
-                parts.reference,
-                parts.policy,
-                modulation,
-            ))
+            Box::new(LearnedImpedance::new(chain, gains, parts.reference, parts.policy, modulation))
         }
     })
 }

@@ -11,9 +11,7 @@
 //! root origin (Featherstone, *Rigid Body Dynamics Algorithms*, ch. 6). The two are
 //! separate formulations, so the tests check one against the other.
 
-use nalgebra::{
-    DMatrix, Isometry3, Matrix3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6,
-};
+use nalgebra::{DMatrix, Isometry3, Matrix3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 
 use super::model::{Chain, JointKind};
 
@@ -33,9 +31,7 @@ pub enum DynamicsError {
         index: usize,
         value: f64,
     },
-    #[error(
-        "the mass matrix is not positive definite (pivot {pivot} = {value:e}); a body without mass?"
-    )]
+    #[error("the mass matrix is not positive definite (pivot {pivot} = {value:e}); a body without mass?")]
     SingularMass { pivot: usize, value: f64 },
 }
 
@@ -142,12 +138,7 @@ impl Chain {
 
     /// The geometric Jacobian of the tip frame origin at `q`: 6 x n, rows 0-2 linear
     /// velocity, rows 3-5 angular velocity, root frame. Returns the tip pose.
-    pub fn jacobian(
-        &self,
-        q: &[f64],
-        ws: &mut Workspace,
-        jac: &mut DMatrix<f64>,
-    ) -> Isometry3<f64> {
+    pub fn jacobian(&self, q: &[f64], ws: &mut Workspace, jac: &mut DMatrix<f64>) -> Isometry3<f64> {
         let tip = self.kinematics(q, ws);
         self.jacobian_at(&tip.translation.vector, self.dof(), ws, jac);
         tip
@@ -155,13 +146,7 @@ impl Chain {
 
     /// The 6 x n geometric Jacobian of a point `p` (root frame) rigidly attached to body
     /// `upto - 1`, after [`Chain::kinematics`]; columns from `upto` on are zero.
-    pub fn jacobian_at(
-        &self,
-        p: &Vector3<f64>,
-        upto: usize,
-        ws: &Workspace,
-        jac: &mut DMatrix<f64>,
-    ) {
+    pub fn jacobian_at(&self, p: &Vector3<f64>, upto: usize, ws: &Workspace, jac: &mut DMatrix<f64>) {
         for (i, joint) in self.joints.iter().enumerate() {
             let z = ws.axes[i];
             let (lin, ang) = if i >= upto {
@@ -229,11 +214,7 @@ impl Chain {
         // Forward pass: velocities and accelerations (gravity as a base acceleration).
         let mut omega = Vector3::zeros();
         let mut alpha = Vector3::zeros();
-        let mut acc = if with_gravity {
-            -self.gravity
-        } else {
-            Vector3::zeros()
-        };
+        let mut acc = if with_gravity { -self.gravity } else { Vector3::zeros() };
         let mut prev_origin = Vector3::zeros();
         for i in 0..n {
             let z = ws.axes[i];
@@ -267,11 +248,7 @@ impl Chain {
             let f_body = a_com * m;
             let n_body = inertia * al + w.cross(&(inertia * w));
             let f = f_body + f_next;
-            let lever = if i + 1 < n {
-                next_origin - ws.origins[i]
-            } else {
-                Vector3::zeros()
-            };
+            let lever = if i + 1 < n { next_origin - ws.origins[i] } else { Vector3::zeros() };
             let mom = n_body + n_next + c.cross(&f_body) + lever.cross(&f_next);
             tau[i] = match self.joints[i].kind {
                 JointKind::Revolute => ws.axes[i].dot(&mom),
@@ -391,8 +368,7 @@ impl Chain {
                 JointKind::Prismatic => v += z * qd[i],
             }
             let v_com = v + omega.cross(&(ws.coms[i] - ws.origins[i]));
-            energy += 0.5 * self.bodies[i].mass * v_com.norm_squared()
-                + 0.5 * omega.dot(&(ws.inertias[i] * omega));
+            energy += 0.5 * self.bodies[i].mass * v_com.norm_squared() + 0.5 * omega.dot(&(ws.inertias[i] * omega));
             prev_origin = ws.origins[i];
         }
         energy
@@ -413,13 +389,10 @@ impl Chain {
 fn spatial_inertia(mass: f64, c: &Vector3<f64>, inertia: &Matrix3<f64>) -> Matrix6<f64> {
     let cx = c.cross_matrix();
     let mut out = Matrix6::zeros();
-    out.fixed_view_mut::<3, 3>(0, 0)
-        .copy_from(&(inertia + mass * cx * cx.transpose()));
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&(inertia + mass * cx * cx.transpose()));
     out.fixed_view_mut::<3, 3>(0, 3).copy_from(&(mass * cx));
-    out.fixed_view_mut::<3, 3>(3, 0)
-        .copy_from(&(mass * cx.transpose()));
-    out.fixed_view_mut::<3, 3>(3, 3)
-        .copy_from(&(Matrix3::identity() * mass));
+    out.fixed_view_mut::<3, 3>(3, 0).copy_from(&(mass * cx.transpose()));
+    out.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * mass));
     out
 }
 
@@ -468,9 +441,6 @@ pub fn cholesky_solve_in_place(l: &DMatrix<f64>, b: &mut [f64]) {
 
 /// Orientation error vector (rad): the rotation vector taking `current` to `target`,
 /// root frame, i.e. `log(target * current^-1)`.
-pub fn orientation_error(
-    target: &UnitQuaternion<f64>,
-    current: &UnitQuaternion<f64>,
-) -> Vector3<f64> {
+pub fn orientation_error(target: &UnitQuaternion<f64>, current: &UnitQuaternion<f64>) -> Vector3<f64> {
     (target * current.inverse()).scaled_axis()
 }

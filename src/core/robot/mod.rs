@@ -18,18 +18,15 @@ pub mod sim;
 mod tests;
 
 pub use control::{
-    CartesianGains, ConstantImpedance, ControlError, ControlInput, ControlOutput, Controller,
-    ControllerKind, FixedImpedance, Impedance, ImpedancePolicy, LearnedImpedance, LearnedParts,
-    ReferenceModulation, ReferenceSource, SphereModulation, StraightLineReference, ZeroGravity,
-    build_controller, damping_from_stiffness,
+    CartesianGains, ConstantImpedance, ControlError, ControlInput, ControlOutput, Controller, ControllerKind,
+    FixedImpedance, Impedance, ImpedancePolicy, LearnedImpedance, LearnedParts, ReferenceModulation, ReferenceSource,
+    SphereModulation, StraightLineReference, ZeroGravity, build_controller, damping_from_stiffness,
 };
 pub use dynamics::{DynamicsError, Workspace};
-pub use model::{
-    Chain, ChainJoint, JointKind, Payload, RigidInertia, RobotError, Shape, ShapeInstance,
-};
+pub use model::{Chain, ChainJoint, JointKind, Payload, RigidInertia, RobotError, Shape, ShapeInstance};
 pub use safety::{
-    ClipEvent, ClipKind, ClipStats, SafeController, SafetyError, SafetyLimits,
-    force_limit_from_demonstrations, torque_limits_from_demonstrations,
+    ClipEvent, ClipKind, ClipStats, SafeController, SafetyError, SafetyLimits, force_limit_from_demonstrations,
+    torque_limits_from_demonstrations,
 };
 pub use sim::{ArmSim, ArmState, ExternalWrench, Integrator};
 
@@ -37,18 +34,9 @@ pub use sim::{ArmSim, ArmState, ExternalWrench, Integrator};
 pub const PANDA_URDF: &str = include_str!("../../../assets/robots/panda.urdf");
 
 /// A comfortable Panda posture (rad): the franka_ros "ready" pose.
-pub const PANDA_READY: [f64; 7] = [
-    0.0,
-    -std::f64::consts::FRAC_PI_4,
-    0.0,
-    -3.0 * std::f64::consts::FRAC_PI_4,
-    0.0,
-    std::f64::consts::FRAC_PI_2,
-    std::f64::consts::FRAC_PI_4,
-];
+pub const PANDA_READY: [f64; 7] = [0.0, -std::f64::consts::FRAC_PI_4, 0.0, -3.0 * std::f64::consts::FRAC_PI_4, 0.0, std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_4];
 
 /// The shipped Panda as a [`Chain`] (tip: `panda_hand_tcp`).
 pub fn panda() -> Chain {
-    Chain::from_urdf_str(PANDA_URDF, "panda.urdf", None, None)
-        .expect("the shipped panda.urdf loads")
+    Chain::from_urdf_str(PANDA_URDF, "panda.urdf", None, None).expect("the shipped panda.urdf loads")
 }

@@ -52,9 +52,7 @@ pub enum RobotError {
         value: f64,
         reason: &'static str,
     },
-    #[error(
-        "joint '{joint}' of type {kind} cannot be simulated (revolute, continuous, prismatic and fixed are supported)"
-    )]
+    #[error("joint '{joint}' of type {kind} cannot be simulated (revolute, continuous, prismatic and fixed are supported)")]
     UnsupportedJoint { joint: String, kind: String },
     #[error("tip link '{link}' does not exist")]
     UnknownTip { link: String },
@@ -169,20 +167,10 @@ impl Payload {
 /// along z, as in URDF).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Shape {
-    Box {
-        size: Vector3<f64>,
-    },
-    Cylinder {
-        radius: f64,
-        length: f64,
-    },
-    Capsule {
-        radius: f64,
-        length: f64,
-    },
-    Sphere {
-        radius: f64,
-    },
+    Box { size: Vector3<f64> },
+    Cylinder { radius: f64, length: f64 },
+    Capsule { radius: f64, length: f64 },
+    Sphere { radius: f64 },
     /// A mesh whose file exists; `approx` is a primitive stand-in for renderers and
     /// collision engines that cannot read the file format.
     Mesh {
@@ -278,12 +266,9 @@ impl Chain {
         validate_numbers(robot)?;
 
         let tip_index = match tip {
-            Some(name) => *tree
-                .link_index
-                .get(name)
-                .ok_or_else(|| RobotError::UnknownTip {
-                    link: name.to_owned(),
-                })?,
+            Some(name) => *tree.link_index.get(name).ok_or_else(|| RobotError::UnknownTip {
+                link: name.to_owned(),
+            })?,
             None => tree.default_tip(robot),
         };
         // Chain joints root -> tip.
@@ -307,9 +292,7 @@ impl Chain {
             let joint = &robot.joints[j];
             if matches!(
                 joint.joint_type,
-                urdf_rs::JointType::Revolute
-                    | urdf_rs::JointType::Continuous
-                    | urdf_rs::JointType::Prismatic
+                urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous | urdf_rs::JointType::Prismatic
             ) {
                 moving_index.insert(j, moving_index.len());
             }
@@ -320,10 +303,7 @@ impl Chain {
                 let child = tree.link_index[&joint.child.link];
                 let origin = pose(&joint.origin);
                 if let (true, Some(&k)) = (chain_set.contains(&j), moving_index.get(&j)) {
-                    joints.push((
-                        k,
-                        chain_joint(joint, in_body[parent] * origin, &mut warnings)?,
-                    ));
+                    joints.push((k, chain_joint(joint, in_body[parent] * origin, &mut warnings)?));
                     body_of[child] = k + 1;
                     in_body[child] = Isometry3::identity();
                 } else {
@@ -372,47 +352,32 @@ impl Chain {
                 *b = b.combined(&inertial);
             }
             let approx = fallback_shape(&link_inertia(link));
-            let shapes =
-                |geometries: Vec<(&urdf_rs::Pose, &urdf_rs::Geometry, Option<[f64; 4]>)>,
-                 warnings: &mut Vec<String>| {
-                    geometries
-                        .into_iter()
-                        .map(|(p, g, rgba)| {
-                            resolve_shape(g, base_dir, &link.name, &approx, warnings).map(
-                                |(shape, at_com)| ShapeInstance {
-                                    origin: if at_com {
-                                        Isometry3::from_parts(
-                                            Translation3::from(link_inertia(link).com),
-                                            UnitQuaternion::identity(),
-                                        )
-                                    } else {
-                                        pose(p)
-                                    },
-                                    shape,
-                                    rgba,
-                                },
-                            )
+            let shapes = |geometries: Vec<(&urdf_rs::Pose, &urdf_rs::Geometry, Option<[f64; 4]>)>,
+                          warnings: &mut Vec<String>| {
+                geometries
+                    .into_iter()
+                    .map(|(p, g, rgba)| {
+                        resolve_shape(g, base_dir, &link.name, &approx, warnings).map(|(shape, at_com)| ShapeInstance {
+                            origin: if at_com {
+                                Isometry3::from_parts(Translation3::from(link_inertia(link).com), UnitQuaternion::identity())
+                            } else {
+                                pose(p)
+                            },
+                            shape,
+                            rgba,
                         })
-                        .collect::<Vec<_>>()
-                };
+                    })
+                    .collect::<Vec<_>>()
+            };
             let visuals = shapes(
                 link.visual
                     .iter()
-                    .map(|v| {
-                        (
-                            &v.origin,
-                            &v.geometry,
-                            material_rgba(v.material.as_ref(), &robot.materials),
-                        )
-                    })
+                    .map(|v| (&v.origin, &v.geometry, material_rgba(v.material.as_ref(), &robot.materials)))
                     .collect(),
                 &mut warnings,
             );
             let collisions = shapes(
-                link.collision
-                    .iter()
-                    .map(|c| (&c.origin, &c.geometry, None))
-                    .collect(),
+                link.collision.iter().map(|c| (&c.origin, &c.geometry, None)).collect(),
                 &mut warnings,
             );
             links.push(LinkGeometry {
@@ -510,10 +475,7 @@ pub fn parse_urdf(text: &str, origin: &str) -> Result<urdf_rs::Robot, RobotError
             }
             let message = e.to_string();
             let lower = message.to_lowercase();
-            if lower.contains("malformed")
-                || lower.contains("unexpected end")
-                || lower.contains("mismatched")
-            {
+            if lower.contains("malformed") || lower.contains("unexpected end") || lower.contains("mismatched") {
                 Err(RobotError::NotXml {
                     origin: origin.to_owned(),
                     message,
@@ -576,9 +538,7 @@ impl Tree {
         let mut link_index = HashMap::new();
         for (i, l) in robot.links.iter().enumerate() {
             if link_index.insert(l.name.clone(), i).is_some() {
-                return Err(RobotError::DuplicateLink {
-                    link: l.name.clone(),
-                });
+                return Err(RobotError::DuplicateLink { link: l.name.clone() });
             }
         }
         let mut seen = HashSet::new();
@@ -591,14 +551,11 @@ impl Tree {
                 });
             }
             let find = |role: &'static str, name: &str| {
-                link_index
-                    .get(name)
-                    .copied()
-                    .ok_or_else(|| RobotError::MissingLink {
-                        joint: joint.name.clone(),
-                        role,
-                        link: name.to_owned(),
-                    })
+                link_index.get(name).copied().ok_or_else(|| RobotError::MissingLink {
+                    joint: joint.name.clone(),
+                    role,
+                    link: name.to_owned(),
+                })
             };
             let parent = find("parent", &joint.parent.link)?;
             let child = find("child", &joint.child.link)?;
@@ -611,9 +568,7 @@ impl Tree {
             parent_joint[child] = Some(j);
             children[parent].push(j);
         }
-        let roots: Vec<usize> = (0..robot.links.len())
-            .filter(|&l| parent_joint[l].is_none())
-            .collect();
+        let roots: Vec<usize> = (0..robot.links.len()).filter(|&l| parent_joint[l].is_none()).collect();
         // Links on a cycle have parents but are unreachable from any root.
         let mut reachable = vec![false; robot.links.len()];
         let mut stack = roots.clone();
@@ -662,11 +617,7 @@ impl Tree {
             for &j in &self.children[l] {
                 let joint = &robot.joints[j];
                 let offset = Vector3::from(joint.origin.xyz.0).norm();
-                stack.push((
-                    self.link_index[&joint.child.link],
-                    depth + 1,
-                    length + offset,
-                ));
+                stack.push((self.link_index[&joint.child.link], depth + 1, length + offset));
             }
         }
         best.2
@@ -685,9 +636,7 @@ fn pose(p: &urdf_rs::Pose) -> Isometry3<f64> {
 fn link_inertia(link: &urdf_rs::Link) -> RigidInertia {
     let i = &link.inertial.inertia;
     let origin = pose(&link.inertial.origin);
-    let local = Matrix3::new(
-        i.ixx, i.ixy, i.ixz, i.ixy, i.iyy, i.iyz, i.ixz, i.iyz, i.izz,
-    );
+    let local = Matrix3::new(i.ixx, i.ixy, i.ixz, i.ixy, i.iyy, i.iyz, i.ixz, i.iyz, i.izz);
     let r = origin.rotation.to_rotation_matrix();
     if link.inertial.mass.value <= 0.0 {
         // A massless link's rotational inertia, if any, is ignored.
@@ -743,20 +692,14 @@ fn chain_joint(
             v
         } else {
             if joint.joint_type != urdf_rs::JointType::Continuous || what == "effort" {
-                warnings.push(format!(
-                    "joint '{}' has no {what} limit; treated as unlimited",
-                    joint.name
-                ));
+                warnings.push(format!("joint '{}' has no {what} limit; treated as unlimited", joint.name));
             }
             f64::INFINITY
         }
     };
     let velocity_limit = positive_or_inf(limit.velocity, "velocity", warnings);
     let effort_limit = positive_or_inf(limit.effort, "effort", warnings);
-    let (damping, friction) = joint
-        .dynamics
-        .as_ref()
-        .map_or((0.0, 0.0), |d| (d.damping, d.friction));
+    let (damping, friction) = joint.dynamics.as_ref().map_or((0.0, 0.0), |d| (d.damping, d.friction));
     if joint.mimic.is_some() {
         warnings.push(format!(
             "joint '{}' mimics '{}'; on the chain it is simulated as an independent joint",
@@ -793,14 +736,9 @@ fn validate_numbers(robot: &urdf_rs::Robot) -> Result<(), RobotError> {
     };
     for link in &robot.links {
         let o = &link.inertial.origin;
-        finite(
-            format!("link '{}' <inertial><origin>", link.name),
-            &[o.xyz.0, o.rpy.0].concat(),
-        )?;
+        finite(format!("link '{}' <inertial><origin>", link.name), &[o.xyz.0, o.rpy.0].concat())?;
         let i = &link.inertial.inertia;
-        let local = Matrix3::new(
-            i.ixx, i.ixy, i.ixz, i.ixy, i.iyy, i.iyz, i.ixz, i.iyz, i.izz,
-        );
+        let local = Matrix3::new(i.ixx, i.ixy, i.ixz, i.ixy, i.iyy, i.iyz, i.ixz, i.iyz, i.izz);
         check_inertia(
             &format!("link '{}' <inertial>", link.name),
             link.inertial.mass.value,
@@ -808,10 +746,7 @@ fn validate_numbers(robot: &urdf_rs::Robot) -> Result<(), RobotError> {
             [i.ixx, i.ixy, i.ixz, i.iyy, i.iyz, i.izz].into_iter(),
         )?;
         for v in &link.visual {
-            finite(
-                format!("link '{}' <visual><origin>", link.name),
-                &[v.origin.xyz.0, v.origin.rpy.0].concat(),
-            )?;
+            finite(format!("link '{}' <visual><origin>", link.name), &[v.origin.xyz.0, v.origin.rpy.0].concat())?;
         }
         for c in &link.collision {
             finite(
@@ -822,20 +757,11 @@ fn validate_numbers(robot: &urdf_rs::Robot) -> Result<(), RobotError> {
     }
     for joint in &robot.joints {
         let o = &joint.origin;
-        finite(
-            format!("joint '{}' <origin>", joint.name),
-            &[o.xyz.0, o.rpy.0].concat(),
-        )?;
+        finite(format!("joint '{}' <origin>", joint.name), &[o.xyz.0, o.rpy.0].concat())?;
         finite(format!("joint '{}' <axis>", joint.name), &joint.axis.xyz.0)?;
         let l = &joint.limit;
-        if matches!(
-            joint.joint_type,
-            urdf_rs::JointType::Revolute | urdf_rs::JointType::Prismatic
-        ) {
-            finite(
-                format!("joint '{}' <limit lower/upper>", joint.name),
-                &[l.lower, l.upper],
-            )?;
+        if matches!(joint.joint_type, urdf_rs::JointType::Revolute | urdf_rs::JointType::Prismatic) {
+            finite(format!("joint '{}' <limit lower/upper>", joint.name), &[l.lower, l.upper])?;
         }
         for (what, v) in [("effort", l.effort), ("velocity", l.velocity)] {
             if v.is_nan() || v < 0.0 {
@@ -904,18 +830,12 @@ fn check_inertia(
     Ok(())
 }
 
-fn material_rgba(
-    material: Option<&urdf_rs::Material>,
-    materials: &[urdf_rs::Material],
-) -> Option<[f64; 4]> {
+fn material_rgba(material: Option<&urdf_rs::Material>, materials: &[urdf_rs::Material]) -> Option<[f64; 4]> {
     let m = material?;
-    m.color.as_ref().map(|c| c.rgba.0).or_else(|| {
-        materials
-            .iter()
-            .find(|g| g.name == m.name)
-            .and_then(|g| g.color.as_ref())
-            .map(|c| c.rgba.0)
-    })
+    m.color
+        .as_ref()
+        .map(|c| c.rgba.0)
+        .or_else(|| materials.iter().find(|g| g.name == m.name).and_then(|g| g.color.as_ref()).map(|c| c.rgba.0))
 }
 
 /// A primitive of the link's inertia-equivalent box, for meshes we cannot use.
@@ -926,11 +846,7 @@ fn fallback_shape(inertia: &RigidInertia) -> Shape {
     let d = inertia.inertia.diagonal() / inertia.mass;
     let side = |a: f64, b: f64, c: f64| (6.0 * (b + c - a)).max(0.0).sqrt().clamp(0.01, 1.0);
     Shape::Box {
-        size: Vector3::new(
-            side(d.x, d.y, d.z),
-            side(d.y, d.x, d.z),
-            side(d.z, d.x, d.y),
-        ),
+        size: Vector3::new(side(d.x, d.y, d.z), side(d.y, d.x, d.z), side(d.z, d.x, d.y)),
     }
 }
 
@@ -958,9 +874,7 @@ fn resolve_shape(
         },
         urdf_rs::Geometry::Sphere { radius } => Shape::Sphere { radius: *radius },
         urdf_rs::Geometry::Mesh { filename, scale } => {
-            let scale = scale
-                .as_ref()
-                .map_or(Vector3::repeat(1.0), |s| Vector3::from(s.0));
+            let scale = scale.as_ref().map_or(Vector3::repeat(1.0), |s| Vector3::from(s.0));
             return match resolve_mesh_path(filename, base_dir) {
                 Some(path) => Some((
                     Shape::Mesh {

@@ -83,9 +83,7 @@ impl ClipStats {
 
     /// Total number of clips of every kind.
     pub fn total(&self) -> u64 {
-        self.torque_clips.iter().sum::<u64>()
-            + self.rate_clips.iter().sum::<u64>()
-            + self.force_clips
+        self.torque_clips.iter().sum::<u64>() + self.rate_clips.iter().sum::<u64>() + self.force_clips
     }
 }
 
@@ -100,9 +98,7 @@ pub enum SafetyError {
         value: f64,
         time_s: f64,
     },
-    #[error(
-        "safe stop: controller '{controller}' commanded {what} {value} on joint {joint} at t = {time_s} s"
-    )]
+    #[error("safe stop: controller '{controller}' commanded {what} {value} on joint {joint} at t = {time_s} s")]
     NonFiniteCommand {
         controller: &'static str,
         what: &'static str,
@@ -161,10 +157,7 @@ impl SafeController {
         }
         for &t in &limits.torque_nm {
             if t.is_nan() || t <= 0.0 {
-                return Err(SafetyError::BadLimit {
-                    what: "torque_nm",
-                    value: t,
-                });
+                return Err(SafetyError::BadLimit { what: "torque_nm", value: t });
             }
         }
         if limits.torque_rate_nm_per_s.is_nan() || limits.torque_rate_nm_per_s <= 0.0 {
@@ -204,14 +197,7 @@ impl SafeController {
         self.stop = None;
         self.primed = false;
         if q.iter().all(|v| v.is_finite()) {
-            chain.rnea(
-                q,
-                &self.zeros,
-                &self.zeros,
-                true,
-                &mut self.ws,
-                &mut self.prev,
-            );
+            chain.rnea(q, &self.zeros, &self.zeros, true, &mut self.ws, &mut self.prev);
             self.primed = true;
         }
     }
@@ -297,33 +283,12 @@ impl SafeController {
         }
         if let Err(source) = self.controller.compute(chain, input, &mut self.raw) {
             let controller = self.controller.name();
-            return Err(self.safe_stop(
-                chain,
-                input,
-                SafetyError::Controller { controller, source },
-            ));
+            return Err(self.safe_stop(chain, input, SafetyError::Controller { controller, source }));
         }
         let controller = self.controller.name();
-        let bad = (self
-            .raw
-            .tau_task
-            .iter()
-            .position(|v| !v.is_finite())
-            .map(|j| ("task torque", j, self.raw.tau_task[j])))
-        .or_else(|| {
-            self.raw
-                .tau_rest
-                .iter()
-                .position(|v| !v.is_finite())
-                .map(|j| ("torque", j, self.raw.tau_rest[j]))
-        })
-        .or_else(|| {
-            self.raw
-                .force_n
-                .iter()
-                .position(|v| !v.is_finite())
-                .map(|j| ("force", j, self.raw.force_n[j]))
-        });
+        let bad = (self.raw.tau_task.iter().position(|v| !v.is_finite()).map(|j| ("task torque", j, self.raw.tau_task[j])))
+            .or_else(|| self.raw.tau_rest.iter().position(|v| !v.is_finite()).map(|j| ("torque", j, self.raw.tau_rest[j])))
+            .or_else(|| self.raw.force_n.iter().position(|v| !v.is_finite()).map(|j| ("force", j, self.raw.force_n[j])));
         if let Some((what, joint, value)) = bad {
             return Err(self.safe_stop(
                 chain,
@@ -355,14 +320,7 @@ impl SafeController {
         };
         let max_step = self.limits.torque_rate_nm_per_s * input.dt_s;
         if !self.primed {
-            chain.rnea(
-                input.q,
-                &self.zeros,
-                &self.zeros,
-                true,
-                &mut self.ws,
-                &mut self.prev,
-            );
+            chain.rnea(input.q, &self.zeros, &self.zeros, true, &mut self.ws, &mut self.prev);
             self.primed = true;
         }
         for i in 0..self.tau.len() {
@@ -400,12 +358,7 @@ impl SafeController {
         Ok(&self.tau)
     }
 
-    fn safe_stop(
-        &mut self,
-        chain: &Chain,
-        input: &ControlInput,
-        error: SafetyError,
-    ) -> SafetyError {
+    fn safe_stop(&mut self, chain: &Chain, input: &ControlInput, error: SafetyError) -> SafetyError {
         self.stop = Some(error.clone());
         self.brake(chain, input);
         error
@@ -417,14 +370,7 @@ impl SafeController {
         let q_ok = input.q.iter().all(|v| v.is_finite());
         let qd_ok = input.qd.iter().all(|v| v.is_finite());
         if q_ok {
-            chain.rnea(
-                input.q,
-                &self.zeros,
-                &self.zeros,
-                true,
-                &mut self.ws,
-                &mut self.tau,
-            );
+            chain.rnea(input.q, &self.zeros, &self.zeros, true, &mut self.ws, &mut self.tau);
         } else {
             self.tau.fill(0.0);
         }
@@ -458,9 +404,7 @@ pub fn force_limit_from_demonstrations(
     let mut norms = Vec::with_capacity(forces.len());
     for (k, f) in forces.iter().enumerate() {
         if !f.iter().all(|v| v.is_finite()) {
-            return Err(SafetyError::BadDemonstrations(format!(
-                "force sample {k} is not finite: {f:?}"
-            )));
+            return Err(SafetyError::BadDemonstrations(format!("force sample {k} is not finite: {f:?}")));
         }
         norms.push(f.norm());
     }
@@ -468,9 +412,7 @@ pub fn force_limit_from_demonstrations(
     let index = ((norms.len() - 1) as f64 * quantile).round() as usize;
     let limit = norms[index] * margin;
     if limit <= 0.0 {
-        return Err(SafetyError::BadDemonstrations(
-            "all recorded forces are zero".into(),
-        ));
+        return Err(SafetyError::BadDemonstrations("all recorded forces are zero".into()));
     }
     Ok(limit)
 }

@@ -105,8 +105,7 @@ impl ArmSim {
 
     /// Total mechanical energy (kinetic + potential, J) at the current state.
     pub fn energy(&mut self) -> f64 {
-        self.chain
-            .kinetic_energy(&self.state.q, &self.state.qd, &mut self.ws)
+        self.chain.kinetic_energy(&self.state.q, &self.state.qd, &mut self.ws)
             + self.chain.potential_energy(&self.state.q, &mut self.ws)
     }
 
@@ -131,44 +130,22 @@ impl ArmSim {
             }
         }
         if !wrenches.is_empty() || tip_force.is_some() {
-            let tip = self
-                .chain
-                .kinematics(&self.state.q, &mut self.ws)
-                .translation
-                .vector;
+            let tip = self.chain.kinematics(&self.state.q, &mut self.ws).translation.vector;
             if let Some(f) = tip_force {
-                self.chain.add_wrench_torques(
-                    n - 1,
-                    &tip,
-                    f,
-                    &Vector3::zeros(),
-                    &self.ws,
-                    &mut self.tau,
-                );
+                self.chain
+                    .add_wrench_torques(n - 1, &tip, f, &Vector3::zeros(), &self.ws, &mut self.tau);
             }
             for w in wrenches {
-                self.chain.add_wrench_torques(
-                    w.body,
-                    &w.point,
-                    &w.force,
-                    &w.moment,
-                    &self.ws,
-                    &mut self.tau,
-                );
+                self.chain
+                    .add_wrench_torques(w.body, &w.point, &w.force, &w.moment, &self.ws, &mut self.tau);
             }
         }
         let h = self.dt_s;
         match self.integrator {
             Integrator::SemiImplicitEuler => {
                 let [qdd, ..] = &mut self.k;
-                self.chain.forward_dynamics(
-                    &self.state.q,
-                    &self.state.qd,
-                    &self.tau,
-                    &mut self.ws,
-                    &mut self.mass,
-                    qdd,
-                )?;
+                self.chain
+                    .forward_dynamics(&self.state.q, &self.state.qd, &self.tau, &mut self.ws, &mut self.mass, qdd)?;
                 for i in 0..n {
                     self.state.qd[i] += h * qdd[i];
                     self.state.q[i] += h * self.state.qd[i];
@@ -199,22 +176,14 @@ impl ArmSim {
                     )?;
                 }
                 for i in 0..n {
-                    self.state.q[i] +=
-                        h / 6.0 * (vel[0][i] + 2.0 * vel[1][i] + 2.0 * vel[2][i] + vel[3][i]);
-                    self.state.qd[i] +=
-                        h / 6.0 * (acc[0][i] + 2.0 * acc[1][i] + 2.0 * acc[2][i] + acc[3][i]);
+                    self.state.q[i] += h / 6.0 * (vel[0][i] + 2.0 * vel[1][i] + 2.0 * vel[2][i] + vel[3][i]);
+                    self.state.qd[i] += h / 6.0 * (acc[0][i] + 2.0 * acc[1][i] + 2.0 * acc[2][i] + acc[3][i]);
                 }
             }
         }
         self.enforce_limits()?;
         self.state.time_s += h;
-        if let Some(i) = self
-            .state
-            .q
-            .iter()
-            .chain(&self.state.qd)
-            .position(|v| !v.is_finite())
-        {
+        if let Some(i) = self.state.q.iter().chain(&self.state.qd).position(|v| !v.is_finite()) {
             return Err(DynamicsError::NonFinite {
                 what: "state after step",
                 index: i % n,
@@ -248,8 +217,7 @@ impl ArmSim {
             return Ok(());
         }
         let n = self.chain.dof();
-        self.chain
-            .mass_matrix(&self.state.q, &mut self.ws, &mut self.mass);
+        self.chain.mass_matrix(&self.state.q, &mut self.ws, &mut self.mass);
         let mut chol = std::mem::take(&mut self.limit_dir);
         let factor = &mut self.limit_factor;
         factor.copy_from(&self.mass);

@@ -19,11 +19,7 @@ fn random_q(chain: &Chain, rng: &mut StdRng) -> Vec<f64> {
         .joints
         .iter()
         .map(|j| {
-            let (lo, hi) = if j.lower.is_finite() {
-                (j.lower, j.upper)
-            } else {
-                (-3.0, 3.0)
-            };
+            let (lo, hi) = if j.lower.is_finite() { (j.lower, j.upper) } else { (-3.0, 3.0) };
             rng.random_range(lo..hi)
         })
         .collect()
@@ -36,11 +32,7 @@ fn random_vec(n: usize, scale: f64, rng: &mut StdRng) -> Vec<f64> {
 /// max |a - b| / max(max |b|, floor).
 fn rel_err(a: &[f64], b: &[f64], floor: f64) -> f64 {
     let scale = b.iter().fold(floor, |m, v| m.max(v.abs()));
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-        / scale
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max) / scale
 }
 
 fn chains() -> Vec<Chain> {
@@ -60,18 +52,10 @@ fn panda_loads_with_the_published_kinematics() {
     let chain = panda();
     assert_eq!(chain.dof(), 7);
     assert_eq!(chain.root_link, "panda_link0");
-    assert_eq!(
-        chain.tip_link, "panda_hand_tcp",
-        "the TCP beats the fingers as the default tip"
-    );
+    assert_eq!(chain.tip_link, "panda_hand_tcp", "the TCP beats the fingers as the default tip");
     // Moving mass: links 1..7 (Gaz et al.) plus the 0.73 kg hand with its fingers.
-    let expected =
-        4.970684 + 0.646926 + 3.228604 + 3.587895 + 1.225946 + 1.666555 + 0.735522 + 0.73;
-    assert!(
-        (chain.moving_mass() - expected).abs() < 1e-9,
-        "{}",
-        chain.moving_mass()
-    );
+    let expected = 4.970684 + 0.646926 + 3.228604 + 3.587895 + 1.225946 + 1.666555 + 0.735522 + 0.73;
+    assert!((chain.moving_mass() - expected).abs() < 1e-9, "{}", chain.moving_mass());
     assert!((chain.base_mass - 0.629769).abs() < 1e-9);
     let efforts: Vec<f64> = chain.joints.iter().map(|j| j.effort_limit).collect();
     assert_eq!(efforts, [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]);
@@ -81,10 +65,7 @@ fn panda_loads_with_the_published_kinematics() {
     let mut ws = chain.workspace();
     let tip = chain.kinematics(&[0.0; 7], &mut ws);
     let expected_tip = Vector3::new(0.088, 0.0, 0.333 + 0.316 + 0.384 - 0.107 - 0.1034);
-    assert!(
-        (tip.translation.vector - expected_tip).norm() < 1e-12,
-        "{tip}"
-    );
+    assert!((tip.translation.vector - expected_tip).norm() < 1e-12, "{tip}");
     let z = tip.rotation * Vector3::z();
     assert!((z + Vector3::z()).norm() < 1e-12);
     // Hand rotated -pi/4 about the flange z (which points down): x of the hand.
@@ -110,10 +91,7 @@ fn fixture_chain_has_the_prismatic_joint_and_lumps_the_finger() {
         chain.warnings
     );
     let turntable = chain.links.iter().find(|l| l.name == "turntable").unwrap();
-    assert!(
-        matches!(turntable.visuals[0].shape, Shape::Box { .. }),
-        "fallback primitive"
-    );
+    assert!(matches!(turntable.visuals[0].shape, Shape::Box { .. }), "fallback primitive");
     // Picking the finger as the tip adds the finger joint.
     let finger = Chain::from_urdf_str(FIXTURE, "test_arm.urdf", None, Some("finger")).unwrap();
     assert_eq!(finger.dof(), 5);
@@ -135,10 +113,7 @@ fn package_mesh_paths_resolve_when_the_file_exists() {
         other => panic!("expected the resolved mesh, got {other:?}"),
     }
     assert!(!chain.warnings.iter().any(|w| w.contains("turntable.stl")));
-    let relative = FIXTURE.replace(
-        "package://test_arm/meshes/turntable.stl",
-        "../meshes/turntable.stl",
-    );
+    let relative = FIXTURE.replace("package://test_arm/meshes/turntable.stl", "../meshes/turntable.stl");
     let chain = Chain::from_urdf_str(&relative, "rel.urdf", Some(&urdf_dir), None).unwrap();
     let turntable = chain.links.iter().find(|l| l.name == "turntable").unwrap();
     assert!(matches!(turntable.visuals[0].shape, Shape::Mesh { .. }));
@@ -157,10 +132,7 @@ const TWO_LINKS: &str = r#"<robot name="r">
 </robot>"#;
 
 fn two_links(mass: &str, ixx: &str, child: &str) -> String {
-    TWO_LINKS
-        .replace("MASS", mass)
-        .replace("IXX", ixx)
-        .replace("CHILD", child)
+    TWO_LINKS.replace("MASS", mass).replace("IXX", ixx).replace("CHILD", child)
 }
 
 #[test]
@@ -169,10 +141,7 @@ fn bad_urdfs_give_errors_naming_the_element() {
     let e = load_err("this is not xml");
     assert!(matches!(e, RobotError::NotXml { .. }), "{e}");
     let e = load_err("<robot name='r'><link name='a'></robot>");
-    assert!(
-        matches!(e, RobotError::NotXml { .. } | RobotError::Parse { .. }),
-        "{e}"
-    );
+    assert!(matches!(e, RobotError::NotXml { .. } | RobotError::Parse { .. }), "{e}");
     let e = load_err(&two_links("1", "0.1", "nowhere"));
     assert!(
         matches!(&e, RobotError::MissingLink { joint, link, role: "child" } if joint == "j" && link == "nowhere"),
@@ -180,60 +149,36 @@ fn bad_urdfs_give_errors_naming_the_element() {
     );
     let no_parent = two_links("1", "0.1", "b").replace(r#"<parent link="a"/>"#, "");
     let e = load_err(&no_parent);
-    assert!(
-        matches!(&e, RobotError::JointWithoutParent { joint, .. } if joint == "j"),
-        "{e}"
-    );
+    assert!(matches!(&e, RobotError::JointWithoutParent { joint, .. } if joint == "j"), "{e}");
     let e = load_err(&two_links("NaN", "0.1", "b"));
-    assert!(
-        matches!(&e, RobotError::BadNumber { element, .. } if element.contains("link 'b'")),
-        "{e}"
-    );
+    assert!(matches!(&e, RobotError::BadNumber { element, .. } if element.contains("link 'b'")), "{e}");
     let e = load_err(&two_links("-1", "0.1", "b"));
-    assert!(
-        matches!(&e, RobotError::BadNumber { element, .. } if element.contains("<mass>")),
-        "{e}"
-    );
+    assert!(matches!(&e, RobotError::BadNumber { element, .. } if element.contains("<mass>")), "{e}");
     let e = load_err(&two_links("1", "-0.1", "b"));
-    assert!(
-        matches!(&e, RobotError::BadNumber { element, .. } if element.contains("<inertia>")),
-        "{e}"
-    );
+    assert!(matches!(&e, RobotError::BadNumber { element, .. } if element.contains("<inertia>")), "{e}");
     // Triangle inequality: ixx = 0.5 > iyy + izz = 0.2.
     let e = load_err(&two_links("1", "0.5", "b"));
-    assert!(
-        matches!(&e, RobotError::BadNumber { reason, .. } if reason.contains("triangle")),
-        "{e}"
-    );
+    assert!(matches!(&e, RobotError::BadNumber { reason, .. } if reason.contains("triangle")), "{e}");
     // A loop: a -> b -> a.
     let looped = two_links("1", "0.1", "b").replace(
         "</robot>",
         r#"<joint name="back" type="fixed"><parent link="b"/><child link="a"/></joint></robot>"#,
     );
     let e = load_err(&looped);
-    assert!(
-        matches!(e, RobotError::Cycle { .. } | RobotError::ClosedLoop { .. }),
-        "{e}"
-    );
+    assert!(matches!(e, RobotError::Cycle { .. } | RobotError::ClosedLoop { .. }), "{e}");
     // A link with two parents.
     let two_parents = two_links("1", "0.1", "b").replace(
         "</robot>",
         r#"<link name="c"/><joint name="k" type="fixed"><parent link="c"/><child link="b"/></joint></robot>"#,
     );
     let e = load_err(&two_parents);
-    assert!(
-        matches!(&e, RobotError::ClosedLoop { link, .. } if link == "b"),
-        "{e}"
-    );
+    assert!(matches!(&e, RobotError::ClosedLoop { link, .. } if link == "b"), "{e}");
     let e = Chain::from_urdf_str(&two_links("1", "0.1", "b"), "x", None, Some("zz")).unwrap_err();
     assert!(matches!(e, RobotError::UnknownTip { .. }), "{e}");
     let e = load_err(&two_links("1", "0.1", "b").replace(r#"lower="-1""#, r#"lower="2""#));
     assert!(matches!(e, RobotError::BadNumber { .. }), "{e}");
-    let e =
-        Chain::from_urdf_file(std::path::Path::new("/nonexistent/robot.urdf"), None).unwrap_err();
-    assert!(
-        matches!(e, RobotError::Io { .. }) && e.to_string().contains("/nonexistent/robot.urdf")
-    );
+    let e = Chain::from_urdf_file(std::path::Path::new("/nonexistent/robot.urdf"), None).unwrap_err();
+    assert!(matches!(e, RobotError::Io { .. }) && e.to_string().contains("/nonexistent/robot.urdf"));
 }
 
 #[test]
@@ -328,11 +273,7 @@ fn coriolis_matches_christoffel_symbols_of_the_mass_matrix() {
             let mut c = vec![0.0; n];
             chain.coriolis_torques(&q, &qd, &mut ws, &mut c);
             let err = rel_err(&c, &expected, 1e-2);
-            assert!(
-                err < 1e-6,
-                "{}: Coriolis vs Christoffel {err:e}\n{c:?}\n{expected:?}",
-                chain.name
-            );
+            assert!(err < 1e-6, "{}: Coriolis vs Christoffel {err:e}\n{c:?}\n{expected:?}", chain.name);
         }
     }
 }
@@ -353,8 +294,7 @@ fn gravity_torques_match_finite_differences_of_potential_energy() {
                     let (mut qp, mut qm) = (q.clone(), q.clone());
                     qp[i] += h;
                     qm[i] -= h;
-                    (chain.potential_energy(&qp, &mut ws) - chain.potential_energy(&qm, &mut ws))
-                        / (2.0 * h)
+                    (chain.potential_energy(&qp, &mut ws) - chain.potential_energy(&qm, &mut ws)) / (2.0 * h)
                 })
                 .collect();
             let err = rel_err(&g, &fd, 1e-2);
@@ -376,10 +316,7 @@ fn kinetic_energy_from_body_velocities_matches_the_mass_matrix() {
         let v = nalgebra::DVector::from_column_slice(&qd);
         let from_m = 0.5 * (v.transpose() * &m * &v)[0];
         let direct = chain.kinetic_energy(&q, &qd, &mut ws);
-        assert!(
-            (from_m - direct).abs() <= 1e-10 * direct.abs().max(1.0),
-            "{from_m} vs {direct}"
-        );
+        assert!((from_m - direct).abs() <= 1e-10 * direct.abs().max(1.0), "{from_m} vs {direct}");
     }
 }
 
@@ -394,9 +331,7 @@ fn forward_dynamics_inverts_inverse_dynamics() {
         let qd = random_vec(n, 1.0, &mut rng);
         let tau = random_vec(n, 5.0, &mut rng);
         let mut qdd = vec![0.0; n];
-        chain
-            .forward_dynamics(&q, &qd, &tau, &mut ws, &mut m, &mut qdd)
-            .unwrap();
+        chain.forward_dynamics(&q, &qd, &tau, &mut ws, &mut m, &mut qdd).unwrap();
         let mut back = vec![0.0; n];
         chain.rnea(&q, &qd, &qdd, true, &mut ws, &mut back);
         for i in 0..n {
@@ -456,21 +391,13 @@ fn energy_is_conserved_without_damping_or_torque() {
         let (mut max_drift, mut max_kinetic) = (0.0f64, 0.0f64);
         for _ in 0..1000 {
             sim.step(&zero, &[]).unwrap();
-            let kinetic = sim.chain.kinetic_energy(
-                &sim.state.q.clone(),
-                &sim.state.qd.clone(),
-                &mut sim.chain.workspace(),
-            );
+            let kinetic = sim.chain.kinetic_energy(&sim.state.q.clone(), &sim.state.qd.clone(), &mut sim.chain.workspace());
             max_kinetic = max_kinetic.max(kinetic);
             max_drift = max_drift.max((sim.energy() - e0).abs());
         }
         let rel = max_drift / max_kinetic;
         assert!(max_kinetic > 1.0, "the arm moved: {max_kinetic} J");
-        assert!(
-            rel < 1e-6,
-            "{}: energy drift {max_drift:e} J over 1 s, {rel:e} of {max_kinetic} J",
-            sim.chain.name
-        );
+        assert!(rel < 1e-6, "{}: energy drift {max_drift:e} J over 1 s, {rel:e} of {max_kinetic} J", sim.chain.name);
     }
 }
 
@@ -502,11 +429,7 @@ fn zero_gravity_holds_the_arm_still() {
     let mut controller = safe(&chain, Box::new(ZeroGravity::new(&chain)), &PANDA_READY);
     let mut sim = ArmSim::new(chain, &PANDA_READY, 1e-3).unwrap();
     for _ in 0..1000 {
-        assert!(
-            sim.step_controlled(&mut controller, &Vector3::zeros(), &[])
-                .unwrap()
-                .is_none()
-        );
+        assert!(sim.step_controlled(&mut controller, &Vector3::zeros(), &[]).unwrap().is_none());
     }
     let drift = rel_err(&sim.state.q, &PANDA_READY, 1.0);
     assert!(drift < 1e-9, "drift {drift:e} rad");
@@ -520,8 +443,7 @@ fn zero_gravity_lets_a_push_move_the_arm() {
     let mut sim = ArmSim::new(chain, &PANDA_READY, 1e-3).unwrap();
     let x0 = sim.tip_pose().translation.vector;
     for _ in 0..300 {
-        sim.step_controlled(&mut controller, &Vector3::new(5.0, 0.0, 0.0), &[])
-            .unwrap();
+        sim.step_controlled(&mut controller, &Vector3::new(5.0, 0.0, 0.0), &[]).unwrap();
     }
     let dx = sim.tip_pose().translation.vector - x0;
     assert!(dx.x > 0.01, "pushed along +x: {dx}");
@@ -531,11 +453,7 @@ fn zero_gravity_lets_a_push_move_the_arm() {
 fn fixed_impedance_deflects_by_force_over_stiffness() {
     let chain = panda();
     let gains = CartesianGains::default();
-    let mut controller = safe(
-        &chain,
-        Box::new(FixedImpedance::new(&chain, gains)),
-        &PANDA_READY,
-    );
+    let mut controller = safe(&chain, Box::new(FixedImpedance::new(&chain, gains)), &PANDA_READY);
     let mut sim = ArmSim::new(chain, &PANDA_READY, 1e-3).unwrap();
     let x0 = sim.tip_pose().translation.vector;
     let force = Vector3::new(0.0, 6.0, -4.0);
@@ -544,23 +462,13 @@ fn fixed_impedance_deflects_by_force_over_stiffness() {
     }
     let dx = sim.tip_pose().translation.vector - x0;
     let expected = force / gains.translational_n_per_m;
-    assert!(
-        (dx - expected).norm() < 0.02 * expected.norm(),
-        "deflection {dx} vs F/K {expected}"
-    );
+    assert!((dx - expected).norm() < 0.02 * expected.norm(), "deflection {dx} vs F/K {expected}");
 }
 
-fn learned(
-    chain: &Chain,
-    goal: Vector3<f64>,
-    avoid: Option<SphereModulation>,
-) -> Box<dyn Controller> {
+fn learned(chain: &Chain, goal: Vector3<f64>, avoid: Option<SphereModulation>) -> Box<dyn Controller> {
     let parts = LearnedParts {
         reference: Box::new(StraightLineReference::new(goal, 0.1)),
-        policy: Box::new(ConstantImpedance::new(
-            Matrix3::from_diagonal(&Vector3::new(400.0, 300.0, 500.0)),
-            2.0,
-        )),
+        policy: Box::new(ConstantImpedance::new(Matrix3::from_diagonal(&Vector3::new(400.0, 300.0, 500.0)), 2.0)),
         modulation: avoid.map(|m| Box::new(m) as Box<dyn ReferenceModulation>),
     };
     let kind = if avoid.is_some() {
@@ -582,39 +490,19 @@ fn learned_controller_follows_the_stand_in_reference_and_avoids_the_sphere() {
     let mut closest = Vec::new();
     for avoid in [None, Some(sphere)] {
         let mut controller = safe(&chain, learned(&chain, goal, avoid), &PANDA_READY);
-        assert_eq!(
-            controller.controller_name(),
-            if avoid.is_some() {
-                "learned-avoid"
-            } else {
-                "learned"
-            }
-        );
+        assert_eq!(controller.controller_name(), if avoid.is_some() { "learned-avoid" } else { "learned" });
         let mut sim = ArmSim::new(chain.clone(), &PANDA_READY, 1e-3).unwrap();
         let mut min_distance = f64::INFINITY;
         for _ in 0..3500 {
-            sim.step_controlled(&mut controller, &Vector3::zeros(), &[])
-                .unwrap();
+            sim.step_controlled(&mut controller, &Vector3::zeros(), &[]).unwrap();
             min_distance = min_distance.min((sim.tip_pose().translation.vector - centre).norm());
         }
         let x = sim.tip_pose().translation.vector;
-        assert!(
-            (x - goal).norm() < 0.005,
-            "reached the goal: {} m off",
-            (x - goal).norm()
-        );
+        assert!((x - goal).norm() < 0.005, "reached the goal: {} m off", (x - goal).norm());
         closest.push(min_distance);
     }
-    assert!(
-        closest[0] < 0.01,
-        "learned passes through the centre: {}",
-        closest[0]
-    );
-    assert!(
-        closest[1] > 0.03,
-        "learned-avoid keeps clear: {}",
-        closest[1]
-    );
+    assert!(closest[0] < 0.01, "learned passes through the centre: {}", closest[0]);
+    assert!(closest[1] > 0.03, "learned-avoid keeps clear: {}", closest[1]);
 }
 
 #[test]
@@ -624,15 +512,7 @@ fn controller_kinds_parse_from_their_cli_names() {
     }
     assert!("stiff".parse::<ControllerKind>().is_err());
     let chain = panda();
-    assert!(
-        build_controller(
-            ControllerKind::Learned,
-            &chain,
-            CartesianGains::default(),
-            None
-        )
-        .is_err()
-    );
+    assert!(build_controller(ControllerKind::Learned, &chain, CartesianGains::default(), None).is_err());
 }
 
 /// A controller that commands a fixed torque pattern, for limiter tests.
@@ -647,12 +527,7 @@ impl Controller for Constant {
         "constant"
     }
     fn reset(&mut self, _: &Chain, _: &[f64]) {}
-    fn compute(
-        &mut self,
-        _: &Chain,
-        _: &ControlInput,
-        out: &mut ControlOutput,
-    ) -> Result<(), ControlError> {
+    fn compute(&mut self, _: &Chain, _: &ControlInput, out: &mut ControlOutput) -> Result<(), ControlError> {
         out.tau_task.copy_from_slice(&self.task);
         out.tau_rest.copy_from_slice(&self.rest);
         out.force_n = self.force;
@@ -690,16 +565,9 @@ fn limiter_clips_rate_torque_and_force_and_reports_each_clip() {
     };
     let mut limited = safe(&chain, Box::new(c), &q);
     let first = limited.tick(&chain, &input(&q, &qd)).unwrap().to_vec();
-    assert!(
-        (first[0] - (g[0] + 1.0)).abs() < 1e-12,
-        "rate limit 1000 N m/s * 1 ms"
-    );
+    assert!((first[0] - (g[0] + 1.0)).abs() < 1e-12, "rate limit 1000 N m/s * 1 ms");
     assert!((first[1] - g[1]).abs() < 1e-12);
-    let clip = limited
-        .last_clips()
-        .iter()
-        .find(|c| c.joint == Some(0))
-        .unwrap();
+    let clip = limited.last_clips().iter().find(|c| c.joint == Some(0)).unwrap();
     assert_eq!(clip.kind, ClipKind::TorqueRate);
     assert!((clip.amount - 199.0).abs() < 1e-9);
     let mut prev = first;
@@ -749,17 +617,11 @@ fn non_finite_commands_and_states_are_a_latched_safe_stop() {
     };
     let mut limited = safe(&chain, Box::new(c), &q);
     let e = limited.tick(&chain, &input(&q, &qd)).unwrap_err();
-    assert!(
-        matches!(e, SafetyError::NonFiniteCommand { joint: 3, .. }),
-        "{e}"
-    );
+    assert!(matches!(e, SafetyError::NonFiniteCommand { joint: 3, .. }), "{e}");
     assert!(e.to_string().contains("constant"));
     let mut g = vec![0.0; 7];
     chain.gravity_torques(&q, &mut chain.workspace(), &mut g);
-    assert!(
-        rel_err(limited.torque(), &g, 1.0) < 1e-12,
-        "brake = gravity compensation at rest"
-    );
+    assert!(rel_err(limited.torque(), &g, 1.0) < 1e-12, "brake = gravity compensation at rest");
     let e = limited.tick(&chain, &input(&q, &qd)).unwrap_err();
     assert!(matches!(e, SafetyError::Stopped { .. }), "latched: {e}");
     assert!(limited.torque().iter().all(|t| t.is_finite()));
@@ -768,17 +630,7 @@ fn non_finite_commands_and_states_are_a_latched_safe_stop() {
     let mut bad_q = q;
     bad_q[1] = f64::INFINITY;
     let e = zg.tick(&chain, &input(&bad_q, &qd)).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            SafetyError::NonFiniteState {
-                what: "q",
-                joint: 1,
-                ..
-            }
-        ),
-        "{e}"
-    );
+    assert!(matches!(e, SafetyError::NonFiniteState { what: "q", joint: 1, .. }), "{e}");
     assert!(zg.torque().iter().all(|&t| t == 0.0));
     zg.reset(&chain, &q);
     assert!(zg.tick(&chain, &input(&q, &qd)).is_ok());
@@ -799,36 +651,23 @@ fn live_switch_is_smooth_under_the_rate_limit() {
     }
     let mut prev = controller.torque().to_vec();
     let q = sim.state.q.clone();
-    controller.switch(
-        &chain,
-        Box::new(FixedImpedance::new(&chain, CartesianGains::default())),
-        &q,
-    );
+    controller.switch(&chain, Box::new(FixedImpedance::new(&chain, CartesianGains::default())), &q);
     assert_eq!(controller.controller_name(), "fixed");
     for _ in 0..100 {
-        sim.step_controlled(&mut controller, &Vector3::zeros(), &[])
-            .unwrap();
+        sim.step_controlled(&mut controller, &Vector3::zeros(), &[]).unwrap();
         let tau = controller.torque();
-        assert!(
-            tau.iter()
-                .zip(&prev)
-                .all(|(a, b)| (a - b).abs() <= 1.0 + 1e-9)
-        );
+        assert!(tau.iter().zip(&prev).all(|(a, b)| (a - b).abs() <= 1.0 + 1e-9));
         prev = tau.to_vec();
     }
 }
 
 #[test]
 fn limits_from_demonstrations() {
-    let forces: Vec<Vector3<f64>> = (0..101)
-        .map(|k| Vector3::new(k as f64 * 0.1, 0.0, 0.0))
-        .collect();
+    let forces: Vec<Vector3<f64>> = (0..101).map(|k| Vector3::new(k as f64 * 0.1, 0.0, 0.0)).collect();
     assert!((force_limit_from_demonstrations(&forces, 1.0, 1.5).unwrap() - 15.0).abs() < 1e-12);
     assert!((force_limit_from_demonstrations(&forces, 0.9, 1.0).unwrap() - 9.0).abs() < 1e-12);
     assert!(force_limit_from_demonstrations(&[], 1.0, 1.0).is_err());
-    assert!(
-        force_limit_from_demonstrations(&[Vector3::new(f64::NAN, 0.0, 0.0)], 1.0, 1.0).is_err()
-    );
+    assert!(force_limit_from_demonstrations(&[Vector3::new(f64::NAN, 0.0, 0.0)], 1.0, 1.0).is_err());
     let chain = panda();
     let samples = vec![(PANDA_READY.to_vec(), Vector3::new(10.0, 0.0, 0.0))];
     let limits = torque_limits_from_demonstrations(&chain, &samples, 2.0).unwrap();
@@ -843,9 +682,7 @@ fn limits_from_demonstrations() {
 #[test]
 fn damping_from_stiffness_is_the_matrix_square_root() {
     let r = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.7).to_rotation_matrix();
-    let k = r.matrix()
-        * Matrix3::from_diagonal(&Vector3::new(100.0, 400.0, 25.0))
-        * r.matrix().transpose();
+    let k = r.matrix() * Matrix3::from_diagonal(&Vector3::new(100.0, 400.0, 25.0)) * r.matrix().transpose();
     let d = damping_from_stiffness(&k, 1.0);
     assert!((d * d - k).abs().max() < 1e-9);
     assert!((damping_from_stiffness(&k, 2.0) - 2.0 * d).abs().max() < 1e-12);
