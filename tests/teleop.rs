@@ -692,3 +692,39 @@ fn the_virtual_human_walks_the_scene_from_start_to_goal_at_its_speed() {
     );
     assert_close(human.desired_position(100.0).unwrap(), goal, 1e-6, "stays");
 }
+
+/// The drawn stiffness ellipsoid's axes are the eigenvectors of `K` (base frame) mapped to
+/// the world: `K v = k v` holds for each axis mapped back to the base frame.
+#[test]
+fn the_stiffness_ellipsoid_axes_are_the_principal_directions_in_the_world() {
+    use impedance_lfd::app::ui::{principal_stiffnesses, stiffness_axes_world};
+    // K = R diag(100, 200, 400) R^T with R a rotation of 0.5 rad about base z.
+    let (c, s) = (0.5f64.cos(), 0.5f64.sin());
+    let r = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+    let d = [100.0, 200.0, 400.0];
+    let mut k = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            k[i][j] = (0..3).map(|m| r[i][m] * d[m] * r[j][m]).sum();
+        }
+    }
+    let values = principal_stiffnesses(&k);
+    for (v, e) in values.iter().zip(d) {
+        assert!((v - e).abs() < 1e-9, "{values:?}");
+    }
+    let axes = stiffness_axes_world(&k);
+    for (value, axis_world) in axes {
+        let v = base_vector_from_world(axis_world);
+        let kv: Vec<f64> = (0..3)
+            .map(|i| (0..3).map(|j| k[i][j] * v[j]).sum())
+            .collect();
+        for i in 0..3 {
+            assert!(
+                (kv[i] - value * v[i]).abs() < 1e-3,
+                "K v != k v for k = {value}"
+            );
+        }
+    }
+    // The stiffest direction is base z, the world's up.
+    assert!(axes[2].1.y.abs() > 0.999);
+}
