@@ -19,6 +19,7 @@ pub mod ui;
 
 use std::path::PathBuf;
 
+use bevy::ecs::schedule::{ScheduleLabel, SingleThreadedExecutor};
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 
@@ -71,7 +72,22 @@ pub fn headless_app(steps_per_update: u32) -> App {
         .add_plugins((bevy::transform::TransformPlugin, bevy::input::InputPlugin))
         .insert_resource(TimeUpdateStrategy::FixedTimesteps(steps_per_update))
         .add_plugins(plugin);
+    // The physics-step schedules run on one thread: their systems are tiny, and the
+    // multi-threaded executor's per-run overhead dominated a step on 2 cores (measured:
+    // 10 000 steps of the scene without an arm took 1.10 s multi-threaded, 0.048 s on
+    // one thread).
+    single_threaded(&mut app, FixedFirst);
+    single_threaded(&mut app, FixedPreUpdate);
+    single_threaded(&mut app, FixedUpdate);
+    single_threaded(&mut app, FixedPostUpdate);
+    single_threaded(&mut app, FixedLast);
     app
+}
+
+fn single_threaded(app: &mut App, schedule: impl ScheduleLabel) {
+    app.edit_schedule(schedule, |s| {
+        s.set_executor(SingleThreadedExecutor::new());
+    });
 }
 
 /// Finishes plugin setup and runs the first update (which never runs `FixedUpdate`), so
