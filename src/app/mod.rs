@@ -8,14 +8,19 @@
 //! [`FrameSystems::Camera`] -> [`FrameSystems::Ui`].
 
 pub mod camera;
+pub mod human;
 pub mod physics;
+pub mod recording;
 pub mod robot;
 pub mod scene;
+pub mod scene_edit;
 pub mod screenshot;
 pub mod state;
+pub mod ui;
 
 use std::path::PathBuf;
 
+use bevy::ecs::schedule::{ScheduleLabel, SingleThreadedExecutor};
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 
@@ -49,7 +54,15 @@ pub fn plugin(app: &mut App) {
         Update,
         (FrameSystems::Input, FrameSystems::Camera, FrameSystems::Ui).chain(),
     );
-    app.add_plugins((state::plugin, physics::plugin, scene::plugin, robot::plugin));
+    app.add_plugins((
+        state::plugin,
+        physics::plugin,
+        scene::plugin,
+        robot::plugin,
+        human::plugin,
+        scene_edit::plugin,
+        recording::plugin,
+    ));
 }
 
 /// A headless app that every app test and experiment uses: Bevy's minimal plugins,
@@ -61,7 +74,6 @@ pub fn headless_app(steps_per_update: u32) -> App {
         .add_plugins((bevy::transform::TransformPlugin, bevy::input::InputPlugin))
         .insert_resource(TimeUpdateStrategy::FixedTimesteps(steps_per_update))
         .add_plugins(plugin);
-    use bevy::ecs::schedule::ScheduleLabel;
     // A 1 kHz step is a few microseconds of work per system: waking worker threads for
     // each of them costs more than the systems (measured 3-4x slower multi-threaded in
     // `cargo bench --bench controller`), and one thread is deterministic by construction.
@@ -79,11 +91,15 @@ pub fn headless_app(steps_per_update: u32) -> App {
         PostUpdate.intern(),
         Last.intern(),
     ] {
-        app.edit_schedule(label, |schedule| {
-            schedule.set_executor(bevy::ecs::schedule::SingleThreadedExecutor::new());
-        });
+        single_threaded(&mut app, label);
     }
     app
+}
+
+fn single_threaded(app: &mut App, schedule: impl ScheduleLabel) {
+    app.edit_schedule(schedule, |s| {
+        s.set_executor(SingleThreadedExecutor::new());
+    });
 }
 
 /// Finishes plugin setup and runs the first update (which never runs `FixedUpdate`), so
@@ -122,7 +138,7 @@ pub fn windowed_app(options: WindowOptions) -> App {
         ..default()
     }))
     .insert_resource(ClearColor(Color::srgb(0.80, 0.85, 0.90)))
-    .add_plugins((plugin, camera::plugin));
+    .add_plugins((plugin, camera::plugin, ui::plugin));
     if let Some(request) = options.screenshot {
         app.insert_resource(screenshot::PendingScreenshot::new(request))
             .add_plugins(screenshot::plugin);

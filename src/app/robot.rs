@@ -46,6 +46,8 @@ use crate::core_lib::robot::{
 };
 
 use super::SimSystems;
+use super::recording::RecordingSystems;
+use super::state::{ControlMode, EndEffectorState, HumanIntent, JointState, LimiterStatus};
 use super::physics::PHYSICS_HZ;
 use super::scene::palette;
 
@@ -57,7 +59,7 @@ pub mod frame {
     use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
     /// Where the robot's root link stands: the world origin on the table top.
-    pub const BASE_IN_WORLD: Vec3 = Vec3::ZERO;
+    pub const BASE_IN_WORLD: Vec3 = crate::app::state::ROBOT_BASE_IN_WORLD;
 
     /// The rotation taking root-frame vectors to world vectors.
     pub fn root_to_world_rotation() -> Quat {
@@ -102,12 +104,6 @@ pub mod frame {
 pub const CARRIED_MASS_KG: f64 = 0.5;
 /// Its size along the tip frame's x, y, z (m); z is the approach axis.
 pub const CARRIED_SIZE_M: [f64; 3] = [0.04, 0.04, 0.10];
-
-/// The interaction force at the end effector (N, world frame). Input sources (mouse,
-/// script, replay) write it in [`SimSystems::ReadInput`]; the arm feels it at the TCP and
-/// the controllers see it as `f_e`.
-#[derive(Resource, Debug, Clone, Copy, Default, PartialEq)]
-pub struct TipForce(pub Vec3);
 
 /// The controller selection, switched live: change `kind` or `target_world` and the
 /// next physics step applies it.
@@ -289,16 +285,99 @@ pub(super) fn plugin(app: &mut App) {
     app.init_resource::<bevy::transform::StaticTransformOptimizations>();
     app.insert_resource(RobotArm::panda())
         .init_resource::<RobotControl>()
-        .init_resource::<TipForce>()
         .init_resource::<LearnedPartsFactory>()
-        .add_systems(Startup, spawn_arm)
+        .add_systems(Startup, (spawn_arm, publish_arm_state).chain())
         .add_systems(
             FixedUpdate,
-            (apply_control_selection, step_arm)
+            (follow_control_mode, apply_control_selection, step_arm)
                 .chain()
                 .in_set(SimSystems::Control),
         )
-        .add_systems(FixedUpdate, read_arm_contacts.in_set(SimSystems::Record));
+        .add_systems(
+            FixedUpdate,
+            (read_arm_contacts, publish_arm_state)
+                .chain()
+                .in_set(RobotSystems::Publish)
+                .in_set(SimSystems::Record)
+                .before(RecordingSystems::Sample),
+        );
+}
+
+/// The robot's systems after the physics step, for plugins and tests that must run
+/// after the arm's state is published.
+#[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RobotSystems {
+    /// Contacts read back and [`EndEffectorState`], [`JointState`], [`LimiterStatus`]
+    /// written.
+    Publish,
+}
+
+/// The mode picked in the panel or by a scenario ([`ControlMode`]) selects the
+/// controller; a test or bench may also set [`RobotControl`] directly.
+fn follow_control_mode(
+    mode: Res<ControlMode>,
+    mut control: ResMut<RobotControl>,
+    mut last_seen: Local<Option<ControllerKind>>,
+) {
+    let last = last_seen.get_or_insert(ControlMode::default().0);
+    if *last != mode.0 {
+        *last = mode.0;
+        control.kind = mode.0;
+    }
+}
+
+/// After the step: the end effector, the joints and the limiter as the other plugins
+/// (recording, readouts, the mouse spring) see them.
+fn publish_arm_state(
+    mut arm: ResMut<RobotArm>,
+    intent: Res<HumanIntent>,
+    mut end_effector: ResMut<EndEffectorState>,
+    mut joints: ResMut<JointState>,
+    mut limiter: ResMut<LimiterStatus>,
+) {
+    let arm = &mut *arm;
+    let tip = arm.sim.tip_pose();
+    let last_body = arm.sim.chain.dof() - 1;
+    let velocity = arm.sim.point_velocity(last_body, &tip.translation.vector);
+    end_effector.position = frame::point_to_world(&tip.translation.vector);
+    end_effector.rotation = frame::pose_to_world(&tip).rotation;
+    end_effector.velocity = frame::vector_to_world(&velocity);
+    // The wrist sensor reads what acts on the carried object: the partner's force, not
+    // the teacher's hand on the arm.
+    end_effector.f_e = intent.partner_force;
+    let controller = arm.controller.get();
+    let output = controller.raw_output();
+    end_effector.f_c = frame::vector_to_world(&output.force_n);
+    end_effector.stiffness = output
+        .stiffness_n_per_m
+        .map(|k| std::array::from_fn(|r| std::array::from_fn(|c| k[(r, c)])))
+        .unwrap_or_default();
+    let n = arm.sim.state.q.len();
+    joints.q.resize(n, 0.0);
+    joints.qd.resize(n, 0.0);
+    joints.tau.resize(n, 0.0);
+    joints.q.copy_from_slice(&arm.sim.state.q);
+    joints.qd.copy_from_slice(&arm.sim.state.qd);
+    joints.tau.copy_from_slice(controller.torque());
+    let clips = controller.last_clips();
+    limiter.active = !clips.is_empty() || controller.stopped().is_some();
+    if limiter.active {
+        limiter.clips += 1;
+    }
+    for tau in controller.torque() {
+        limiter.peak_torque_nm = limiter.peak_torque_nm.max(tau.abs());
+    }
+    limiter.reason.clear();
+    if let Some(stop) = controller.stopped() {
+        use std::fmt::Write;
+        let _ = write!(limiter.reason, "safe stop: {stop}");
+    } else if let Some(clip) = clips.first() {
+        use std::fmt::Write;
+        let _ = match clip.joint {
+            Some(j) => write!(limiter.reason, "{:?} joint {} by {:.2}", clip.kind, j + 1, clip.amount),
+            None => write!(limiter.reason, "{:?} by {:.2}", clip.kind, clip.amount),
+        };
+    }
 }
 
 /// Spawns the base (fixed) and one kinematic body per moving joint, each with its link
@@ -487,12 +566,24 @@ fn apply_control_selection(
 /// One 1 kHz step: the limited controller's torque, the tip force and last step's
 /// contact wrenches drive the core dynamics; the link bodies follow.
 fn step_arm(
-    tip_force: Res<TipForce>,
+    intent: Res<HumanIntent>,
     mut arm: ResMut<RobotArm>,
     mut links: Query<(&ArmLink, &mut Transform, &mut GlobalTransform)>,
 ) {
     let arm = &mut *arm;
-    let force = frame::vector_to_root(tip_force.0);
+    // The partner pushes on the carried object, held rigidly at the tip: the wrist sensor
+    // measures it (the controllers' `f_e`) and the arm feels it.
+    let force = frame::vector_to_root(intent.partner_force);
+    // The teacher's hand guides the arm itself: felt at the tip, not measured.
+    if intent.teacher_force != Vec3::ZERO {
+        let tip = arm.sim.tip_pose().translation.vector;
+        arm.wrenches.push(ExternalWrench {
+            body: arm.sim.chain.dof() - 1,
+            point: tip,
+            force: frame::vector_to_root(intent.teacher_force),
+            moment: Vector3::zeros(),
+        });
+    }
     match arm
         .sim
         .step_controlled(arm.controller.get(), &force, &arm.wrenches)
