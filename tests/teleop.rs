@@ -120,6 +120,40 @@ fn held_arrow_keys_push_with_the_set_magnitude_on_the_teacher_channel() {
     assert_eq!(i.source, ForceSource::None);
 }
 
+/// Input -> intent -> force on the real arm: under zero-gravity control a held key's
+/// force moves the end effector along it (the Cartesian mobility `J M^-1 J^T` is positive
+/// definite, so the displacement has a positive component along the force), and only the
+/// partner channel is read by the wrist sensor as `f_e`.
+#[test]
+fn a_held_key_moves_the_zero_gravity_arm_and_only_the_partner_force_is_measured() {
+    let mut app = headless_app(50);
+    prime_headless(&mut app);
+    let magnitude = app.world().resource::<KeyboardForce>().magnitude_n;
+    let start = app.world().resource::<EndEffectorState>().position;
+    assert!(start.length() > 0.1, "the arm publishes its pose at start-up: {start}");
+
+    keys(&mut app).press(KeyCode::ArrowRight);
+    for _ in 0..4 {
+        app.update();
+    }
+    let ee = app.world().resource::<EndEffectorState>().clone();
+    let moved = (ee.position - start).dot(Vec3::X);
+    assert!(moved > 0.005, "teacher push along +x moved the tip {moved} m along it");
+    assert_eq!(ee.f_e, Vec3::ZERO, "the teacher's hand is not on the sensor");
+
+    keys(&mut app).release_all();
+    tap_key(&mut app, KeyCode::Tab, Key::Tab);
+    let before = app.world().resource::<EndEffectorState>().position;
+    keys(&mut app).press(KeyCode::ArrowRight);
+    for _ in 0..4 {
+        app.update();
+    }
+    let ee = app.world().resource::<EndEffectorState>().clone();
+    assert_close(ee.f_e, Vec3::X * magnitude, 1e-5, "wrist sensor reads the partner");
+    let moved = (ee.position - before).dot(Vec3::X);
+    assert!(moved > 0.0, "the partner's push also moves the arm: {moved} m");
+}
+
 #[test]
 fn tab_switches_the_keyboard_to_the_partner_channel_and_back() {
     let mut app = headless_app(1);
