@@ -40,7 +40,7 @@ use nalgebra::{Isometry3, Vector3};
 
 use crate::core_lib::robot::model::LinkGeometry;
 use crate::core_lib::robot::{
-    ArmSim, CartesianGains, Chain, ClipStats, ConstantImpedance, ControllerKind, ExternalWrench,
+    ArmSim, CartesianGains, Integrator, Chain, ClipStats, ConstantImpedance, ControllerKind, ExternalWrench,
     LearnedParts, PANDA_READY, Payload, PenaltyContact, SafeController, SafetyLimits, Shape,
     StraightLineReference, build_controller,
 };
@@ -195,8 +195,12 @@ impl RobotArm {
             &PANDA_READY,
         )
         .expect("the chain's own limits are valid");
-        let sim =
+        let mut sim =
             ArmSim::new(chain, &PANDA_READY, 1.0 / PHYSICS_HZ).expect("the ready pose is valid");
+        // One dynamics evaluation per 1 ms step instead of RK4's four: the app's fastest
+        // time scale (contact springs, ~100 rad/s with the armature) is well resolved, and
+        // joint damping absorbs the integrator's slight energy drift.
+        sim.integrator = Integrator::SemiImplicitEuler;
         Self {
             sim,
             controller: SyncCell::new(controller),
