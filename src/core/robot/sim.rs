@@ -52,6 +52,12 @@ pub struct ArmSim {
     /// Clamp applied torques to the URDF effort limits (the actuators' saturation).
     pub saturate_torques: bool,
     ws: Workspace,
+    /// Kinematics of the current state for the read-only queries ([`ArmSim::tip_pose`],
+    /// [`ArmSim::body_poses`], [`ArmSim::point_velocity`]), computed once per state:
+    /// `view_q` is the configuration they hold (NaN before the first query).
+    view_ws: Workspace,
+    view_q: Vec<f64>,
+    view_tip: Isometry3<f64>,
     mass: DMatrix<f64>,
     tau: Vec<f64>,
     k: [Vec<f64>; 8],
@@ -71,6 +77,9 @@ impl ArmSim {
         let n = chain.dof();
         Ok(Self {
             ws: chain.workspace(),
+            view_ws: chain.workspace(),
+            view_q: vec![f64::NAN; n],
+            view_tip: Isometry3::identity(),
             mass: DMatrix::zeros(n, n),
             tau: vec![0.0; n],
             k: std::array::from_fn(|_| vec![0.0; n]),
@@ -92,22 +101,33 @@ impl ArmSim {
         })
     }
 
+    /// Brings the query kinematics up to the current configuration (the app asks for the
+    /// tip, the bodies and contact-point velocities several times per step).
+    fn update_view(&mut self) {
+        if self.view_q != self.state.q {
+            self.view_tip = self.chain.kinematics(&self.state.q, &mut self.view_ws);
+            self.view_q.copy_from_slice(&self.state.q);
+        }
+    }
+
     /// The tip pose at the current state.
     pub fn tip_pose(&mut self) -> Isometry3<f64> {
-        self.chain.kinematics(&self.state.q, &mut self.ws)
+        self.update_view();
+        self.view_tip
     }
 
     /// Body frames in the root frame at the current state (for drawing and contacts).
     pub fn body_poses(&mut self) -> &[Isometry3<f64>] {
-        self.chain.kinematics(&self.state.q, &mut self.ws);
-        &self.ws.poses
+        self.update_view();
+        &self.view_ws.poses
     }
 
     /// The velocity (m/s, root frame) of the point `p` (root frame) on moving body `body`
     /// at the current state, e.g. a contact point.
     pub fn point_velocity(&mut self, body: usize, p: &Vector3<f64>) -> Vector3<f64> {
-        self.chain.kinematics(&self.state.q, &mut self.ws);
-        self.chain.point_velocity(body, p, &self.state.qd, &self.ws)
+        self.update_view();
+        self.chain
+            .point_velocity(body, p, &self.state.qd, &self.view_ws)
     }
 
     /// Total mechanical energy (kinetic + potential, J) at the current state.
