@@ -237,6 +237,19 @@ impl<const D: usize, const IN: usize, const M: usize> RealtimeStiffness<D, IN, M
         head_forward::<D>(o.as_slice(), self.c, self.eps).1
     }
 
+    /// The stiffness `K` and the damping `K_v = zeta sqrtm(K)` the decoder pairs with it,
+    /// for controllers that form `f_c = K (x_r - x) - K_v xd` themselves.
+    pub fn impedance(
+        &self,
+        x: &SVector<f64, D>,
+        xd: &SVector<f64, D>,
+        f_e: &SVector<f64, D>,
+    ) -> (SMatrix<f64, D, D>, SMatrix<f64, D, D>) {
+        let k = self.stiffness(x, xd, f_e);
+        let (_, sqrt_k) = decoder_forward(&k, &SVector::zeros(), xd, self.zeta);
+        (k, sqrt_k * self.zeta)
+    }
+
     /// The control force `f_c = K (x_r - x) - zeta sqrtm(K) xd` and the stiffness `K`.
     pub fn control_force(
         &self,
@@ -323,6 +336,28 @@ mod tests {
             RealtimeStiffness2::from_net(&net),
             Err(RealtimeError::Shape { field: "dim", .. })
         ));
+    }
+
+    /// The robot controller's view of the network (`ImpedancePolicy`) gives the same
+    /// control force as the decoder it was trained through, and `K_v^2 = zeta^2 K`.
+    #[test]
+    fn the_controller_policy_reproduces_the_decoder() {
+        use crate::robot::control::ImpedancePolicy;
+        let (net, set) = trained(3);
+        let mut rt = RealtimeStiffness3::from_net(&net).unwrap();
+        let demo = &set.test[1];
+        let v = |a: &nalgebra::DVector<f64>| nalgebra::Vector3::from_column_slice(a.as_slice());
+        for k in (0..demo.len()).step_by(7) {
+            let (x, xd, f_e, x_r) = (v(&demo.x[k]), v(&demo.xd[k]), v(&demo.f_e[k]), v(&demo.x_r[k]));
+            let (f_decoder, stiffness) = rt.control_force(&x, &xd, &f_e, &x_r);
+            let imp = ImpedancePolicy::impedance(&mut rt, &x_r, &x, &xd, &f_e);
+            assert!((imp.stiffness_n_per_m - stiffness).amax() < 1e-12);
+            let f_policy = imp.force(&x_r, &x, &xd);
+            assert!((f_policy - f_decoder).amax() < 1e-9 * (1.0 + f_decoder.amax()));
+            let k_v = imp.damping_n_s_per_m;
+            let zeta2_k = stiffness * net.zeta * net.zeta;
+            assert!((k_v * k_v - zeta2_k).amax() < 1e-6 * zeta2_k.amax(), "K_v^2 = zeta^2 K");
+        }
     }
 
     #[test]

@@ -261,6 +261,26 @@ impl ImpedancePolicy for ConstantImpedance {
     }
 }
 
+/// The trained encoder-decoder (issue "impedance learning") as the controller's policy:
+/// `K_p = K(x, xd, f_e)` from the network and `K_v = zeta sqrtm(K_p)`, exactly the
+/// decoder it was trained through. Allocation-free.
+impl ImpedancePolicy for crate::impedance::realtime::RealtimeStiffness3 {
+    fn impedance(
+        &mut self,
+        _x_r: &Vector3<f64>,
+        x: &Vector3<f64>,
+        xd: &Vector3<f64>,
+        f_e: &Vector3<f64>,
+    ) -> Impedance {
+        let (stiffness_n_per_m, damping_n_s_per_m) =
+            crate::impedance::realtime::RealtimeStiffness3::impedance(self, x, xd, f_e);
+        Impedance {
+            stiffness_n_per_m,
+            damping_n_s_per_m,
+        }
+    }
+}
+
 /// Stand-in modulation: a reference entering a sphere (a safety boundary of radius
 /// `radius_m` around `centre`) slides over its surface instead. The along-path
 /// coordinate is kept and the reference is lifted to the surface on one side (chosen
