@@ -130,7 +130,10 @@ fn a_held_key_moves_the_zero_gravity_arm_and_only_the_partner_force_is_measured(
     prime_headless(&mut app);
     let magnitude = app.world().resource::<KeyboardForce>().magnitude_n;
     let start = app.world().resource::<EndEffectorState>().position;
-    assert!(start.length() > 0.1, "the arm publishes its pose at start-up: {start}");
+    assert!(
+        start.length() > 0.1,
+        "the arm publishes its pose at start-up: {start}"
+    );
 
     keys(&mut app).press(KeyCode::ArrowRight);
     for _ in 0..4 {
@@ -138,8 +141,15 @@ fn a_held_key_moves_the_zero_gravity_arm_and_only_the_partner_force_is_measured(
     }
     let ee = app.world().resource::<EndEffectorState>().clone();
     let moved = (ee.position - start).dot(Vec3::X);
-    assert!(moved > 0.005, "teacher push along +x moved the tip {moved} m along it");
-    assert_eq!(ee.f_e, Vec3::ZERO, "the teacher's hand is not on the sensor");
+    assert!(
+        moved > 0.005,
+        "teacher push along +x moved the tip {moved} m along it"
+    );
+    assert_eq!(
+        ee.f_e,
+        Vec3::ZERO,
+        "the teacher's hand is not on the sensor"
+    );
 
     keys(&mut app).release_all();
     tap_key(&mut app, KeyCode::Tab, Key::Tab);
@@ -149,9 +159,17 @@ fn a_held_key_moves_the_zero_gravity_arm_and_only_the_partner_force_is_measured(
         app.update();
     }
     let ee = app.world().resource::<EndEffectorState>().clone();
-    assert_close(ee.f_e, Vec3::X * magnitude, 1e-5, "wrist sensor reads the partner");
+    assert_close(
+        ee.f_e,
+        Vec3::X * magnitude,
+        1e-5,
+        "wrist sensor reads the partner",
+    );
     let moved = (ee.position - before).dot(Vec3::X);
-    assert!(moved > 0.0, "the partner's push also moves the arm: {moved} m");
+    assert!(
+        moved > 0.0,
+        "the partner's push also moves the arm: {moved} m"
+    );
 }
 
 #[test]

@@ -40,16 +40,16 @@ use nalgebra::{Isometry3, Vector3};
 
 use crate::core_lib::robot::model::LinkGeometry;
 use crate::core_lib::robot::{
-    ArmSim, CartesianGains, Integrator, Chain, ClipStats, ConstantImpedance, ControllerKind, ExternalWrench,
-    LearnedParts, PANDA_READY, Payload, PenaltyContact, SafeController, SafetyLimits, Shape,
-    StraightLineReference, build_controller,
+    ArmSim, CartesianGains, Chain, ClipStats, ConstantImpedance, ControllerKind, ExternalWrench,
+    Integrator, LearnedParts, PANDA_READY, Payload, PenaltyContact, SafeController, SafetyLimits,
+    Shape, StraightLineReference, build_controller,
 };
 
 use super::SimSystems;
-use super::recording::RecordingSystems;
-use super::state::{ControlMode, EndEffectorState, HumanIntent, JointState, LimiterStatus};
 use super::physics::PHYSICS_HZ;
+use super::recording::RecordingSystems;
 use super::scene::palette;
+use super::state::{ControlMode, EndEffectorState, HumanIntent, JointState, LimiterStatus};
 
 /// Conversions between the URDF root frame (Z-up, metres, f64) and the app's world
 /// (Y-up, f32): world = (x, z, -y) of the root, a rotation of -90 deg about x, with the
@@ -378,7 +378,13 @@ fn publish_arm_state(
     } else if let Some(clip) = clips.first() {
         use std::fmt::Write;
         let _ = match clip.joint {
-            Some(j) => write!(limiter.reason, "{:?} joint {} by {:.2}", clip.kind, j + 1, clip.amount),
+            Some(j) => write!(
+                limiter.reason,
+                "{:?} joint {} by {:.2}",
+                clip.kind,
+                j + 1,
+                clip.amount
+            ),
             None => write!(limiter.reason, "{:?} by {:.2}", clip.kind, clip.amount),
         };
     }

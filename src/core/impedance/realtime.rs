@@ -348,7 +348,12 @@ mod tests {
         let demo = &set.test[1];
         let v = |a: &nalgebra::DVector<f64>| nalgebra::Vector3::from_column_slice(a.as_slice());
         for k in (0..demo.len()).step_by(7) {
-            let (x, xd, f_e, x_r) = (v(&demo.x[k]), v(&demo.xd[k]), v(&demo.f_e[k]), v(&demo.x_r[k]));
+            let (x, xd, f_e, x_r) = (
+                v(&demo.x[k]),
+                v(&demo.xd[k]),
+                v(&demo.f_e[k]),
+                v(&demo.x_r[k]),
+            );
             let (f_decoder, stiffness) = rt.control_force(&x, &xd, &f_e, &x_r);
             let imp = ImpedancePolicy::impedance(&mut rt, &x_r, &x, &xd, &f_e);
             assert!((imp.stiffness_n_per_m - stiffness).amax() < 1e-12);
@@ -356,7 +361,10 @@ mod tests {
             assert!((f_policy - f_decoder).amax() < 1e-9 * (1.0 + f_decoder.amax()));
             let k_v = imp.damping_n_s_per_m;
             let zeta2_k = stiffness * net.zeta * net.zeta;
-            assert!((k_v * k_v - zeta2_k).amax() < 1e-6 * zeta2_k.amax(), "K_v^2 = zeta^2 K");
+            assert!(
+                (k_v * k_v - zeta2_k).amax() < 1e-6 * zeta2_k.amax(),
+                "K_v^2 = zeta^2 K"
+            );
         }
     }
 
