@@ -4,6 +4,7 @@ mod lasa;
 mod motion;
 mod output;
 mod robot;
+mod sim;
 mod stiffness;
 mod window;
 
@@ -46,6 +47,9 @@ enum Command {
     /// Robot models loaded from URDF.
     #[command(subcommand)]
     Robot(robot::RobotCommand),
+    /// Scripted co-manipulation runs of the simulator, one per controller mode, with
+    /// recordings and a summary (effort, goal distance, clearance, torques, clips).
+    Sim(sim::SimArgs),
 }
 
 /// Parses the command line, runs it, and turns an error into a message and exit code 1.
@@ -56,6 +60,7 @@ pub fn run() -> ExitCode {
         Some(Command::Lasa(command)) => lasa::run(command),
         Some(Command::Stiffness(command)) => stiffness::run(command),
         Some(Command::Robot(command)) => robot::run(command),
+        Some(Command::Sim(args)) => sim::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -4,4 +4,5 @@ mod common;
 mod lasa;
 mod motion;
 mod robot;
+mod sim;
 mod stiffness;

@@ -1,0 +1,395 @@
+//! `impedance-lfd sim --headless`: scripted co-manipulation runs of the simulator, one
+//! per controller mode, each recorded, with a summary (effort, goal distance, obstacle
+//! clearance, torques, limiter clips, real-time factor).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use bevy::prelude::*;
+use impedance_lfd::app::human::{TimedWaypoint, VirtualHuman};
+use impedance_lfd::app::recording::Recorder;
+use impedance_lfd::app::robot::{RobotControl, RobotSystems};
+use impedance_lfd::app::scene_edit::transport_scene;
+use impedance_lfd::app::state::{
+    ControlMode, EndEffectorState, HumanChannel, HumanEffort, JointState, LimiterStatus,
+    SceneLayout, base_from_world, world_from_base,
+};
+use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
+use impedance_lfd::core_lib::recording::TaskScene;
+use impedance_lfd::core_lib::robot::ControllerKind;
+use serde::{Deserialize, Serialize};
+
+use super::output::{Table, print_json};
+
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// Run without a window (required: the windowed app is the bare command).
+    #[arg(long)]
+    headless: bool,
+    /// A built-in scenario (`transport`) or a scenario JSON file.
+    #[arg(long, default_value = "transport")]
+    scenario: String,
+    /// Run only this mode: zero-gravity, fixed, learned or learned-avoid.
+    #[arg(long)]
+    mode: Option<String>,
+    /// Directory for the recordings (default: a fresh directory under the system's temp).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+/// A scripted co-manipulation: the task scene, the modes to compare and the virtual
+/// human, who behaves the same in every mode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    /// Base frame (Z up), m.
+    pub scene: TaskScene,
+    pub modes: Vec<String>,
+    /// `partner` (pushes the carried object; measured as `f_e`) or `teacher`.
+    #[serde(default = "default_channel")]
+    pub channel: String,
+    /// The human's walking speed along the path, m/s.
+    #[serde(default = "default_speed")]
+    pub speed_m_per_s: f64,
+    /// Time the human takes from where the gripper is to the scene's start, s.
+    #[serde(default = "default_reach")]
+    pub reach_s: f64,
+    /// Time held at the start before walking, s.
+    #[serde(default = "default_hold")]
+    pub hold_s: f64,
+    /// Time simulated after the human has arrived, s.
+    #[serde(default = "default_settle")]
+    pub settle_s: f64,
+    /// Human arm stiffness and damping (isotropic), N/m and N s/m.
+    #[serde(default = "default_human_stiffness")]
+    pub human_stiffness_n_per_m: f64,
+    #[serde(default = "default_human_damping")]
+    pub human_damping_n_s_per_m: f64,
+}
+
+fn default_channel() -> String {
+    "partner".into()
+}
+fn default_speed() -> f64 {
+    0.15
+}
+fn default_reach() -> f64 {
+    2.0
+}
+fn default_hold() -> f64 {
+    0.5
+}
+fn default_settle() -> f64 {
+    1.0
+}
+fn default_human_stiffness() -> f64 {
+    150.0
+}
+fn default_human_damping() -> f64 {
+    20.0
+}
+
+impl Scenario {
+    /// The paper's comparison: carry the object past one obstacle from start to goal.
+    pub fn transport() -> Self {
+        Self {
+            name: "transport".into(),
+            scene: transport_scene(),
+            modes: vec![
+                "zero-gravity".into(),
+                "learned".into(),
+                "learned-avoid".into(),
+            ],
+            channel: default_channel(),
+            speed_m_per_s: default_speed(),
+            reach_s: default_reach(),
+            hold_s: default_hold(),
+            settle_s: default_settle(),
+            human_stiffness_n_per_m: default_human_stiffness(),
+            human_damping_n_s_per_m: default_human_damping(),
+        }
+    }
+
+    /// A built-in name or a JSON file; errors name the file, line and field.
+    pub fn resolve(name_or_path: &str) -> anyhow::Result<Self> {
+        if name_or_path == "transport" {
+            return Ok(Self::transport());
+        }
+        let path = Path::new(name_or_path);
+        if !path.exists() {
+            anyhow::bail!(
+                "unknown scenario '{name_or_path}': not a built-in (transport) and no such file"
+            );
+        }
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read the scenario", path.display()))?;
+        let scenario: Scenario = serde_json::from_str(&text).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: line {}, column {}: {e}",
+                path.display(),
+                e.line(),
+                e.column()
+            )
+        })?;
+        scenario
+            .validate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(scenario)
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        let points = std::iter::once(&self.scene.start_m)
+            .chain(std::iter::once(&self.scene.goal_m))
+            .chain(&self.scene.via_points_m)
+            .chain(self.scene.obstacles.iter().map(|o| &o.center_m));
+        for p in points {
+            if p.iter().any(|v| !v.is_finite()) {
+                anyhow::bail!("field `scene`: a point is not finite: {p:?}");
+            }
+        }
+        for (name, value) in [
+            ("speed_m_per_s", self.speed_m_per_s),
+            ("reach_s", self.reach_s),
+            ("human_stiffness_n_per_m", self.human_stiffness_n_per_m),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                anyhow::bail!("field `{name}`: {value} must be a positive number");
+            }
+        }
+        for (name, value) in [
+            ("hold_s", self.hold_s),
+            ("settle_s", self.settle_s),
+            ("human_damping_n_s_per_m", self.human_damping_n_s_per_m),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                anyhow::bail!("field `{name}`: {value} must be zero or positive");
+            }
+        }
+        if self.modes.is_empty() {
+            anyhow::bail!("field `modes`: lists no mode");
+        }
+        for mode in &self.modes {
+            mode.parse::<ControllerKind>()
+                .map_err(|e| anyhow::anyhow!("field `modes`: {e}"))?;
+        }
+        self.channel()?;
+        Ok(())
+    }
+
+    fn channel(&self) -> anyhow::Result<HumanChannel> {
+        match self.channel.as_str() {
+            "partner" => Ok(HumanChannel::Partner),
+            "teacher" => Ok(HumanChannel::Teacher),
+            other => anyhow::bail!("field `channel`: '{other}', expected partner or teacher"),
+        }
+    }
+}
+
+/// The summary of one run. Field names are part of the CLI's contract.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub scenario: String,
+    pub mode: String,
+    /// Integral of `|f_e|` over the run, N s.
+    pub effort_ns: f64,
+    pub final_goal_distance_m: f64,
+    /// Smallest distance between the end effector and an obstacle's surface, m
+    /// (negative inside); `null` without obstacles.
+    pub min_obstacle_clearance_m: Option<f64>,
+    /// The same to the safety sphere, m.
+    pub min_safety_clearance_m: Option<f64>,
+    pub peak_torque_nm: f64,
+    pub limiter_clips: u64,
+    pub real_time_factor: f64,
+    pub simulated_s: f64,
+    pub recording: PathBuf,
+    /// Whether `learned` / `learned-avoid` ran trained models or the stand-ins.
+    pub learned_parts: &'static str,
+}
+
+/// Per-step tracking of the run's clearances.
+#[derive(Resource, Debug, Default)]
+struct RunTracker {
+    obstacles: Vec<([f64; 3], f64, f64)>,
+    min_clearance_m: f64,
+    min_safety_clearance_m: f64,
+}
+
+fn track_clearance(end_effector: Res<EndEffectorState>, mut tracker: ResMut<RunTracker>) {
+    let x = base_from_world(end_effector.position);
+    let tracker = &mut *tracker;
+    for (centre, radius, safety) in &tracker.obstacles {
+        let d =
+            ((x[0] - centre[0]).powi(2) + (x[1] - centre[1]).powi(2) + (x[2] - centre[2]).powi(2))
+                .sqrt();
+        tracker.min_clearance_m = tracker.min_clearance_m.min(d - radius);
+        tracker.min_safety_clearance_m = tracker.min_safety_clearance_m.min(d - safety);
+    }
+}
+
+/// Steps per `update()` of the headless app.
+const STEPS_PER_UPDATE: u32 = 10;
+
+fn run_mode(scenario: &Scenario, kind: ControllerKind, out: &Path) -> anyhow::Result<RunSummary> {
+    let mut app = headless_app(STEPS_PER_UPDATE);
+    app.insert_resource(Recorder::new(out.to_owned(), 100.0))
+        .insert_resource(RunTracker {
+            obstacles: scenario
+                .scene
+                .obstacles
+                .iter()
+                .map(|o| (o.center_m, o.radius_m, o.safety_radius_m))
+                .collect(),
+            min_clearance_m: f64::INFINITY,
+            min_safety_clearance_m: f64::INFINITY,
+        })
+        .add_systems(
+            FixedUpdate,
+            track_clearance
+                .in_set(SimSystems::Record)
+                .after(RobotSystems::Publish),
+        );
+    prime_headless(&mut app);
+    let world = app.world_mut();
+    {
+        let mut layout = world.resource_mut::<SceneLayout>();
+        layout.scene = scenario.scene.clone();
+        layout.revision += 1;
+    }
+    world.resource_mut::<ControlMode>().0 = kind;
+    if matches!(kind, ControllerKind::Learned | ControllerKind::LearnedAvoid) {
+        world.resource_mut::<RobotControl>().target_world =
+            Some(world_from_base(scenario.scene.goal_m));
+    }
+    // The human reaches from where the gripper is to the start, then walks the scene.
+    let gripper = world.resource::<EndEffectorState>().position;
+    let walk = VirtualHuman::new(
+        Vec::new(),
+        scenario.human_stiffness_n_per_m as f32,
+        scenario.human_damping_n_s_per_m as f32,
+        scenario.channel()?,
+    )
+    .along_scene(
+        &scenario.scene,
+        scenario.speed_m_per_s,
+        scenario.hold_s,
+        scenario.channel()?,
+    );
+    let mut path = vec![TimedWaypoint {
+        t_s: 0.0,
+        position: gripper,
+    }];
+    path.extend(walk.path.iter().map(|w| TimedWaypoint {
+        t_s: w.t_s + scenario.reach_s,
+        position: w.position,
+    }));
+    let human = VirtualHuman { path, ..walk };
+    let script_s = human.path.last().map_or(0.0, |w| w.t_s);
+    world.insert_resource(human);
+    let joints = world.resource::<JointState>().q.len();
+    let name = format!("{}-{}", scenario.name, kind.name());
+    world
+        .resource_mut::<Recorder>()
+        .start(&name, joints, kind.name(), "script", &scenario.scene)
+        .with_context(|| format!("cannot start the recording in {}", out.display()))?;
+
+    let simulated_s = script_s + scenario.settle_s;
+    let updates = (simulated_s * 1000.0 / STEPS_PER_UPDATE as f64).ceil() as usize;
+    let started = Instant::now();
+    for _ in 0..updates {
+        app.update();
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let world = app.world_mut();
+    let recording = world
+        .resource_mut::<Recorder>()
+        .stop()
+        .with_context(|| format!("cannot finish the recording in {}", out.display()))?;
+    let goal = scenario.scene.goal_m;
+    let x = base_from_world(world.resource::<EndEffectorState>().position);
+    let final_goal_distance_m =
+        ((x[0] - goal[0]).powi(2) + (x[1] - goal[1]).powi(2) + (x[2] - goal[2]).powi(2)).sqrt();
+    let limiter = world.resource::<LimiterStatus>();
+    let tracker = world.resource::<RunTracker>();
+    let has_obstacles = !tracker.obstacles.is_empty();
+    Ok(RunSummary {
+        scenario: scenario.name.clone(),
+        mode: kind.name().into(),
+        effort_ns: world.resource::<HumanEffort>().effort_ns,
+        final_goal_distance_m,
+        min_obstacle_clearance_m: has_obstacles.then_some(tracker.min_clearance_m),
+        min_safety_clearance_m: has_obstacles.then_some(tracker.min_safety_clearance_m),
+        peak_torque_nm: limiter.peak_torque_nm,
+        limiter_clips: limiter.clips,
+        real_time_factor: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3 / wall_s,
+        simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3,
+        recording,
+        learned_parts: "stand-in: straight-line reference to the goal, constant 300 N/m",
+    })
+}
+
+pub fn run(args: SimArgs) -> anyhow::Result<()> {
+    if !args.headless {
+        anyhow::bail!(
+            "sim runs headless only (pass --headless); the bare command opens the window"
+        );
+    }
+    let scenario = Scenario::resolve(&args.scenario)?;
+    let modes: Vec<ControllerKind> = match &args.mode {
+        Some(mode) => vec![mode.parse().map_err(|e| anyhow::anyhow!("--mode: {e}"))?],
+        None => scenario
+            .modes
+            .iter()
+            .map(|m| m.parse())
+            .collect::<Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("scenario modes: {e}"))?,
+    };
+    let out = match args.out {
+        Some(dir) => dir,
+        None => impedance_lfd::core_lib::fsutil::scratch_dir(&format!("sim-{}", scenario.name))
+            .context("cannot create a directory for the recordings")?,
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut runs = Vec::new();
+    for kind in modes {
+        runs.push(run_mode(&scenario, kind, &out)?);
+    }
+    if args.json {
+        print_json(&serde_json::json!({ "runs": runs }))?;
+        return Ok(());
+    }
+    let mut table = Table::new([
+        "mode",
+        "effort_ns",
+        "goal_dist_m",
+        "clearance_m",
+        "peak_tau_nm",
+        "clips",
+        "x_real_time",
+    ]);
+    for r in &runs {
+        table.row(vec![
+            r.mode.clone(),
+            format!("{:.3}", r.effort_ns),
+            format!("{:.4}", r.final_goal_distance_m),
+            r.min_obstacle_clearance_m
+                .map_or("-".into(), |c| format!("{c:.4}")),
+            format!("{:.1}", r.peak_torque_nm),
+            r.limiter_clips.to_string(),
+            format!("{:.1}", r.real_time_factor),
+        ]);
+    }
+    println!(
+        "scenario {} ({} channel), recordings in {}",
+        scenario.name,
+        scenario.channel,
+        out.display()
+    );
+    table.print();
+    println!("learned modes: {}", runs[0].learned_parts);
+    Ok(())
+}
