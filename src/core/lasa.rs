@@ -105,6 +105,16 @@ impl LasaDemo {
     pub fn duration_s(&self) -> f64 {
         self.t.last().copied().unwrap_or(0.0)
     }
+
+    /// Positions flattened row-major (`len x 2`: x0, y0, x1, y1, ...), mm.
+    pub fn pos_row_major(&self) -> Vec<f64> {
+        self.pos.iter().flat_map(|p| [p.x, p.y]).collect()
+    }
+
+    /// Velocities flattened row-major (`len x 2`), mm/s.
+    pub fn vel_row_major(&self) -> Vec<f64> {
+        self.vel.iter().flat_map(|p| [p.x, p.y]).collect()
+    }
 }
 
 /// One LASA shape: its name, source file and demonstrations.

@@ -408,11 +408,7 @@ impl DemoKmp {
         shape: &crate::lasa::LasaShape,
         options: &KmpDemoOptions,
     ) -> Result<Self, KmpError> {
-        let demos: Vec<Vec<f64>> = shape
-            .demos
-            .iter()
-            .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
-            .collect();
+        let demos: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.pos_row_major()).collect();
         let refs: Vec<&[f64]> = demos.iter().map(Vec::as_slice).collect();
         Self::fit(&refs, 2, &[0.0, 0.0], options)
     }
@@ -484,16 +480,8 @@ pub fn score_lasa(
     model: &DemoKmp,
     shape: &crate::lasa::LasaShape,
 ) -> Result<crate::metrics::ShapeScores, KmpError> {
-    let pos: Vec<Vec<f64>> = shape
-        .demos
-        .iter()
-        .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
-        .collect();
-    let vel: Vec<Vec<f64>> = shape
-        .demos
-        .iter()
-        .map(|d| d.vel.iter().flat_map(|p| [p.x, p.y]).collect())
-        .collect();
+    let pos: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.pos_row_major()).collect();
+    let vel: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.vel_row_major()).collect();
     let demos: Vec<crate::metrics::ScoredDemo<'_>> = shape
         .demos
         .iter()
@@ -620,7 +608,7 @@ mod tests {
         let shape = crate::lasa::load_shape("Angle", &dir).unwrap();
         let model = DemoKmp::fit_lasa(&shape, &KmpDemoOptions::default()).unwrap();
         let demo = &shape.demos[0];
-        let pos: Vec<f64> = demo.pos.iter().flat_map(|p| [p.x, p.y]).collect();
+        let pos = demo.pos_row_major();
         let mut out = vec![0.0; pos.len()];
         model.reproduce(&pos[..2], &demo.t, 0.0, &mut out).unwrap();
         let start_miss = ((out[0] - pos[0]).powi(2) + (out[1] - pos[1]).powi(2)).sqrt();

@@ -298,16 +298,8 @@ impl Demos {
 
     /// The demonstrations of a LASA shape.
     pub fn from_lasa(shape: &LasaShape, stride: usize) -> Result<Self, TrainError> {
-        let pos: Vec<Vec<f64>> = shape
-            .demos
-            .iter()
-            .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
-            .collect();
-        let vel: Vec<Vec<f64>> = shape
-            .demos
-            .iter()
-            .map(|d| d.vel.iter().flat_map(|p| [p.x, p.y]).collect())
-            .collect();
+        let pos: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.pos_row_major()).collect();
+        let vel: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.vel_row_major()).collect();
         let t: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.t.clone()).collect();
         Self::new(
             2,
@@ -829,16 +821,8 @@ pub fn score_lasa(
     model: &MotionModel,
     shape: &LasaShape,
 ) -> Result<crate::metrics::ShapeScores, crate::metrics::MetricError> {
-    let pos: Vec<Vec<f64>> = shape
-        .demos
-        .iter()
-        .map(|d| d.pos.iter().flat_map(|p| [p.x, p.y]).collect())
-        .collect();
-    let vel: Vec<Vec<f64>> = shape
-        .demos
-        .iter()
-        .map(|d| d.vel.iter().flat_map(|p| [p.x, p.y]).collect())
-        .collect();
+    let pos: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.pos_row_major()).collect();
+    let vel: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.vel_row_major()).collect();
     let demos: Vec<crate::metrics::ScoredDemo<'_>> = shape
         .demos
         .iter()
