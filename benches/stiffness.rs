@@ -10,10 +10,13 @@ use std::hint::black_box;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
+use impedance_lfd::core_lib::impedance::Demonstration;
 use impedance_lfd::core_lib::impedance::network::{TrainOptions, train_encoder_decoder};
-use impedance_lfd::core_lib::impedance::realtime::{RealtimeStiffness2, RealtimeStiffness3};
+use impedance_lfd::core_lib::impedance::realtime::{
+    RealtimeStiffness, RealtimeStiffness2, RealtimeStiffness3,
+};
 use impedance_lfd::core_lib::impedance::synthetic::{SyntheticConfig, SyntheticSet};
-use nalgebra::{SVector, Vector2, Vector3};
+use nalgebra::SVector;
 
 /// Counts heap allocations, to show the real-time path makes none.
 struct CountingAllocator;
@@ -54,6 +57,33 @@ fn time_per_call(rounds: usize, calls: usize, mut f: impl FnMut(usize)) -> (f64,
     (samples[rounds / 2], samples[0])
 }
 
+/// Median and minimum microseconds per `control_force` call of a real-time evaluator over
+/// the states of `demo`, and the allocations of one pass over them.
+fn bench_realtime<const D: usize, const IN: usize, const M: usize>(
+    rt: &RealtimeStiffness<D, IN, M>,
+    demo: &Demonstration,
+) -> (f64, f64, usize) {
+    let n = demo.len();
+    let v = |a: &nalgebra::DVector<f64>| SVector::<f64, D>::from_column_slice(a.as_slice());
+    let states: Vec<[SVector<f64, D>; 4]> = (0..n)
+        .map(|k| {
+            [
+                v(&demo.x[k]),
+                v(&demo.xd[k]),
+                v(&demo.f_e[k]),
+                v(&demo.x_r[k]),
+            ]
+        })
+        .collect();
+    let mut call = |i: usize| {
+        let s = &states[i % n];
+        black_box(rt.control_force(black_box(&s[0]), &s[1], &s[2], &s[3]));
+    };
+    let allocations = allocations_during(|| (0..n).for_each(&mut call));
+    let (median, min) = time_per_call(21, 20_000, call);
+    (median, min, allocations)
+}
+
 fn main() {
     let mut rows = Vec::new();
     for dim in [3usize, 2] {
@@ -77,45 +107,15 @@ fn main() {
         let demo = &set.test[0];
         let n = demo.len();
         let (median, min, allocations) = if dim == 3 {
-            let rt = RealtimeStiffness3::from_net(&net).expect("3-D evaluator");
-            let v = |a: &nalgebra::DVector<f64>| Vector3::from_column_slice(a.as_slice());
-            let states: Vec<[SVector<f64, 3>; 4]> = (0..n)
-                .map(|k| {
-                    [
-                        v(&demo.x[k]),
-                        v(&demo.xd[k]),
-                        v(&demo.f_e[k]),
-                        v(&demo.x_r[k]),
-                    ]
-                })
-                .collect();
-            let mut call = |i: usize| {
-                let s = &states[i % n];
-                black_box(rt.control_force(black_box(&s[0]), &s[1], &s[2], &s[3]));
-            };
-            let allocations = allocations_during(|| (0..n).for_each(&mut call));
-            let (median, min) = time_per_call(21, 20_000, call);
-            (median, min, allocations)
+            bench_realtime(
+                &RealtimeStiffness3::from_net(&net).expect("3-D evaluator"),
+                demo,
+            )
         } else {
-            let rt = RealtimeStiffness2::from_net(&net).expect("2-D evaluator");
-            let v = |a: &nalgebra::DVector<f64>| Vector2::from_column_slice(a.as_slice());
-            let states: Vec<[SVector<f64, 2>; 4]> = (0..n)
-                .map(|k| {
-                    [
-                        v(&demo.x[k]),
-                        v(&demo.xd[k]),
-                        v(&demo.f_e[k]),
-                        v(&demo.x_r[k]),
-                    ]
-                })
-                .collect();
-            let mut call = |i: usize| {
-                let s = &states[i % n];
-                black_box(rt.control_force(black_box(&s[0]), &s[1], &s[2], &s[3]));
-            };
-            let allocations = allocations_during(|| (0..n).for_each(&mut call));
-            let (median, min) = time_per_call(21, 20_000, call);
-            (median, min, allocations)
+            bench_realtime(
+                &RealtimeStiffness2::from_net(&net).expect("2-D evaluator"),
+                demo,
+            )
         };
         let (batch_median, _) = time_per_call(5, 2_000, |i| {
             black_box(net.control_force(demo, i % n));
