@@ -3,12 +3,16 @@
 //! readers, so the plugins never reach into each other.
 //!
 //! Frames: the app's world is Y-up with the table top at `y = 0`; the robot base frame
-//! (URDF, core, recordings) is Z-up. [`world_from_base`] and [`base_from_world`] are the
-//! one place where the two meet.
+//! (URDF, core, recordings) is Z-up. The map between them is written once, in
+//! [`super::robot::frame`]; the functions here are its array-typed face for plugins that
+//! work with recorded `[f64; 3]` values.
 
 use bevy::prelude::*;
 use impedance_lfd_core::recording::TaskScene;
 use impedance_lfd_core::robot::control::ControllerKind;
+use nalgebra::Vector3;
+
+use super::robot::frame;
 
 /// Where the robot base sits in the world (on the table top, m).
 pub const ROBOT_BASE_IN_WORLD: Vec3 = Vec3::new(0.0, 0.0, 0.0);
@@ -16,23 +20,22 @@ pub const ROBOT_BASE_IN_WORLD: Vec3 = Vec3::new(0.0, 0.0, 0.0);
 /// Maps a point of the robot base frame (Z up, m) to the world (Y up): base x -> world x,
 /// base y -> world -z, base z -> world y.
 pub fn world_from_base(p: [f64; 3]) -> Vec3 {
-    ROBOT_BASE_IN_WORLD + Vec3::new(p[0] as f32, p[2] as f32, -p[1] as f32)
+    frame::point_to_world(&Vector3::from(p))
 }
 
 /// The inverse of [`world_from_base`].
 pub fn base_from_world(p: Vec3) -> [f64; 3] {
-    let d = p - ROBOT_BASE_IN_WORLD;
-    [d.x as f64, -d.z as f64, d.y as f64]
+    frame::point_to_root(p).into()
 }
 
 /// Maps a free vector (a force, a velocity) from the world to the base frame.
 pub fn base_vector_from_world(v: Vec3) -> [f64; 3] {
-    [v.x as f64, -v.z as f64, v.y as f64]
+    frame::vector_to_root(v).into()
 }
 
 /// Maps a free vector from the base frame to the world.
 pub fn world_vector_from_base(v: [f64; 3]) -> Vec3 {
-    Vec3::new(v[0] as f32, v[2] as f32, -v[1] as f32)
+    frame::vector_to_world(&Vector3::from(v))
 }
 
 /// Which of the two human channels an input drives (section 5 of the paper: one person

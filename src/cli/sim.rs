@@ -223,12 +223,15 @@ fn track_clearance(end_effector: Res<EndEffectorState>, mut tracker: ResMut<RunT
     let x = base_from_world(end_effector.position);
     let tracker = &mut *tracker;
     for (centre, radius, safety) in &tracker.obstacles {
-        let d =
-            ((x[0] - centre[0]).powi(2) + (x[1] - centre[1]).powi(2) + (x[2] - centre[2]).powi(2))
-                .sqrt();
+        let d = distance_m(x, *centre);
         tracker.min_clearance_m = tracker.min_clearance_m.min(d - radius);
         tracker.min_safety_clearance_m = tracker.min_safety_clearance_m.min(d - safety);
     }
+}
+
+/// Euclidean distance of two base-frame points, m.
+fn distance_m(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (nalgebra::Vector3::from(a) - nalgebra::Vector3::from(b)).norm()
 }
 
 /// Steps per `update()` of the headless app.
@@ -311,8 +314,7 @@ fn run_mode(scenario: &Scenario, kind: ControllerKind, out: &Path) -> anyhow::Re
         .with_context(|| format!("cannot finish the recording in {}", out.display()))?;
     let goal = scenario.scene.goal_m;
     let x = base_from_world(world.resource::<EndEffectorState>().position);
-    let final_goal_distance_m =
-        ((x[0] - goal[0]).powi(2) + (x[1] - goal[1]).powi(2) + (x[2] - goal[2]).powi(2)).sqrt();
+    let final_goal_distance_m = distance_m(x, goal);
     let limiter = world.resource::<LimiterStatus>();
     let tracker = world.resource::<RunTracker>();
     let has_obstacles = !tracker.obstacles.is_empty();
