@@ -65,6 +65,7 @@ fn controller(kind: ControllerKind, chain: &Chain, x0: &Vector3<f64>) -> SafeCon
         reference: Box::new(StraightLineReference::new(goal, 0.1)),
         policy: Box::new(ConstantImpedance::new(stand_in_stiffness(), 2.0)),
         modulation: Some(Box::new(SphereModulation::new((x0 + goal) / 2.0, 0.04))),
+        max_force_n: None,
     };
     let built =
         build_controller(kind, chain, CartesianGains::default(), Some(parts)).expect("controller");
@@ -152,6 +153,7 @@ fn core_sim_speed(integrator: Integrator) -> (f64, usize) {
         reference: Box::new(StraightLineReference::new(goal, 0.1)),
         policy: Box::new(ConstantImpedance::new(stand_in_stiffness(), 2.0)),
         modulation: None,
+        max_force_n: None,
     };
     let built = build_controller(
         ControllerKind::Learned,

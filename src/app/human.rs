@@ -154,11 +154,22 @@ pub struct TimedWaypoint {
     pub position: Vec3,
 }
 
+/// How the intended position moves between two waypoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PathBlend {
+    /// A minimum-jerk move per segment (starts and stops at every waypoint).
+    #[default]
+    MinimumJerk,
+    /// Linear between densely sampled waypoints whose timing already is smooth.
+    Linear,
+}
+
 /// A scripted virtual human: an intended path plus the human arm's impedance,
 /// `f = K_h (p_des(t) - p) - D_h v`, on one channel. Between two waypoints `p_des`
 /// follows a minimum-jerk profile (Flash and Hogan 1985: `s = 10 u^3 - 15 u^4 + 6 u^5`),
-/// so the hand starts and stops smoothly; before the first and after the last waypoint it
-/// holds still. It runs headless and behaves the same whatever the robot does.
+/// so the hand starts and stops smoothly, or a linear blend for densely sampled paths;
+/// before the first and after the last waypoint it holds still. It runs headless and
+/// behaves the same whatever the robot does.
 #[derive(Resource, Debug, Clone)]
 pub struct VirtualHuman {
     /// Waypoints in increasing time.
@@ -172,7 +183,16 @@ pub struct VirtualHuman {
     pub active: bool,
     /// Script time, s (advanced by one physics step each step while active).
     pub elapsed_s: f64,
+    pub blend: PathBlend,
+    /// A teacher who stiffens as the partner pushes: the arm impedance is scaled by
+    /// `1 + stiffening_per_n |f_partner|` (1/N; 0 keeps it constant).
+    pub stiffening_per_n: f32,
 }
+
+/// A second scripted person for demonstration runs: the teacher guiding the arm while
+/// [`VirtualHuman`] (the partner) pushes the object. Inactive unless a run sets it up.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct VirtualTeacher(pub VirtualHuman);
 
 impl Default for VirtualHuman {
     /// An inactive script with an empty path and a moderate arm impedance (a relaxed human
@@ -185,8 +205,62 @@ impl Default for VirtualHuman {
             channel: HumanChannel::Partner,
             active: false,
             elapsed_s: 0.0,
+            blend: PathBlend::MinimumJerk,
+            stiffening_per_n: 0.0,
         }
     }
+}
+
+/// Extra distance a scripted person keeps from an obstacle's safety sphere, m.
+const DETOUR_MARGIN_M: f64 = 0.01;
+/// Time between the waypoints of a scripted walk, s.
+const DENSE_PATH_DT_S: f64 = 0.02;
+
+/// The straight segments through `corners` (world, m), resampled every 5 mm and bent
+/// around each sphere `(centre, radius)` they come closer to than its radius: a
+/// raised-cosine sideways bump of half-width 2.5 r, in the direction from the centre to
+/// the segment's closest point (horizontal if the segment goes through the centre), of
+/// height 1.1 times the missing clearance, which keeps every sample out of the sphere.
+pub fn detour_path(corners: &[Vec3], spheres: &[(Vec3, f32)]) -> Vec<Vec3> {
+    let mut out: Vec<Vec3> = Vec::new();
+    for pair in corners.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let length = a.distance(b);
+        let n = ((length / 0.005).ceil() as usize).max(1);
+        let m = (b - a).normalize_or_zero();
+        let mut points: Vec<Vec3> = (0..=n).map(|i| a.lerp(b, i as f32 / n as f32)).collect();
+        for &(centre, r) in spheres {
+            let along_c = (centre - a).dot(m).clamp(0.0, length);
+            let closest = a + m * along_c;
+            let offset = closest - centre;
+            let d0 = offset.length();
+            if d0 >= r {
+                continue;
+            }
+            let side = if d0 > 1e-4 {
+                offset / d0
+            } else {
+                m.cross(Vec3::Y).try_normalize().unwrap_or(Vec3::X)
+            };
+            let height = 1.1 * (r - d0);
+            let half = 2.5 * r;
+            for p in &mut points {
+                let along = (*p - centre).dot(m);
+                if along.abs() < half {
+                    let bump = 0.5 * (1.0 + (std::f32::consts::PI * along / half).cos());
+                    *p += side * height * bump;
+                }
+            }
+        }
+        if !out.is_empty() {
+            points.remove(0);
+        }
+        out.extend(points);
+    }
+    if out.is_empty() {
+        out.extend(corners.first().copied());
+    }
+    out
 }
 
 /// The minimum-jerk blend `s(u) = 10 u^3 - 15 u^4 + 6 u^5` for `u` in [0, 1].
@@ -210,6 +284,8 @@ impl VirtualHuman {
             channel,
             active: true,
             elapsed_s: 0.0,
+            blend: PathBlend::MinimumJerk,
+            stiffening_per_n: 0.0,
         }
     }
 
@@ -228,7 +304,11 @@ impl VirtualHuman {
                 } else {
                     1.0
                 };
-                return Some(a.position.lerp(b.position, minimum_jerk(u) as f32));
+                let s = match self.blend {
+                    PathBlend::MinimumJerk => minimum_jerk(u),
+                    PathBlend::Linear => u.clamp(0.0, 1.0),
+                };
+                return Some(a.position.lerp(b.position, s as f32));
             }
         }
         self.path.last().map(|w| w.position)
@@ -246,10 +326,10 @@ impl VirtualHuman {
     }
 
     /// A script along the task scene: it holds still at the start for `hold_s`, then
-    /// walks the straight segments start -> via points -> goal at `speed_m_per_s` (each
-    /// segment a minimum-jerk move of its length / speed), on `channel`. The arm impedance
-    /// is kept. The path goes straight through any obstacle: avoiding it is the robot's
-    /// business, so the human behaves the same whatever controller runs.
+    /// walks start -> via points -> goal in one minimum-jerk move of the path's length /
+    /// `speed_m_per_s`, on `channel`, going around every obstacle's safety sphere as a
+    /// person carrying something would (see [`detour_path`]). The arm impedance is kept.
+    /// The path is the same whatever controller runs.
     pub fn along_scene(
         &self,
         scene: &TaskScene,
@@ -257,31 +337,54 @@ impl VirtualHuman {
         hold_s: f64,
         channel: HumanChannel,
     ) -> Self {
-        let mut points = vec![world_from_base(scene.start_m)];
-        points.extend(scene.via_points_m.iter().map(|v| world_from_base(*v)));
-        points.push(world_from_base(scene.goal_m));
-        let mut t = hold_s.max(0.0);
+        let mut corners = vec![world_from_base(scene.start_m)];
+        corners.extend(scene.via_points_m.iter().map(|v| world_from_base(*v)));
+        corners.push(world_from_base(scene.goal_m));
+        let spheres: Vec<(Vec3, f32)> = scene
+            .obstacles
+            .iter()
+            .map(|o| {
+                (
+                    world_from_base(o.center_m),
+                    (o.safety_radius_m.max(o.radius_m) + DETOUR_MARGIN_M) as f32,
+                )
+            })
+            .collect();
+        let polyline = detour_path(&corners, &spheres);
+        let mut arc = vec![0.0f64];
+        for pair in polyline.windows(2) {
+            arc.push(arc[arc.len() - 1] + pair[0].distance(pair[1]) as f64);
+        }
+        let length = arc[arc.len() - 1];
+        let hold = hold_s.max(0.0);
+        let duration = length / speed_m_per_s.max(1e-3);
         let mut path = vec![TimedWaypoint {
             t_s: 0.0,
-            position: points[0],
+            position: polyline[0],
         }];
-        for pair in points.windows(2) {
+        let steps = (duration / DENSE_PATH_DT_S).ceil().max(1.0) as usize;
+        let mut segment = 0;
+        for i in 0..=steps {
+            let u = i as f64 / steps as f64;
+            let s = length * minimum_jerk(u);
+            while segment + 2 < arc.len() && arc[segment + 1] < s {
+                segment += 1;
+            }
+            let span = (arc[segment + 1] - arc[segment]).max(1e-12);
+            let w = ((s - arc[segment]) / span).clamp(0.0, 1.0) as f32;
             path.push(TimedWaypoint {
-                t_s: t,
-                position: pair[0],
-            });
-            t += pair[0].distance(pair[1]) as f64 / speed_m_per_s.max(1e-3);
-            path.push(TimedWaypoint {
-                t_s: t,
-                position: pair[1],
+                t_s: hold + u * duration,
+                position: polyline[segment]
+                    .lerp(polyline[(segment + 1).min(polyline.len() - 1)], w),
             });
         }
-        path.dedup_by(|b, a| a.t_s == b.t_s && a.position == b.position);
+        path.dedup_by(|b, a| a.t_s == b.t_s);
         Self {
             path,
             channel,
             active: true,
             elapsed_s: 0.0,
+            blend: PathBlend::Linear,
             ..self.clone()
         }
     }
@@ -328,6 +431,7 @@ pub(super) fn plugin(app: &mut App) {
         .init_resource::<MouseSpring>()
         .init_resource::<MouseDrag>()
         .init_resource::<VirtualHuman>()
+        .init_resource::<VirtualTeacher>()
         .configure_sets(
             FixedUpdate,
             (
@@ -420,19 +524,26 @@ fn virtual_human_force(
     time: Res<Time>,
     end_effector: Res<EndEffectorState>,
     mut human: ResMut<VirtualHuman>,
+    mut teacher: ResMut<VirtualTeacher>,
     mut intent: ResMut<HumanIntent>,
 ) {
-    if !human.active {
-        return;
+    let dt = time.delta_secs_f64();
+    for person in [&mut *human, &mut teacher.0] {
+        if !person.active {
+            continue;
+        }
+        let mut force = person.force(
+            person.elapsed_s,
+            end_effector.position,
+            end_effector.velocity,
+        );
+        if person.stiffening_per_n > 0.0 {
+            force *= 1.0 + person.stiffening_per_n * intent.partner_force.length();
+        }
+        let channel = person.channel;
+        add_to_channel(&mut intent, channel, force, ForceSource::Script);
+        person.elapsed_s += dt;
     }
-    let force = human.force(
-        human.elapsed_s,
-        end_effector.position,
-        end_effector.velocity,
-    );
-    let channel = human.channel;
-    add_to_channel(&mut intent, channel, force, ForceSource::Script);
-    human.elapsed_s += time.delta_secs_f64();
 }
 
 fn clip_intent(mut intent: ResMut<HumanIntent>) {

@@ -15,6 +15,7 @@ pub mod robot;
 pub mod scene;
 pub mod scene_edit;
 pub mod screenshot;
+pub mod skill;
 pub mod state;
 pub mod ui;
 
@@ -62,6 +63,7 @@ pub fn plugin(app: &mut App) {
         human::plugin,
         scene_edit::plugin,
         recording::plugin,
+        skill::plugin,
     ));
 }
 

@@ -49,7 +49,10 @@ use super::SimSystems;
 use super::physics::PHYSICS_HZ;
 use super::recording::RecordingSystems;
 use super::scene::palette;
-use super::state::{ControlMode, EndEffectorState, HumanIntent, JointState, LimiterStatus};
+use super::state::{
+    ControlMode, EndEffectorState, HumanIntent, JointState, LimiterStatus, SceneLayout,
+};
+use crate::core_lib::recording::TaskScene;
 
 /// Conversions between the URDF root frame (Z-up, metres, f64) and the app's world
 /// (Y-up, f32): world = (x, z, -y) of the root, a rotation of -90 deg about x, with the
@@ -125,25 +128,42 @@ impl Default for RobotControl {
     }
 }
 
-/// Builds the learning parts of `learned` / `learned-avoid` for a goal (root frame, m).
-/// The default is the stand-in: a straight-line reference at 0.1 m/s and a constant
-/// 300 N/m stiffness with `K_v = 2 sqrt(K_p)`; the motion and impedance plugins replace
-/// it with the trained models.
+/// What a `learned` / `learned-avoid` controller is built for.
+pub struct PartsRequest<'a> {
+    pub kind: ControllerKind,
+    /// The goal (root frame, m): [`RobotControl::target_world`] or the scene's goal.
+    pub goal_root: Vector3<f64>,
+    /// The task scene (base frame = root frame) with its obstacles and via points, the
+    /// goal replaced by `goal_root`.
+    pub scene: &'a TaskScene,
+}
+
+/// Builds the learning parts of `learned` / `learned-avoid`. The default is the
+/// stand-in: a straight-line reference at 0.1 m/s and a constant 300 N/m stiffness with
+/// `K_v = 2 sqrt(K_p)`; the skill plugin replaces it with the trained models.
 #[derive(Resource)]
-pub struct LearnedPartsFactory(
-    pub Box<dyn Fn(&Chain, &Vector3<f64>) -> LearnedParts + Send + Sync>,
-);
+pub struct LearnedPartsFactory {
+    pub build: Box<dyn Fn(&Chain, &PartsRequest) -> Result<LearnedParts, String> + Send + Sync>,
+    /// What the parts are, for readouts and run summaries.
+    pub description: String,
+}
 
 impl Default for LearnedPartsFactory {
     fn default() -> Self {
-        Self(Box::new(|_chain, goal| LearnedParts {
-            reference: Box::new(StraightLineReference::new(*goal, 0.1)),
-            policy: Box::new(ConstantImpedance::new(
-                nalgebra::Matrix3::identity() * 300.0,
-                2.0,
-            )),
-            modulation: None,
-        }))
+        Self {
+            build: Box::new(|_chain, request| {
+                Ok(LearnedParts {
+                    reference: Box::new(StraightLineReference::new(request.goal_root, 0.1)),
+                    policy: Box::new(ConstantImpedance::new(
+                        nalgebra::Matrix3::identity() * 300.0,
+                        2.0,
+                    )),
+                    modulation: None,
+                    max_force_n: None,
+                })
+            }),
+            description: "stand-in: straight-line reference to the goal, constant 300 N/m".into(),
+        }
     }
 }
 
@@ -167,6 +187,8 @@ pub struct RobotArm {
     pub last_stop: Option<String>,
     /// The selection that is in effect.
     active: RobotControl,
+    /// The scene revision the learned controller was planned for.
+    planned_revision: Option<u64>,
 }
 
 impl RobotArm {
@@ -211,6 +233,7 @@ impl RobotArm {
             contact_force_world: Vec3::ZERO,
             last_stop: None,
             active: RobotControl::default(),
+            planned_revision: None,
         }
     }
 
@@ -229,31 +252,71 @@ impl RobotArm {
         self.controller.get().stats().clone()
     }
 
+    /// Puts the arm at rest at `q` (initial conditions of a run; the motion itself is
+    /// always integrated) and restarts the controller there.
+    pub fn place_at(&mut self, q: &[f64]) -> Result<(), String> {
+        self.sim
+            .chain
+            .check_joints("q", q)
+            .map_err(|e| e.to_string())?;
+        self.sim.state.q.copy_from_slice(q);
+        self.sim.state.qd.fill(0.0);
+        let chain = &self.sim.chain;
+        self.controller.get().reset(chain, q);
+        Ok(())
+    }
+
     /// Applies a new selection: switches the controller (smoothly, under the rate limit)
-    /// or moves its target.
+    /// or moves its target. A learned controller is rebuilt, i.e. re-planned from where
+    /// the arm is, when its goal or the scene changes.
     fn apply(
         &mut self,
         control: &RobotControl,
         factory: &LearnedPartsFactory,
+        layout: &SceneLayout,
     ) -> Result<(), String> {
         let tip = self.sim.tip_pose().translation.vector;
         let target = control.target_world.map(frame::point_to_root);
+        let learned = matches!(
+            control.kind,
+            ControllerKind::Learned | ControllerKind::LearnedAvoid
+        );
         let rebuild = control.kind != self.active.kind
-            || (matches!(
-                control.kind,
-                ControllerKind::Learned | ControllerKind::LearnedAvoid
-            ) && control.target_world != self.active.target_world);
+            || (learned
+                && (control.target_world != self.active.target_world
+                    || self.planned_revision != Some(layout.revision)));
         let chain = &self.sim.chain;
         let controller = self.controller.get();
         if rebuild {
-            let parts = matches!(
-                control.kind,
-                ControllerKind::Learned | ControllerKind::LearnedAvoid
-            )
-            .then(|| (factory.0)(chain, &target.unwrap_or(tip)));
+            let mut max_force_n = f64::INFINITY;
+            let parts = if learned {
+                let goal_root = target.unwrap_or_else(|| {
+                    if layout.scene == TaskScene::default() {
+                        tip
+                    } else {
+                        Vector3::from(layout.scene.goal_m)
+                    }
+                });
+                let mut scene = layout.scene.clone();
+                scene.goal_m = [goal_root.x, goal_root.y, goal_root.z];
+                let request = PartsRequest {
+                    kind: control.kind,
+                    goal_root,
+                    scene: &scene,
+                };
+                let parts = (factory.build)(chain, &request)?;
+                max_force_n = parts.max_force_n.unwrap_or(f64::INFINITY);
+                Some(parts)
+            } else {
+                None
+            };
             let built = build_controller(control.kind, chain, CartesianGains::default(), parts)
                 .map_err(|e| e.to_string())?;
             controller.switch(chain, built, &self.sim.state.q);
+            controller
+                .set_max_force(max_force_n)
+                .map_err(|e| e.to_string())?;
+            self.planned_revision = learned.then_some(layout.revision);
         }
         if control.kind == ControllerKind::Fixed
             && let Some(target) = target
@@ -562,12 +625,18 @@ fn spawn_link_shapes(
 fn apply_control_selection(
     control: Res<RobotControl>,
     factory: Res<LearnedPartsFactory>,
+    layout: Res<SceneLayout>,
     mut arm: ResMut<RobotArm>,
 ) {
-    if arm.active == *control && !factory.is_changed() {
+    let learned = matches!(
+        control.kind,
+        ControllerKind::Learned | ControllerKind::LearnedAvoid
+    );
+    let replan = learned && arm.planned_revision != Some(layout.revision);
+    if arm.active == *control && !factory.is_changed() && !replan {
         return;
     }
-    if let Err(e) = arm.apply(&control, &factory) {
+    if let Err(e) = arm.apply(&control, &factory, &layout) {
         warn!("robot: cannot switch to {}: {e}", control.kind);
         arm.last_stop = Some(e);
     }

@@ -2,7 +2,8 @@
 //! point, the start or the goal (tool keys O / V / S / G), a left drag moves the item
 //! under the cursor, Delete removes it. Every edit goes into [`SceneLayout`] and bumps its
 //! revision so the planner re-plans. F5 saves the scene as JSON next to the recordings,
-//! F9 loads it back.
+//! F9 loads it back. Obstacles are fixed sphere colliders the arm and the carried object
+//! touch, not only pictures.
 //!
 //! Items live in the robot base frame (Z up) like the rest of the task scene; placing
 //! puts an item at [`SceneEditor::placement_height_m`] above the clicked table point, and
@@ -12,6 +13,7 @@ use std::path::{Path, PathBuf};
 
 use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
+use bevy_rapier3d::prelude::{Collider, RigidBody};
 use impedance_lfd_core::recording::{SceneObstacle, TaskScene};
 
 use super::FrameSystems;
@@ -93,7 +95,7 @@ pub fn transport_scene() -> TaskScene {
         start_m: [0.45, -0.3, 0.2],
         goal_m: [0.45, 0.3, 0.2],
         obstacles: vec![SceneObstacle {
-            center_m: [0.45, 0.0, 0.2],
+            center_m: [0.47, 0.0, 0.2],
             radius_m: 0.04,
             safety_radius_m: 0.07,
         }],
@@ -320,7 +322,7 @@ pub(super) fn plugin(app: &mut App) {
             Update,
             (
                 draw_scene.run_if(resource_exists::<GizmoConfigStore>),
-                sync_obstacle_meshes.run_if(resource_exists::<Assets<StandardMaterial>>),
+                sync_obstacles,
             )
                 .in_set(FrameSystems::Ui),
         );
@@ -473,6 +475,8 @@ pub mod palette {
     pub const OBSTACLE: Color = Color::srgb(0.55, 0.2, 0.65);
     pub const SAFETY: Color = Color::srgba(0.85, 0.35, 0.9, 0.6);
     pub const HOVER: Color = Color::srgb(1.0, 0.9, 0.1);
+    /// The learned reference and its tangent points.
+    pub const PLAN: Color = Color::srgb(1.0, 0.55, 0.0);
 }
 
 fn draw_scene(mut gizmos: Gizmos, layout: Res<SceneLayout>, editor: Res<SceneEditor>) {
@@ -534,16 +538,21 @@ fn draw_scene(mut gizmos: Gizmos, layout: Res<SceneLayout>, editor: Res<SceneEdi
     }
 }
 
-/// Marks the mesh of an obstacle, respawned when the scene changes.
+/// An obstacle of the scene: a fixed sphere the arm and the carried object touch
+/// (through the robot plugin's contact model), respawned when the scene changes.
 #[derive(Component, Debug)]
-pub struct ObstacleVisual;
+pub struct ObstacleBody {
+    pub index: usize,
+}
 
-fn sync_obstacle_meshes(
+/// Keeps one fixed sphere collider per obstacle of the scene (with a mesh when there are
+/// render assets), respawning them when the scene's revision changes.
+fn sync_obstacles(
     mut commands: Commands,
     layout: Res<SceneLayout>,
-    existing: Query<Entity, With<ObstacleVisual>>,
-    mut meshes: ResMut<Assets<Mesh>>,
-    mut materials: ResMut<Assets<StandardMaterial>>,
+    existing: Query<Entity, With<ObstacleBody>>,
+    mut meshes: Option<ResMut<Assets<Mesh>>>,
+    mut materials: Option<ResMut<Assets<StandardMaterial>>>,
     mut shown_revision: Local<Option<u64>>,
     mut material: Local<Option<Handle<StandardMaterial>>>,
 ) {
@@ -554,23 +563,33 @@ fn sync_obstacle_meshes(
     for entity in &existing {
         commands.entity(entity).despawn();
     }
-    let material = material
-        .get_or_insert_with(|| {
-            materials.add(StandardMaterial {
-                base_color: palette::OBSTACLE,
-                perceptual_roughness: 0.6,
-                ..default()
+    let material = materials.as_deref_mut().map(|materials| {
+        material
+            .get_or_insert_with(|| {
+                materials.add(StandardMaterial {
+                    base_color: palette::OBSTACLE,
+                    perceptual_roughness: 0.6,
+                    ..default()
+                })
             })
-        })
-        .clone();
+            .clone()
+    });
     for (i, o) in layout.scene.obstacles.iter().enumerate() {
-        commands.spawn((
+        let transform = Transform::from_translation(world_from_base(o.center_m));
+        let mut entity = commands.spawn((
             Name::new(format!("obstacle {i}")),
-            ObstacleVisual,
-            Transform::from_translation(world_from_base(o.center_m)),
-            Mesh3d(meshes.add(Sphere::new(o.radius_m as f32).mesh().uv(32, 16))),
-            MeshMaterial3d(material.clone()),
+            ObstacleBody { index: i },
+            transform,
+            GlobalTransform::from(transform),
+            RigidBody::Fixed,
+            Collider::ball(o.radius_m as f32),
         ));
+        if let (Some(meshes), Some(material)) = (meshes.as_deref_mut(), material.clone()) {
+            entity.insert((
+                Mesh3d(meshes.add(Sphere::new(o.radius_m as f32).mesh().uv(32, 16))),
+                MeshMaterial3d(material),
+            ));
+        }
     }
 }
 

@@ -1,11 +1,13 @@
 //! Command-line interface: one file per subcommand group, dispatched from here.
 
+mod demos;
 mod lasa;
 mod motion;
 mod output;
 mod robot;
 mod sim;
 mod stiffness;
+mod train;
 mod window;
 
 use std::path::PathBuf;
@@ -50,6 +52,13 @@ enum Command {
     /// Scripted co-manipulation runs of the simulator, one per controller mode, with
     /// recordings and a summary (effort, goal distance, clearance, torques, clips).
     Sim(sim::SimArgs),
+    /// Train a co-manipulation skill (3-D motion model + encoder-decoder) on recordings.
+    Train(train::TrainArgs),
+    /// The reference a trained skill plans for a scene (with --avoid: around its obstacles).
+    Plan(train::PlanArgs),
+    /// Scripted demonstrations of the transport task for the shipped skill.
+    #[command(subcommand)]
+    Demos(demos::DemosCommand),
 }
 
 /// Parses the command line, runs it, and turns an error into a message and exit code 1.
@@ -61,6 +70,9 @@ pub fn run() -> ExitCode {
         Some(Command::Stiffness(command)) => stiffness::run(command),
         Some(Command::Robot(command)) => robot::run(command),
         Some(Command::Sim(args)) => sim::run(args),
+        Some(Command::Train(args)) => train::run(args),
+        Some(Command::Plan(args)) => train::plan(args),
+        Some(Command::Demos(command)) => demos::run(command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -291,7 +291,7 @@ impl ModelArgs {
 }
 
 /// A progress bar on stderr when it is a terminal, hidden otherwise.
-fn progress_bar(len: usize, label: &str) -> indicatif::ProgressBar {
+pub(super) fn progress_bar(len: usize, label: &str) -> indicatif::ProgressBar {
     if !std::io::stderr().is_terminal() {
         return indicatif::ProgressBar::hidden();
     }

@@ -72,7 +72,9 @@ impl Table {
     }
 
     /// Prints the table on stdout.
+    /// Prints to stdout; a closed pipe (`| head`) ends the output quietly.
     pub fn print(&self) {
-        println!("{}", self.render());
+        use std::io::Write;
+        let _ = writeln!(std::io::stdout().lock(), "{}", self.render());
     }
 }

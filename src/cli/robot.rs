@@ -346,6 +346,7 @@ fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
             ee_start + goal_offset / 2.0,
             0.04,
         ))),
+        max_force_n: None,
     };
     let controller = build_controller(kind, &chain, CartesianGains::default(), Some(parts))?;
     let mut controller =

@@ -7,17 +7,18 @@ use std::time::Instant;
 
 use anyhow::Context;
 use bevy::prelude::*;
-use impedance_lfd::app::human::{TimedWaypoint, VirtualHuman};
+use impedance_lfd::app::human::{VirtualHuman, VirtualTeacher};
 use impedance_lfd::app::recording::Recorder;
-use impedance_lfd::app::robot::{RobotControl, RobotSystems};
+use impedance_lfd::app::robot::{LearnedPartsFactory, RobotArm, RobotSystems};
 use impedance_lfd::app::scene_edit::transport_scene;
+use impedance_lfd::app::skill::{ActiveSkill, SkillSource, default_skill_dir};
 use impedance_lfd::app::state::{
     ControlMode, EndEffectorState, HumanChannel, HumanEffort, JointState, LimiterStatus,
-    SceneLayout, base_from_world, world_from_base,
+    SceneLayout, base_from_world,
 };
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
 use impedance_lfd::core_lib::recording::TaskScene;
-use impedance_lfd::core_lib::robot::ControllerKind;
+use impedance_lfd::core_lib::robot::{ControllerKind, PANDA_READY, position_ik};
 use serde::{Deserialize, Serialize};
 
 use super::output::{Table, print_json};
@@ -38,6 +39,12 @@ pub struct SimArgs {
     out: Option<PathBuf>,
     #[arg(long)]
     json: bool,
+    /// The skill the learned modes run (default: the shipped `assets/skills/transport`).
+    #[arg(long, value_name = "DIR")]
+    skill: Option<PathBuf>,
+    /// Run the learned modes on the stand-ins (straight line, constant stiffness).
+    #[arg(long, conflicts_with = "skill")]
+    stand_ins: bool,
 }
 
 /// A scripted co-manipulation: the task scene, the modes to compare and the virtual
@@ -55,9 +62,6 @@ pub struct Scenario {
     /// The human's walking speed along the path, m/s.
     #[serde(default = "default_speed")]
     pub speed_m_per_s: f64,
-    /// Time the human takes from where the gripper is to the scene's start, s.
-    #[serde(default = "default_reach")]
-    pub reach_s: f64,
     /// Time held at the start before walking, s.
     #[serde(default = "default_hold")]
     pub hold_s: f64,
@@ -77,11 +81,8 @@ fn default_channel() -> String {
 fn default_speed() -> f64 {
     0.15
 }
-fn default_reach() -> f64 {
-    2.0
-}
 fn default_hold() -> f64 {
-    0.5
+    0.0
 }
 fn default_settle() -> f64 {
     1.0
@@ -106,7 +107,6 @@ impl Scenario {
             ],
             channel: default_channel(),
             speed_m_per_s: default_speed(),
-            reach_s: default_reach(),
             hold_s: default_hold(),
             settle_s: default_settle(),
             human_stiffness_n_per_m: default_human_stiffness(),
@@ -153,7 +153,6 @@ impl Scenario {
         }
         for (name, value) in [
             ("speed_m_per_s", self.speed_m_per_s),
-            ("reach_s", self.reach_s),
             ("human_stiffness_n_per_m", self.human_stiffness_n_per_m),
         ] {
             if !(value.is_finite() && value > 0.0) {
@@ -204,11 +203,15 @@ pub struct RunSummary {
     pub min_safety_clearance_m: Option<f64>,
     pub peak_torque_nm: f64,
     pub limiter_clips: u64,
+    /// Largest eigenvalue of the commanded stiffness: its peak and its mean over the run
+    /// (N/m; 0 for zero-gravity).
+    pub peak_stiffness_n_per_m: f64,
+    pub mean_stiffness_n_per_m: f64,
     pub real_time_factor: f64,
     pub simulated_s: f64,
     pub recording: PathBuf,
-    /// Whether `learned` / `learned-avoid` ran trained models or the stand-ins.
-    pub learned_parts: &'static str,
+    /// What `learned` / `learned-avoid` ran: the skill's directory or the stand-ins.
+    pub learned_parts: String,
 }
 
 /// Per-step tracking of the run's clearances.
@@ -217,11 +220,20 @@ struct RunTracker {
     obstacles: Vec<([f64; 3], f64, f64)>,
     min_clearance_m: f64,
     min_safety_clearance_m: f64,
+    /// Largest and summed (per step) largest stiffness eigenvalue, N/m.
+    peak_stiffness_n_per_m: f64,
+    stiffness_sum: f64,
+    steps: u64,
 }
 
-fn track_clearance(end_effector: Res<EndEffectorState>, mut tracker: ResMut<RunTracker>) {
+fn track_run(end_effector: Res<EndEffectorState>, mut tracker: ResMut<RunTracker>) {
     let x = base_from_world(end_effector.position);
     let tracker = &mut *tracker;
+    let k = nalgebra::Matrix3::from_fn(|r, c| end_effector.stiffness[r][c]);
+    let top = k.symmetric_eigenvalues().max();
+    tracker.peak_stiffness_n_per_m = tracker.peak_stiffness_n_per_m.max(top);
+    tracker.stiffness_sum += top;
+    tracker.steps += 1;
     for (centre, radius, safety) in &tracker.obstacles {
         let d = distance_m(x, *centre);
         tracker.min_clearance_m = tracker.min_clearance_m.min(d - radius);
@@ -237,11 +249,32 @@ fn distance_m(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// Steps per `update()` of the headless app.
 const STEPS_PER_UPDATE: u32 = 10;
 
-fn run_mode(scenario: &Scenario, kind: ControllerKind, out: &Path) -> anyhow::Result<RunSummary> {
+/// One scripted run of the headless simulator: the arm starts at rest at the scene's
+/// start, the scripted people act, the controller `kind` runs, and everything is
+/// recorded in `out` as `name`.
+pub struct ScriptedRun<'a> {
+    pub name: String,
+    pub scenario: String,
+    pub scene: &'a TaskScene,
+    pub kind: ControllerKind,
+    /// The virtual human (partner or teacher channel), timed from the start.
+    pub human: VirtualHuman,
+    /// A second person guiding the arm (demonstration runs).
+    pub teacher: Option<VirtualHuman>,
+    /// Simulated time, s.
+    pub duration_s: f64,
+    pub out: &'a Path,
+    /// The skill for the learned modes (`None`: the stand-ins).
+    pub skill: Option<PathBuf>,
+}
+
+/// Runs `run` and summarises it.
+pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
     let mut app = headless_app(STEPS_PER_UPDATE);
-    app.insert_resource(Recorder::new(out.to_owned(), 100.0))
+    app.insert_resource(Recorder::new(run.out.to_owned(), 100.0))
+        .insert_resource(SkillSource(run.skill.clone()))
         .insert_resource(RunTracker {
-            obstacles: scenario
+            obstacles: run
                 .scene
                 .obstacles
                 .iter()
@@ -249,28 +282,100 @@ fn run_mode(scenario: &Scenario, kind: ControllerKind, out: &Path) -> anyhow::Re
                 .collect(),
             min_clearance_m: f64::INFINITY,
             min_safety_clearance_m: f64::INFINITY,
+            peak_stiffness_n_per_m: 0.0,
+            stiffness_sum: 0.0,
+            steps: 0,
         })
         .add_systems(
             FixedUpdate,
-            track_clearance
+            track_run
                 .in_set(SimSystems::Record)
                 .after(RobotSystems::Publish),
         );
-    prime_headless(&mut app);
     let world = app.world_mut();
     {
         let mut layout = world.resource_mut::<SceneLayout>();
-        layout.scene = scenario.scene.clone();
+        layout.scene = run.scene.clone();
         layout.revision += 1;
     }
-    world.resource_mut::<ControlMode>().0 = kind;
-    if matches!(kind, ControllerKind::Learned | ControllerKind::LearnedAvoid) {
-        world.resource_mut::<RobotControl>().target_world =
-            Some(world_from_base(scenario.scene.goal_m));
+    // Initial conditions: the arm at rest with its tip at the scene's start.
+    {
+        let mut arm = world.resource_mut::<RobotArm>();
+        let start = nalgebra::Vector3::from(run.scene.start_m);
+        let q = position_ik(&arm.sim.chain, &start, &PANDA_READY, 1e-5)
+            .with_context(|| "cannot place the arm at the scene's start".to_string())?;
+        arm.place_at(&q).map_err(|e| anyhow::anyhow!(e))?;
     }
-    // The human reaches from where the gripper is to the start, then walks the scene.
-    let gripper = world.resource::<EndEffectorState>().position;
-    let walk = VirtualHuman::new(
+    prime_headless(&mut app);
+    let world = app.world_mut();
+    if matches!(
+        run.kind,
+        ControllerKind::Learned | ControllerKind::LearnedAvoid
+    ) && let Some(error) = world.resource::<ActiveSkill>().error.clone()
+    {
+        anyhow::bail!("{error} (pass --stand-ins to run the stand-ins)");
+    }
+    world.resource_mut::<ControlMode>().0 = run.kind;
+    world.insert_resource(run.human);
+    if let Some(teacher) = run.teacher {
+        world.insert_resource(VirtualTeacher(teacher));
+    }
+    let joints = world.resource::<JointState>().q.len();
+    world
+        .resource_mut::<Recorder>()
+        .start(&run.name, joints, run.kind.name(), "script", run.scene)
+        .with_context(|| format!("cannot start the recording in {}", run.out.display()))?;
+
+    let updates = (run.duration_s * 1000.0 / STEPS_PER_UPDATE as f64).ceil() as usize;
+    let started = Instant::now();
+    for _ in 0..updates {
+        app.update();
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let world = app.world_mut();
+    let recording = world
+        .resource_mut::<Recorder>()
+        .stop()
+        .with_context(|| format!("cannot finish the recording in {}", run.out.display()))?;
+    let goal = run.scene.goal_m;
+    let x = base_from_world(world.resource::<EndEffectorState>().position);
+    let final_goal_distance_m = distance_m(x, goal);
+    let limiter = world.resource::<LimiterStatus>();
+    let tracker = world.resource::<RunTracker>();
+    let has_obstacles = !tracker.obstacles.is_empty();
+    let learned = matches!(
+        run.kind,
+        ControllerKind::Learned | ControllerKind::LearnedAvoid
+    );
+    Ok(RunSummary {
+        scenario: run.scenario,
+        mode: run.kind.name().into(),
+        effort_ns: world.resource::<HumanEffort>().effort_ns,
+        final_goal_distance_m,
+        min_obstacle_clearance_m: has_obstacles.then_some(tracker.min_clearance_m),
+        min_safety_clearance_m: has_obstacles.then_some(tracker.min_safety_clearance_m),
+        peak_torque_nm: limiter.peak_torque_nm,
+        limiter_clips: limiter.clips,
+        peak_stiffness_n_per_m: tracker.peak_stiffness_n_per_m,
+        mean_stiffness_n_per_m: tracker.stiffness_sum / tracker.steps.max(1) as f64,
+        real_time_factor: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3 / wall_s,
+        simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3,
+        recording,
+        learned_parts: if learned {
+            world.resource::<LearnedPartsFactory>().description.clone()
+        } else {
+            "-".into()
+        },
+    })
+}
+
+fn run_mode(
+    scenario: &Scenario,
+    kind: ControllerKind,
+    out: &Path,
+    skill: Option<PathBuf>,
+) -> anyhow::Result<RunSummary> {
+    let human = VirtualHuman::new(
         Vec::new(),
         scenario.human_stiffness_n_per_m as f32,
         scenario.human_damping_n_s_per_m as f32,
@@ -282,55 +387,17 @@ fn run_mode(scenario: &Scenario, kind: ControllerKind, out: &Path) -> anyhow::Re
         scenario.hold_s,
         scenario.channel()?,
     );
-    let mut path = vec![TimedWaypoint {
-        t_s: 0.0,
-        position: gripper,
-    }];
-    path.extend(walk.path.iter().map(|w| TimedWaypoint {
-        t_s: w.t_s + scenario.reach_s,
-        position: w.position,
-    }));
-    let human = VirtualHuman { path, ..walk };
     let script_s = human.path.last().map_or(0.0, |w| w.t_s);
-    world.insert_resource(human);
-    let joints = world.resource::<JointState>().q.len();
-    let name = format!("{}-{}", scenario.name, kind.name());
-    world
-        .resource_mut::<Recorder>()
-        .start(&name, joints, kind.name(), "script", &scenario.scene)
-        .with_context(|| format!("cannot start the recording in {}", out.display()))?;
-
-    let simulated_s = script_s + scenario.settle_s;
-    let updates = (simulated_s * 1000.0 / STEPS_PER_UPDATE as f64).ceil() as usize;
-    let started = Instant::now();
-    for _ in 0..updates {
-        app.update();
-    }
-    let wall_s = started.elapsed().as_secs_f64();
-    let world = app.world_mut();
-    let recording = world
-        .resource_mut::<Recorder>()
-        .stop()
-        .with_context(|| format!("cannot finish the recording in {}", out.display()))?;
-    let goal = scenario.scene.goal_m;
-    let x = base_from_world(world.resource::<EndEffectorState>().position);
-    let final_goal_distance_m = distance_m(x, goal);
-    let limiter = world.resource::<LimiterStatus>();
-    let tracker = world.resource::<RunTracker>();
-    let has_obstacles = !tracker.obstacles.is_empty();
-    Ok(RunSummary {
+    run_scripted(ScriptedRun {
+        name: format!("{}-{}", scenario.name, kind.name()),
         scenario: scenario.name.clone(),
-        mode: kind.name().into(),
-        effort_ns: world.resource::<HumanEffort>().effort_ns,
-        final_goal_distance_m,
-        min_obstacle_clearance_m: has_obstacles.then_some(tracker.min_clearance_m),
-        min_safety_clearance_m: has_obstacles.then_some(tracker.min_safety_clearance_m),
-        peak_torque_nm: limiter.peak_torque_nm,
-        limiter_clips: limiter.clips,
-        real_time_factor: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3 / wall_s,
-        simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3,
-        recording,
-        learned_parts: "stand-in: straight-line reference to the goal, constant 300 N/m",
+        scene: &scenario.scene,
+        kind,
+        human,
+        teacher: None,
+        duration_s: script_s + scenario.settle_s,
+        out,
+        skill,
     })
 }
 
@@ -356,9 +423,14 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             .context("cannot create a directory for the recordings")?,
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let skill = if args.stand_ins {
+        None
+    } else {
+        Some(args.skill.clone().unwrap_or_else(default_skill_dir))
+    };
     let mut runs = Vec::new();
     for kind in modes {
-        runs.push(run_mode(&scenario, kind, &out)?);
+        runs.push(run_mode(&scenario, kind, &out, skill.clone())?);
     }
     if args.json {
         print_json(&serde_json::json!({ "runs": runs }))?;
@@ -371,6 +443,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         "clearance_m",
         "peak_tau_nm",
         "clips",
+        "K_mean/peak",
         "x_real_time",
     ]);
     for r in &runs {
@@ -382,6 +455,10 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
                 .map_or("-".into(), |c| format!("{c:.4}")),
             format!("{:.1}", r.peak_torque_nm),
             r.limiter_clips.to_string(),
+            format!(
+                "{:.0}/{:.0}",
+                r.mean_stiffness_n_per_m, r.peak_stiffness_n_per_m
+            ),
             format!("{:.1}", r.real_time_factor),
         ]);
     }
@@ -392,6 +469,8 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         out.display()
     );
     table.print();
-    println!("learned modes: {}", runs[0].learned_parts);
+    if let Some(r) = runs.iter().find(|r| r.learned_parts != "-") {
+        println!("learned modes: {}", r.learned_parts);
+    }
     Ok(())
 }

@@ -12,6 +12,7 @@ pub mod motion;
 pub mod plot;
 pub mod recording;
 pub mod robot;
+pub mod skill;
 
 #[cfg(test)]
 mod architecture_tests {

@@ -629,7 +629,7 @@ pub fn train_encoder(
 /// The best isotropic stiffness `k I` for the decoder, `f_c ~ k d - zeta sqrt(k) xd`, by
 /// a log-spaced search refined by golden sections: the scale of the encoder-decoder's
 /// initial stiffness.
-fn isotropic_stiffness(d: &[f64], xd: &[f64], f_c: &[f64], zeta: f64) -> f64 {
+pub fn isotropic_stiffness(d: &[f64], xd: &[f64], f_c: &[f64], zeta: f64) -> f64 {
     let cost = |log_k: f64| {
         let k = log_k.exp();
         d.iter()

@@ -342,8 +342,15 @@ impl ReferenceModulation for SphereModulation {
 pub struct CartesianGains {
     /// Translational stiffness of `fixed` (N/m), per axis.
     pub translational_n_per_m: f64,
-    /// Rotational stiffness (N m/rad), per axis; also the orientation hold of `learned`.
+    /// Rotational stiffness (N m/rad), per axis, of `fixed`.
     pub rotational_nm_per_rad: f64,
+    /// Orientation hold of `learned` / `learned-avoid` (N m/rad; 0 = none). The paper
+    /// controls the position only, and so does the default: with the gripper's
+    /// orientation held, the wrist must be turned against the hold as the arm reaches,
+    /// and in the free transport (no obstacle) a hold of only 0.5 N m/rad raised the
+    /// partner's effort from 2.2 to 3.8 N s (zero-gravity: 3.3 N s), measured with
+    /// `sim --headless`. The rotation is left free as in zero-gravity.
+    pub learned_orientation_nm_per_rad: f64,
     /// Null-space posture stiffness (N m/rad); damping `2 sqrt(k)`.
     pub nullspace_nm_per_rad: f64,
     /// Damped-least-squares regulariser of the null-space projector (`J J^T + l^2 I`).
@@ -355,6 +362,7 @@ impl Default for CartesianGains {
         Self {
             translational_n_per_m: 200.0,
             rotational_nm_per_rad: 10.0,
+            learned_orientation_nm_per_rad: 0.0,
             nullspace_nm_per_rad: 10.0,
             pinv_damping: 1e-3,
         }
@@ -580,14 +588,17 @@ impl Controller for FixedImpedance {
 /// `learned` and `learned-avoid`: `x_r` from the motion model (modulated around
 /// obstacles in `learned-avoid`), `K_p, K_v` from the impedance policy, eq. (2):
 /// `tau = J_v^T f_c + J_w^T (orientation hold) + null-space + C qd + g`.
-/// The orientation hold (rotational stiffness of [`CartesianGains`]) is our addition:
-/// the paper controls the 3-D position only, and a free wrist would flop.
+/// An orientation hold ([`CartesianGains::learned_orientation_nm_per_rad`]) is available
+/// and off by default: the paper controls the 3-D position only.
 pub struct LearnedImpedance {
     pub gains: CartesianGains,
     pub reference: Box<dyn ReferenceSource>,
     pub policy: Box<dyn ImpedancePolicy>,
-    /// `Some` for `learned-avoid`.
+    /// The obstacle hook of `learned-avoid` (a reference planned around the obstacles,
+    /// such as the skill's, needs none).
     pub modulation: Option<Box<dyn ReferenceModulation>>,
+    /// Whether this is `learned-avoid`.
+    pub avoid: bool,
     target_orientation: UnitQuaternion<f64>,
     q_nullspace: Vec<f64>,
     cart: CartesianState,
@@ -605,6 +616,7 @@ impl LearnedImpedance {
             gains,
             reference,
             policy,
+            avoid: modulation.is_some(),
             modulation,
             target_orientation: UnitQuaternion::identity(),
             q_nullspace: vec![0.0; chain.dof()],
@@ -615,7 +627,7 @@ impl LearnedImpedance {
 
 impl Controller for LearnedImpedance {
     fn name(&self) -> &'static str {
-        if self.modulation.is_some() {
+        if self.avoid {
             ControllerKind::LearnedAvoid.name()
         } else {
             ControllerKind::Learned.name()
@@ -644,11 +656,13 @@ impl Controller for LearnedImpedance {
         }
         let imp = self.policy.impedance(&x_r, &c.x, &c.xd, &input.f_ext_n);
         let force = imp.force(&x_r, &c.x, &c.xd);
-        let kr = self.gains.rotational_nm_per_rad;
-        let moment =
-            orientation_error(&self.target_orientation, &c.rot) * kr - c.omega * (2.0 * kr.sqrt());
         c.add_jt_force(&force, &mut out.tau_task);
-        c.add_jt_moment(&moment, &mut out.tau_rest);
+        let kr = self.gains.learned_orientation_nm_per_rad;
+        if kr > 0.0 {
+            let moment = orientation_error(&self.target_orientation, &c.rot) * kr
+                - c.omega * (2.0 * kr.sqrt());
+            c.add_jt_moment(&moment, &mut out.tau_rest);
+        }
         c.add_nullspace(&self.gains, &self.q_nullspace, input, &mut out.tau_rest);
         for (t, b) in out.tau_rest.iter_mut().zip(&c.bias) {
             *t += b;
@@ -666,10 +680,57 @@ pub struct LearnedParts {
     pub policy: Box<dyn ImpedancePolicy>,
     /// Used by `learned-avoid` only.
     pub modulation: Option<Box<dyn ReferenceModulation>>,
+    /// The Cartesian force limit computed from the demonstrations (N), for the limiter.
+    pub max_force_n: Option<f64>,
+}
+
+/// A policy whose stiffness eigenvalues are kept in `[min, max]` N/m (the range seen in
+/// training, with a margin) and whose inputs are kept inside the training data's box: a
+/// ReLU network extrapolates linearly, and a stiffness that grows with the speed it
+/// causes is a feedback loop. The damping is recomputed from the bounded stiffness with
+/// the same factor. Allocation-free.
+pub struct BoundedPolicy<P> {
+    pub inner: P,
+    pub min_n_per_m: f64,
+    pub max_n_per_m: f64,
+    /// Per-axis boxes for `xd` and `f_e` (min, max), base frame.
+    pub xd_box: (Vector3<f64>, Vector3<f64>),
+    pub f_e_box: (Vector3<f64>, Vector3<f64>),
+    /// `K_v = damping_factor sqrtm(K_p)`.
+    pub damping_factor: f64,
+}
+
+impl<P: ImpedancePolicy> ImpedancePolicy for BoundedPolicy<P> {
+    fn impedance(
+        &mut self,
+        x_r: &Vector3<f64>,
+        x: &Vector3<f64>,
+        xd: &Vector3<f64>,
+        f_e: &Vector3<f64>,
+    ) -> Impedance {
+        let clamp = |v: &Vector3<f64>, b: &(Vector3<f64>, Vector3<f64>)| {
+            Vector3::from_fn(|i, _| v[i].clamp(b.0[i], b.1[i]))
+        };
+        let raw =
+            self.inner
+                .impedance(x_r, x, &clamp(xd, &self.xd_box), &clamp(f_e, &self.f_e_box));
+        let eig = nalgebra::SymmetricEigen::new(raw.stiffness_n_per_m);
+        let (lo, hi) = (self.min_n_per_m, self.max_n_per_m);
+        if eig.eigenvalues.iter().all(|l| *l >= lo && *l <= hi) {
+            return raw;
+        }
+        let bounded = eig.eigenvalues.map(|l| l.clamp(lo, hi));
+        let stiffness =
+            eig.eigenvectors * Matrix3::from_diagonal(&bounded) * eig.eigenvectors.transpose();
+        Impedance {
+            stiffness_n_per_m: stiffness,
+            damping_n_s_per_m: damping_from_stiffness(&stiffness, self.damping_factor),
+        }
+    }
 }
 
 /// Builds a controller by kind; `learned` and `learned-avoid` take `parts` (a
-/// `learned-avoid` without a modulation gets none, i.e. behaves as `learned`).
+/// `learned-avoid` without a modulation hook relies on its reference to avoid obstacles).
 pub fn build_controller(
     kind: ControllerKind,
     chain: &Chain,
@@ -690,13 +751,10 @@ pub fn build_controller(
             } else {
                 None
             };
-            Box::new(LearnedImpedance::new(
-                chain,
-                gains,
-                parts.reference,
-                parts.policy,
-                modulation,
-            ))
+            let mut controller =
+                LearnedImpedance::new(chain, gains, parts.reference, parts.policy, modulation);
+            controller.avoid = kind == ControllerKind::LearnedAvoid;
+            Box::new(controller)
         }
     })
 }

@@ -3,6 +3,7 @@
 //! - [`model`]: loading a URDF into a serial [`Chain`] (tip selection, lumped branches,
 //!   mesh resolution, typed errors).
 //! - [`dynamics`]: FK, geometric Jacobian, RNEA, CRBA, forward dynamics (allocation-free).
+//! - [`ik`]: damped least-squares position IK, to place the arm at a start point.
 //! - [`sim`]: the 1 kHz headless arm simulation.
 //! - [`contact`]: compliant contact forces from contact geometry, as external wrenches.
 //! - [`control`]: the controllers (`zero-gravity`, `fixed`, `learned`, `learned-avoid`)
@@ -12,6 +13,7 @@
 pub mod contact;
 pub mod control;
 pub mod dynamics;
+pub mod ik;
 pub mod model;
 pub mod safety;
 pub mod sim;
@@ -21,12 +23,13 @@ mod tests;
 
 pub use contact::{PenaltyContact, PlaneContact};
 pub use control::{
-    CartesianGains, ConstantImpedance, ControlError, ControlInput, ControlOutput, Controller,
-    ControllerKind, FixedImpedance, Impedance, ImpedancePolicy, LearnedImpedance, LearnedParts,
-    ReferenceModulation, ReferenceSource, SphereModulation, StraightLineReference, ZeroGravity,
-    build_controller, damping_from_stiffness,
+    BoundedPolicy, CartesianGains, ConstantImpedance, ControlError, ControlInput, ControlOutput,
+    Controller, ControllerKind, FixedImpedance, Impedance, ImpedancePolicy, LearnedImpedance,
+    LearnedParts, ReferenceModulation, ReferenceSource, SphereModulation, StraightLineReference,
+    ZeroGravity, build_controller, damping_from_stiffness,
 };
 pub use dynamics::{DynamicsError, Workspace};
+pub use ik::{IkError, position_ik};
 pub use model::{
     Chain, ChainJoint, JointKind, Payload, RigidInertia, RobotError, Shape, ShapeInstance,
 };

@@ -1,0 +1,275 @@
+//! The learned skill in the app: loads the shipped (or a given) skill at start-up and
+//! makes it the `learned` / `learned-avoid` controllers' parts, re-plans and draws the
+//! learned reference when the scene or the mode changes, and trains a new skill from the
+//! recordings in the background (T), hot-swapping the controller when it is done.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use bevy::gizmos::config::GizmoConfigStore;
+use bevy::prelude::*;
+use nalgebra::Vector3;
+
+use crate::core_lib::recording::load_recordings;
+use crate::core_lib::robot::ControllerKind;
+use crate::core_lib::skill::{PlanRequest, Skill, SkillOptions, train_skill};
+
+use super::FrameSystems;
+use super::recording::default_demos_dir;
+use super::robot::LearnedPartsFactory;
+use super::scene_edit::palette;
+use super::state::{ControlMode, SceneLayout, UiCapture, world_from_base};
+
+/// The shipped skill: `IMPEDANCE_LFD_SKILL` if set, otherwise `assets/skills/transport`
+/// (trained by `impedance-lfd train --demos demos --out assets/skills/transport`).
+pub fn default_skill_dir() -> PathBuf {
+    std::env::var_os("IMPEDANCE_LFD_SKILL")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| crate::assets_dir().join("skills").join("transport"))
+}
+
+/// The skill the learned modes run, where it came from, and the last error.
+#[derive(Resource, Default)]
+pub struct ActiveSkill {
+    pub skill: Option<Arc<Skill>>,
+    pub source: Option<PathBuf>,
+    pub error: Option<String>,
+}
+
+/// A background training run started from the app.
+#[derive(Resource, Default)]
+pub struct SkillTraining {
+    pub progress: Option<Arc<Mutex<TrainingProgress>>>,
+}
+
+/// What the training thread reports.
+#[derive(Debug, Clone, Default)]
+pub struct TrainingProgress {
+    pub stage: String,
+    pub step: usize,
+    pub loss: f64,
+    /// `Some(Ok(dir))` when the new skill is saved in `dir`, `Some(Err)` on failure.
+    pub finished: Option<Result<PathBuf, String>>,
+}
+
+/// The learned reference from the scene's start for the current mode (base frame), with
+/// the tangent points of the obstacle wraps, re-planned on every scene or mode change.
+#[derive(Resource, Debug, Default, Clone)]
+pub struct PlannedPath {
+    pub points: Vec<Vector3<f64>>,
+    pub tangent_points: Vec<Vector3<f64>>,
+    pub min_clearance_m: Option<f64>,
+    pub error: Option<String>,
+    planned_for: Option<(u64, ControllerKind, usize)>,
+}
+
+/// Where the skill a run loads comes from (set before the app starts to override
+/// [`default_skill_dir`]; `None` runs the stand-ins).
+#[derive(Resource, Debug, Clone)]
+pub struct SkillSource(pub Option<PathBuf>);
+
+impl Default for SkillSource {
+    fn default() -> Self {
+        Self(Some(default_skill_dir()))
+    }
+}
+
+pub(super) fn plugin(app: &mut App) {
+    app.init_resource::<ActiveSkill>()
+        .init_resource::<SkillTraining>()
+        .init_resource::<PlannedPath>()
+        .init_resource::<SkillSource>()
+        .add_systems(Startup, load_skill_at_startup)
+        .add_systems(
+            Update,
+            (start_training_key, poll_training)
+                .chain()
+                .in_set(FrameSystems::Input),
+        )
+        .add_systems(
+            Update,
+            (
+                replan_path,
+                draw_planned_path.run_if(resource_exists::<GizmoConfigStore>),
+            )
+                .chain()
+                .in_set(FrameSystems::Ui),
+        );
+}
+
+/// Makes `skill` the learned modes' parts (the robot plugin rebuilds the controller).
+pub fn install_skill(
+    skill: Skill,
+    source: PathBuf,
+    active: &mut ActiveSkill,
+    factory: &mut LearnedPartsFactory,
+) {
+    let skill = Arc::new(skill);
+    let for_factory = skill.clone();
+    *factory = LearnedPartsFactory {
+        build: Box::new(move |_chain, request| {
+            for_factory
+                .parts(request.scene, request.kind == ControllerKind::LearnedAvoid)
+                .map_err(|e| e.to_string())
+        }),
+        description: format!(
+            "skill {} ({} demonstrations, lead {:.2} s)",
+            source.display(),
+            skill.meta.recordings.len(),
+            skill.meta.lead_s
+        ),
+    };
+    active.skill = Some(skill);
+    active.source = Some(source);
+    active.error = None;
+}
+
+fn load_skill_at_startup(
+    source: Res<SkillSource>,
+    mut active: ResMut<ActiveSkill>,
+    mut factory: ResMut<LearnedPartsFactory>,
+) {
+    let Some(dir) = source.0.clone() else {
+        return;
+    };
+    match Skill::load(&dir) {
+        Ok(skill) => install_skill(skill, dir, &mut active, &mut factory),
+        Err(e) => {
+            warn!("skill: {e}; the learned modes run the stand-ins");
+            active.error = Some(e.to_string());
+        }
+    }
+}
+
+/// T trains a new skill on the recordings in the demonstrations directory.
+fn start_training_key(
+    keys: Res<ButtonInput<KeyCode>>,
+    capture: Res<UiCapture>,
+    mut training: ResMut<SkillTraining>,
+) {
+    if !capture.keyboard && keys.just_pressed(KeyCode::KeyT) {
+        start_training(&mut training, default_demos_dir());
+    }
+}
+
+/// Starts training on the recordings in `demos` in a background thread (no-op while one
+/// runs); the skill is saved to `demos/skill` and installed when done.
+pub fn start_training(training: &mut SkillTraining, demos: PathBuf) {
+    if training
+        .progress
+        .as_ref()
+        .is_some_and(|p| p.lock().is_ok_and(|p| p.finished.is_none()))
+    {
+        return;
+    }
+    let progress = Arc::new(Mutex::new(TrainingProgress {
+        stage: "loading recordings".into(),
+        ..default()
+    }));
+    training.progress = Some(progress.clone());
+    std::thread::spawn(move || {
+        let report = |stage: &str, step: usize, loss: f64| {
+            if let Ok(mut p) = progress.lock() {
+                p.stage = stage.to_owned();
+                p.step = step;
+                p.loss = loss;
+            }
+        };
+        let result = (|| -> Result<PathBuf, String> {
+            let recordings = load_recordings(&demos).map_err(|e| e.to_string())?;
+            let (skill, _) = train_skill(&recordings, &SkillOptions::default(), report)
+                .map_err(|e| e.to_string())?;
+            let out = demos.join("skill");
+            skill.save(&out).map_err(|e| e.to_string())?;
+            Ok(out)
+        })();
+        if let Ok(mut p) = progress.lock() {
+            p.finished = Some(result);
+        }
+    });
+}
+
+fn poll_training(
+    mut training: ResMut<SkillTraining>,
+    mut active: ResMut<ActiveSkill>,
+    mut factory: ResMut<LearnedPartsFactory>,
+    mut installed: Local<bool>,
+) {
+    let Some(progress) = training.progress.clone() else {
+        return;
+    };
+    let finished = progress.lock().ok().and_then(|p| p.finished.clone());
+    match finished {
+        None => *installed = false,
+        Some(Ok(dir)) if !*installed => {
+            *installed = true;
+            match Skill::load(&dir) {
+                Ok(skill) => install_skill(skill, dir, &mut active, &mut factory),
+                Err(e) => active.error = Some(e.to_string()),
+            }
+            training.set_changed();
+        }
+        Some(Err(e)) if !*installed => {
+            *installed = true;
+            active.error = Some(e);
+        }
+        Some(_) => {}
+    }
+}
+
+fn replan_path(
+    layout: Res<SceneLayout>,
+    mode: Res<ControlMode>,
+    active: Res<ActiveSkill>,
+    mut planned: ResMut<PlannedPath>,
+    mut skill_generation: Local<usize>,
+    mut last_skill: Local<Option<usize>>,
+) {
+    let id = active.skill.as_ref().map(|s| Arc::as_ptr(s) as usize);
+    if *last_skill != id {
+        *last_skill = id;
+        *skill_generation += 1;
+    }
+    let key = (layout.revision, mode.0, *skill_generation);
+    if planned.planned_for == Some(key) {
+        return;
+    }
+    planned.planned_for = Some(key);
+    planned.points.clear();
+    planned.tangent_points.clear();
+    planned.min_clearance_m = None;
+    planned.error = None;
+    let Some(skill) = active.skill.as_ref() else {
+        return;
+    };
+    let avoid = mode.0 == ControllerKind::LearnedAvoid;
+    let start = Vector3::from(layout.scene.start_m);
+    match skill.plan(&PlanRequest::from_scene(&layout.scene, start, avoid)) {
+        Ok(plan) => {
+            planned.points = plan
+                .trajectory
+                .points()
+                .iter()
+                .map(|p| Vector3::new(p[0], p[1], p[2]))
+                .collect();
+            planned.tangent_points = plan
+                .obstacles
+                .iter()
+                .flat_map(|o| o.wrap_points.iter())
+                .map(|p| Vector3::new(p[0], p[1], p[2]))
+                .collect();
+            planned.min_clearance_m = plan.min_clearance;
+        }
+        Err(e) => planned.error = Some(e.to_string()),
+    }
+}
+
+fn draw_planned_path(mut gizmos: Gizmos, planned: Res<PlannedPath>) {
+    let world = |p: &Vector3<f64>| world_from_base([p.x, p.y, p.z]);
+    if planned.points.len() >= 2 {
+        gizmos.linestrip(planned.points.iter().map(world), palette::PLAN);
+    }
+    for p in &planned.tangent_points {
+        gizmos.sphere(world(p), 0.008, palette::PLAN);
+    }
+}

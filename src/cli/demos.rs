@@ -1,0 +1,122 @@
+//! `impedance-lfd demos generate`: the shipped demonstrations of the transport task,
+//! recorded in the headless simulator with two scripted people, a teacher guiding the
+//! arm under zero-gravity and a partner pushing the carried object. Ten partners of
+//! growing strength push along; the teacher stiffens as the partner pushes harder.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use impedance_lfd::app::human::VirtualHuman;
+use impedance_lfd::app::scene_edit::transport_scene;
+use impedance_lfd::app::state::HumanChannel;
+use impedance_lfd::core_lib::recording::TaskScene;
+use impedance_lfd::core_lib::robot::ControllerKind;
+
+use super::output::{Table, print_json};
+use super::sim::{ScriptedRun, run_scripted};
+
+#[derive(Debug, clap::Subcommand)]
+pub enum DemosCommand {
+    /// Record scripted demonstrations of the transport task (no obstacle; varied starts).
+    Generate(GenerateArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct GenerateArgs {
+    /// Directory for the recordings (`demo-00.csv` ... and their sidecars).
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of demonstrations.
+    #[arg(long, default_value_t = 10)]
+    count: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+/// The teacher's walking speed, m/s.
+const DEMO_SPEED_M_PER_S: f64 = 0.15;
+/// The teacher's arm: stiffness and damping (N/m, N s/m), stiffening with the partner's
+/// push (1/N).
+const TEACHER_STIFFNESS_N_PER_M: f32 = 150.0;
+const TEACHER_DAMPING_N_S_PER_M: f32 = 20.0;
+const TEACHER_STIFFENING_PER_N: f32 = 0.15;
+
+/// The scene of demonstration `i` of `count`: the transport task without its obstacle
+/// (it is placed afterwards, where the skill must avoid it). The first starts at the
+/// task's start; the others on a circle of 3 cm radius around it, across the path (base
+/// x and z).
+pub fn demo_scene(i: usize, count: usize) -> TaskScene {
+    let mut scene = transport_scene();
+    scene.obstacles.clear();
+    if i > 0 {
+        let angle = std::f64::consts::TAU * (i - 1) as f64 / (count - 1).max(1) as f64;
+        scene.start_m[0] += DEMO_START_SPREAD_M * angle.cos();
+        scene.start_m[2] += DEMO_START_SPREAD_M * angle.sin();
+    }
+    scene
+}
+
+/// Radius of the circle of demonstration starts, m.
+const DEMO_START_SPREAD_M: f64 = 0.03;
+
+pub fn run(command: DemosCommand) -> anyhow::Result<()> {
+    let DemosCommand::Generate(args) = command;
+    if args.count == 0 {
+        anyhow::bail!("--count: must be at least 1");
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut runs = Vec::new();
+    for i in 0..args.count {
+        let scene = demo_scene(i, args.count);
+        let mut teacher = VirtualHuman::new(
+            Vec::new(),
+            TEACHER_STIFFNESS_N_PER_M,
+            TEACHER_DAMPING_N_S_PER_M,
+            HumanChannel::Teacher,
+        )
+        .along_scene(&scene, DEMO_SPEED_M_PER_S, 0.0, HumanChannel::Teacher);
+        teacher.stiffening_per_n = TEACHER_STIFFENING_PER_N;
+        // Ten partners of different strength: the push grows from demo to demo.
+        let partner_k = 20.0 + 120.0 * i as f32 / (args.count.max(2) - 1) as f32;
+        let partner = VirtualHuman::new(
+            Vec::new(),
+            partner_k,
+            0.15 * partner_k,
+            HumanChannel::Partner,
+        )
+        .along_scene(&scene, DEMO_SPEED_M_PER_S, 0.0, HumanChannel::Partner);
+        let script_s = teacher.path.last().map_or(0.0, |w| w.t_s);
+        let summary = run_scripted(ScriptedRun {
+            name: format!("demo-{i:02}"),
+            scenario: "transport-demo".into(),
+            scene: &scene,
+            kind: ControllerKind::ZeroGravity,
+            human: partner,
+            teacher: Some(teacher),
+            duration_s: script_s + 1.0,
+            out: &args.out,
+            skill: None,
+        })?;
+        runs.push(summary);
+    }
+    if args.json {
+        return print_json(&serde_json::json!({ "demos": runs }));
+    }
+    let mut table = Table::new([
+        "recording",
+        "partner_effort_ns",
+        "goal_dist_m",
+        "x_real_time",
+    ]);
+    for r in &runs {
+        table.row(vec![
+            r.recording.display().to_string(),
+            format!("{:.3}", r.effort_ns),
+            format!("{:.4}", r.final_goal_distance_m),
+            format!("{:.1}", r.real_time_factor),
+        ]);
+    }
+    table.print();
+    Ok(())
+}

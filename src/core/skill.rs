@@ -1,0 +1,826 @@
+//! A co-manipulation skill learned from recorded demonstrations (METHOD.md section 6):
+//! the 3-D motion model (modified SDS-EF) and the encoder-decoder stiffness, trained
+//! together on recordings, saved in one directory, planned for a scene and handed to the
+//! `learned` / `learned-avoid` controllers.
+//!
+//! # Readings we chose
+//!
+//! - **The force to learn is the teacher's.** A recording holds the teacher's guiding
+//!   force `f_teacher` (the motion being taught) and the partner's push `f_e` on the
+//!   object (the wrist sensor). The robot replaces the teacher, so the encoder-decoder is
+//!   trained on `f_c = f_teacher`, as the unit-mass model of eq. (1) would see it:
+//!   the demonstration's `xdd` is set to `f_teacher + f_e`, so `xdd - f_e = f_teacher`.
+//! - **The reference leads.** The motion model reproduces the demonstrated positions
+//!   `x(t)`, so `x_r(t) = x(t)` would leave no displacement to explain the teacher's
+//!   force. A spring-guided hand leads the hand-guided arm; the reference used for
+//!   training and control is the planned motion `lead_s` ahead, `x_r(t) = plan(t + lead)`,
+//!   with `lead_s` the value in [0, 1] s (steps of 20 ms) whose best isotropic stiffness explains the
+//!   recorded teacher forces with the least squared error.
+//! - **Trimming.** Each recording is cut to its motion: from the sample before the speed
+//!   first exceeds [`ONSET_FRACTION`] of its peak to the first sample within 1 mm of
+//!   where it ends. The first-order motion of eq. (5) moves fastest at its start, so it
+//!   cannot start at rest; a minimum-jerk reach covers under 1 % of its length before
+//!   reaching 20 % of its peak speed, and cutting that part made the plans from the
+//!   demonstrations' starts 2-3 cm truer across the path (measured on the shipped demos).
+//! - **A diagonal model frame.** The demonstrations of a transport are near-straight
+//!   lines, mostly along one axis. Along a line where the other two coordinates are
+//!   constant, a coupling layer can only scale the moving coordinate linearly, so the flow
+//!   cannot learn the time warp of the reach without bending the path sideways (we
+//!   measured 3 cm). The motion model therefore works in a rotated frame in which the
+//!   demonstrations' mean direction is the diagonal `(1, 1, 1)/sqrt 3`, so every
+//!   coordinate moves along the path. [`SkillMeta::model_rotation`] holds the rotation.
+//! - **Planning** is the motion model's eq. (5) rollout from the start, with the scene's
+//!   via points (eq. 11-13) and, for `learned-avoid`, around its obstacles' safety spheres,
+//!   and the goal moved by [`GoalShift`] when the scene's goal differs. Obstacles: the
+//!   wrap's tangent and arc points are found in task space on the nominal plan (see
+//!   `wrap_points`) and passed as via points. Algorithm 1 as the LASA code implements it
+//!   (tangency of the flow, eq. 14) finds them through the flow, which for this strongly
+//!   warped 3-D model put the entry tangent beyond the obstacle and the arc on the wrong
+//!   side (measured on the shipped skill); the task-space construction does not.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use nalgebra::{DVector, Matrix3, Rotation3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::impedance::demo::Demonstration;
+use crate::impedance::network::{
+    StiffnessNet, TrainOptions as StiffnessOptions, isotropic_stiffness, train_encoder_decoder,
+};
+use crate::impedance::realtime::{RealtimeStiffness3, load_net, save_net};
+use crate::motion::LatentMotion;
+use crate::motion::model::MotionModel;
+use crate::motion::modulation::{
+    GoalShift, ModulatedMotion, ModulationOptions, ModulationRequest, Obstacle, ObstacleOutcome,
+    RegionPolicy, RolloutOptions, modulate,
+};
+use crate::motion::train::{Demos, TrainConfig, train};
+use crate::recording::{Recording, TaskScene};
+use crate::robot::control::{BoundedPolicy, LearnedParts, ReferenceSource};
+use crate::robot::force_limit_from_demonstrations;
+
+/// Version of `skill.json`.
+pub const SKILL_FORMAT_VERSION: u32 = 1;
+/// A recording's motion starts where its speed first exceeds this fraction of its peak.
+pub const ONSET_FRACTION: f64 = 0.2;
+/// ... and never before the speed exceeds this, m/s.
+const MOTION_ONSET_M_PER_S: f64 = 0.005;
+/// A recording has ended its motion within this distance of its last sample, m.
+const MOTION_END_M: f64 = 1e-3;
+/// Planned rollouts sample every this many seconds.
+const PLAN_DT_S: f64 = 0.01;
+/// Obstacle wraps run on the safety sphere inflated by this fraction ...
+const WRAP_MARGIN: f64 = 0.05;
+/// ... doubled up to this many times while the plan still enters a sphere.
+const WRAP_REFINEMENTS: usize = 3;
+/// Angles of the wrap's via points from the deepest point's direction, degrees.
+const WRAP_ANGLES_DEG: [f64; 5] = [-60.0, -30.0, 0.0, 30.0, 60.0];
+
+/// Sample point `k` of a planned trajectory (base frame).
+fn plan_point(plan: &ModulatedMotion, k: usize) -> Vector3<f64> {
+    let p = plan.trajectory.point(k);
+    Vector3::new(p[0], p[1], p[2])
+}
+
+/// Smallest `|x_k - c| - r` over the plan's samples.
+fn clearance(plan: &ModulatedMotion, c: &Vector3<f64>, r: f64) -> f64 {
+    (0..plan.trajectory.len())
+        .map(|k| (plan_point(plan, k) - c).norm() - r)
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Time of the plan's sample closest to `p`, s.
+fn closest_time(plan: &ModulatedMotion, p: &Vector3<f64>) -> f64 {
+    (0..plan.trajectory.len())
+        .min_by(|a, b| {
+            (plan_point(plan, *a) - p)
+                .norm()
+                .total_cmp(&(plan_point(plan, *b) - p).norm())
+        })
+        .map_or(0.0, |k| plan.trajectory.t[k])
+}
+
+/// The via points that take a nominal plan around a sphere of radius `radius` it enters
+/// (our 3-D reading of Algorithm 1, with the tangent points found in task space): in the
+/// plane spanned by the nominal direction `m` at its deepest point and the deviation `n`
+/// of that point from the centre (the side the motion is deflected least to), the points
+/// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`]; the outer two are where
+/// the wrap meets the nominal path's direction at 60 degrees, the middle one is the
+/// point of least deflection. Each comes with the nominal time at which it is passed, so
+/// the wrap keeps the plan's timing. Empty if the plan stays outside.
+fn wrap_points(
+    nominal: &ModulatedMotion,
+    centre: &Vector3<f64>,
+    radius: f64,
+) -> Vec<(f64, Vector3<f64>)> {
+    let n_samples = nominal.trajectory.len();
+    let Some(deepest) = (0..n_samples).min_by(|a, b| {
+        (plan_point(nominal, *a) - centre)
+            .norm()
+            .total_cmp(&(plan_point(nominal, *b) - centre).norm())
+    }) else {
+        return Vec::new();
+    };
+    let p = plan_point(nominal, deepest);
+    if (p - centre).norm() >= radius {
+        return Vec::new();
+    }
+    let before = plan_point(nominal, deepest.saturating_sub(5));
+    let after = plan_point(nominal, (deepest + 5).min(n_samples - 1));
+    let m = (after - before)
+        .try_normalize(1e-9)
+        .unwrap_or_else(|| (centre - plan_point(nominal, 0)).normalize());
+    let deviation = (p - centre) - m * (p - centre).dot(&m);
+    let n = deviation.try_normalize(1e-6).unwrap_or_else(|| {
+        // Through the centre: deflect horizontally (base z up), else any normal.
+        m.cross(&Vector3::z())
+            .try_normalize(1e-6)
+            .unwrap_or_else(|| m.cross(&Vector3::x()).normalize())
+    });
+    let t_deep = nominal.trajectory.t[deepest];
+    let speed = ((after - before).norm()
+        / (nominal.trajectory.t[(deepest + 5).min(n_samples - 1)]
+            - nominal.trajectory.t[deepest.saturating_sub(5)])
+        .max(1e-9))
+    .max(1e-3);
+    WRAP_ANGLES_DEG
+        .iter()
+        .map(|deg| {
+            let a = deg.to_radians();
+            let point = centre + (n * a.cos() + m * a.sin()) * radius;
+            (t_deep + radius * a.sin() / speed, point)
+        })
+        .collect()
+}
+
+/// Errors of training, loading or planning a skill.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SkillError {
+    #[error("no recordings to learn from")]
+    NoRecordings,
+    #[error("recording `{name}`: {reason}")]
+    BadRecording { name: String, reason: String },
+    #[error("motion model: {0}")]
+    Motion(#[from] crate::motion::train::TrainError),
+    #[error("motion model: {0}")]
+    Model(#[from] crate::motion::model::ModelError),
+    #[error("stiffness: {0}")]
+    Stiffness(#[from] crate::impedance::network::NetworkError),
+    #[error("stiffness model: {0}")]
+    Realtime(#[from] crate::impedance::realtime::RealtimeError),
+    #[error("planning: {0}")]
+    Plan(#[from] crate::motion::modulation::ModulationError),
+    #[error("{path}: {reason}")]
+    File { path: PathBuf, reason: String },
+}
+
+/// Settings of [`train_skill`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct SkillOptions {
+    /// The motion model (its `flow.dim` is forced to 3).
+    pub motion: TrainConfig,
+    /// The encoder-decoder.
+    pub stiffness: StiffnessOptions,
+}
+
+impl Default for SkillOptions {
+    fn default() -> Self {
+        let mut motion = TrainConfig::default();
+        motion.flow.dim = 3;
+        Self {
+            motion,
+            stiffness: StiffnessOptions::default(),
+        }
+    }
+}
+
+/// Everything about a trained skill besides the networks (`skill.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SkillMeta {
+    pub format_version: u32,
+    /// The recordings it was trained on.
+    pub recordings: Vec<String>,
+    /// The reference's lead over the planned motion, s (see the module docs).
+    pub lead_s: f64,
+    /// Mean duration of the trimmed demonstrations, s.
+    pub duration_s: f64,
+    /// Mean time from a recording's start to its motion's onset (the trimmed part), s:
+    /// the plan starts this long after the controller does, as in the demonstrations.
+    pub onset_s: f64,
+    /// Row-major rotation from the base frame into the motion model's frame.
+    pub model_rotation: [[f64; 3]; 3],
+    /// Cartesian force limit for the safety limiter, from the teacher forces, N.
+    pub force_limit_n: f64,
+    /// The stiffness eigenvalue range the controller allows (N/m): the range the network
+    /// produced on the training data, widened by x0.5 / x1.5.
+    pub stiffness_range_n_per_m: [f64; 2],
+    /// Per-axis boxes `[min, max]` of the velocities (m/s) and partner forces (N) of the
+    /// training data, widened by 20 % of their extent; network inputs are kept inside.
+    pub xd_box: [[f64; 3]; 2],
+    pub f_e_box: [[f64; 3]; 2],
+    /// The scene of the first recording (base frame), the skill's default scene.
+    pub scene: TaskScene,
+    /// Training outcomes (seconds, losses, errors), free-form.
+    pub training: serde_json::Value,
+}
+
+/// A trained skill: the motion model, the stiffness network and [`SkillMeta`].
+#[derive(Debug, Clone)]
+pub struct Skill {
+    pub motion: MotionModel,
+    pub stiffness: StiffnessNet,
+    pub meta: SkillMeta,
+}
+
+/// One recording cut to its motion, in the forms the two learners need.
+struct TrimmedDemo {
+    /// Time of the first kept sample in the recording, s.
+    onset_s: f64,
+    t: Vec<f64>,
+    x: Vec<Vector3<f64>>,
+    xd: Vec<Vector3<f64>>,
+    f_e: Vec<Vector3<f64>>,
+    f_teacher: Vec<Vector3<f64>>,
+}
+
+fn trim(recording: &Recording) -> Result<TrimmedDemo, SkillError> {
+    let name = &recording.sidecar.name;
+    let s = &recording.samples;
+    let bad = |reason: String| SkillError::BadRecording {
+        name: name.clone(),
+        reason,
+    };
+    if s.len() < 10 {
+        return Err(bad(format!("{} samples, at least 10 needed", s.len())));
+    }
+    let v3 = |a: [f64; 3]| Vector3::new(a[0], a[1], a[2]);
+    let peak = s.iter().map(|p| v3(p.xd).norm()).fold(0.0, f64::max);
+    let threshold = (ONSET_FRACTION * peak).max(MOTION_ONSET_M_PER_S);
+    let onset = s
+        .iter()
+        .position(|p| v3(p.xd).norm() > threshold)
+        .ok_or_else(|| bad("the end effector never moves faster than 5 mm/s".into()))?;
+    let first = onset.saturating_sub(1);
+    let end = v3(s[s.len() - 1].x);
+    let last = (first..s.len())
+        .find(|&k| k > onset && (v3(s[k].x) - end).norm() <= MOTION_END_M)
+        .unwrap_or(s.len() - 1);
+    if last < first + 10 {
+        return Err(bad("fewer than 10 samples of motion".into()));
+    }
+    let part = &s[first..=last];
+    let t0 = part[0].t_s;
+    Ok(TrimmedDemo {
+        onset_s: t0 - s[0].t_s,
+        t: part.iter().map(|p| p.t_s - t0).collect(),
+        x: part.iter().map(|p| v3(p.x)).collect(),
+        xd: part.iter().map(|p| v3(p.xd)).collect(),
+        f_e: part.iter().map(|p| v3(p.f_e)).collect(),
+        f_teacher: part.iter().map(|p| v3(p.f_teacher)).collect(),
+    })
+}
+
+/// The rotation taking the demonstrations' mean direction (start to end) onto the
+/// diagonal `(1, 1, 1)/sqrt 3`.
+fn diagonal_rotation(demos: &[TrimmedDemo]) -> Matrix3<f64> {
+    let mean: Vector3<f64> = demos
+        .iter()
+        .map(|d| d.x[d.x.len() - 1] - d.x[0])
+        .sum::<Vector3<f64>>();
+    let diagonal = Vector3::new(1.0, 1.0, 1.0).normalize();
+    match mean.try_normalize(1e-9) {
+        Some(direction) => Rotation3::rotation_between(&direction, &diagonal)
+            .unwrap_or_else(|| {
+                // Opposite directions: a half turn about an axis normal to the diagonal.
+                Rotation3::from_axis_angle(
+                    &nalgebra::Unit::new_normalize(Vector3::new(1.0, -1.0, 0.0)),
+                    std::f64::consts::PI,
+                )
+            })
+            .into_inner(),
+        None => Matrix3::identity(),
+    }
+}
+
+/// What [`train_skill`] reports besides the skill.
+#[derive(Debug, Clone, Serialize)]
+pub struct SkillReport {
+    pub demos: usize,
+    pub samples: usize,
+    pub motion_seconds: f64,
+    pub motion_final_loss: f64,
+    /// Mean distance between the planned motion from each demo's start and the demo, m.
+    pub motion_mean_error_m: f64,
+    pub lead_s: f64,
+    pub stiffness_seconds: f64,
+    /// Control-force MSE on the training recordings over the force variance.
+    pub stiffness_nmse: f64,
+    /// Mean and range of the learned stiffness's largest eigenvalue on the data, N/m.
+    pub stiffness_mean_n_per_m: f64,
+    pub stiffness_min_n_per_m: f64,
+    pub stiffness_max_n_per_m: f64,
+}
+
+/// Trains the motion model on the positions of `recordings` and then the encoder-decoder
+/// on their teacher forces (see the module docs). `progress(stage, step, loss)` reports.
+pub fn train_skill(
+    recordings: &[Recording],
+    options: &SkillOptions,
+    mut progress: impl FnMut(&str, usize, f64),
+) -> Result<(Skill, SkillReport), SkillError> {
+    if recordings.is_empty() {
+        return Err(SkillError::NoRecordings);
+    }
+    let demos: Vec<TrimmedDemo> = recordings.iter().map(trim).collect::<Result<_, _>>()?;
+    let rotation = diagonal_rotation(&demos);
+    let flat = |v: &[Vector3<f64>]| {
+        v.iter()
+            .flat_map(|p| {
+                let q = rotation * p;
+                [q.x, q.y, q.z]
+            })
+            .collect::<Vec<_>>()
+    };
+    let pos: Vec<Vec<f64>> = demos.iter().map(|d| flat(&d.x)).collect();
+    let vel: Vec<Vec<f64>> = demos.iter().map(|d| flat(&d.xd)).collect();
+    let times: Vec<Vec<f64>> = demos.iter().map(|d| d.t.clone()).collect();
+    let names: Vec<String> = recordings.iter().map(|r| r.sidecar.name.clone()).collect();
+    let motion_demos = Demos::new(3, &pos, &vel, &times, 1, "recordings", &names.join(","))?;
+    let mut motion_config = options.motion.clone();
+    motion_config.flow.dim = 3;
+    let (motion, motion_report) = train(&motion_demos, &motion_config, |step, loss| {
+        progress("motion", step, loss)
+    })?;
+
+    // The planned motion from each demo's start, over its own time stamps plus leads.
+    let goal = motion.goal().to_vec();
+    let shifted = GoalShift::new(&motion, &goal)?;
+    let plan_at = |d: &TrimmedDemo, lead: f64| -> Vec<Vector3<f64>> {
+        let mut y0 = [0.0; 3];
+        shifted.to_latent((rotation * d.x[0]).as_slice(), &mut y0);
+        d.t.iter()
+            .map(|t| {
+                let decay = (-shifted.alpha() * (t + lead)).exp();
+                let y = [y0[0] * decay, y0[1] * decay, y0[2] * decay];
+                let mut x = [0.0; 3];
+                shifted.from_latent(&y, &mut x);
+                rotation.transpose() * Vector3::from(x)
+            })
+            .collect()
+    };
+    let zeta = options.stiffness.zeta;
+    let fit = |lead: f64| -> f64 {
+        let (mut dd, mut vv, mut ff) = (Vec::new(), Vec::new(), Vec::new());
+        for d in &demos {
+            for (k, x_r) in plan_at(d, lead).iter().enumerate() {
+                dd.extend((x_r - d.x[k]).iter());
+                vv.extend(d.xd[k].iter());
+                ff.extend(d.f_teacher[k].iter());
+            }
+        }
+        let k = isotropic_stiffness(&dd, &vv, &ff, zeta);
+        dd.iter()
+            .zip(&vv)
+            .zip(&ff)
+            .map(|((d, v), f)| (k * d - zeta * k.sqrt() * v - f).powi(2))
+            .sum()
+    };
+    let lead_s = (0..=50)
+        .map(|i| i as f64 * 0.02)
+        .min_by(|a, b| fit(*a).total_cmp(&fit(*b)))
+        .unwrap_or(0.0);
+    let mut motion_error = 0.0;
+    let mut samples = 0usize;
+    let stiffness_demos: Vec<Demonstration> = demos
+        .iter()
+        .map(|d| {
+            let at_zero = plan_at(d, 0.0);
+            motion_error += at_zero
+                .iter()
+                .zip(&d.x)
+                .map(|(p, x)| (p - x).norm())
+                .sum::<f64>();
+            samples += d.x.len();
+            let dv = |v: &Vector3<f64>| DVector::from_column_slice(v.as_slice());
+            Demonstration {
+                x: d.x.iter().map(dv).collect(),
+                xd: d.xd.iter().map(dv).collect(),
+                xdd: d
+                    .f_teacher
+                    .iter()
+                    .zip(&d.f_e)
+                    .map(|(t, e)| dv(&(t + e)))
+                    .collect(),
+                f_e: d.f_e.iter().map(dv).collect(),
+                x_r: plan_at(d, lead_s).iter().map(dv).collect(),
+            }
+        })
+        .collect();
+    let started = Instant::now();
+    let (stiffness, stiffness_report) =
+        train_encoder_decoder(&stiffness_demos, &options.stiffness)?;
+    progress(
+        "stiffness",
+        options.stiffness.steps,
+        stiffness_report.final_loss,
+    );
+    let stiffness_seconds = started.elapsed().as_secs_f64();
+
+    // Errors and stiffness range on the training data, with the real-time evaluator.
+    let realtime = RealtimeStiffness3::from_net(&stiffness)?;
+    let (mut err2, mut var) = (0.0, 0.0);
+    let mut mean_f = Vector3::zeros();
+    for d in &stiffness_demos {
+        for k in 0..d.len() {
+            mean_f += Vector3::from_column_slice(d.control_force(k).as_slice());
+        }
+    }
+    mean_f /= samples as f64;
+    let (mut k_sum, mut k_min, mut k_max) = (0.0, f64::INFINITY, 0.0f64);
+    let mut eig_min = f64::INFINITY;
+    let mut xd_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+    let mut f_e_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+    let widen = |b: &mut [[f64; 3]; 2], v: &DVector<f64>| {
+        for i in 0..3 {
+            b[0][i] = b[0][i].min(v[i]);
+            b[1][i] = b[1][i].max(v[i]);
+        }
+    };
+    for d in &stiffness_demos {
+        for k in 0..d.len() {
+            let v = |a: &DVector<f64>| Vector3::from_column_slice(a.as_slice());
+            let (f, stiff) =
+                realtime.control_force(&v(&d.x[k]), &v(&d.xd[k]), &v(&d.f_e[k]), &v(&d.x_r[k]));
+            let target = v(&d.control_force(k));
+            err2 += (f - target).norm_squared();
+            var += (target - mean_f).norm_squared();
+            let eig = stiff.symmetric_eigenvalues();
+            let top = eig.max();
+            eig_min = eig_min.min(eig.min());
+            widen(&mut xd_box, &d.xd[k]);
+            widen(&mut f_e_box, &d.f_e[k]);
+            k_sum += top;
+            k_min = k_min.min(top);
+            k_max = k_max.max(top);
+        }
+    }
+    for b in [&mut xd_box, &mut f_e_box] {
+        for i in 0..3 {
+            let margin = 0.2 * (b[1][i] - b[0][i]);
+            b[0][i] -= margin;
+            b[1][i] += margin;
+        }
+    }
+    let teacher: Vec<Vector3<f64>> = demos.iter().flat_map(|d| d.f_teacher.clone()).collect();
+    let force_limit_n = force_limit_from_demonstrations(&teacher, 0.99, 1.5)
+        .map_err(|e| SkillError::BadRecording {
+            name: names.join(","),
+            reason: e.to_string(),
+        })?
+        .max(10.0);
+    let duration_s = demos.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / demos.len() as f64;
+    let report = SkillReport {
+        demos: demos.len(),
+        samples,
+        motion_seconds: motion_report.seconds,
+        motion_final_loss: motion_report.final_loss,
+        motion_mean_error_m: motion_error / samples as f64,
+        lead_s,
+        stiffness_seconds,
+        stiffness_nmse: err2 / var.max(1e-12),
+        stiffness_mean_n_per_m: k_sum / samples as f64,
+        stiffness_min_n_per_m: k_min,
+        stiffness_max_n_per_m: k_max,
+    };
+    let meta = SkillMeta {
+        format_version: SKILL_FORMAT_VERSION,
+        recordings: names,
+        lead_s,
+        duration_s,
+        onset_s: demos.iter().map(|d| d.onset_s).sum::<f64>() / demos.len() as f64,
+        model_rotation: [
+            [rotation[(0, 0)], rotation[(0, 1)], rotation[(0, 2)]],
+            [rotation[(1, 0)], rotation[(1, 1)], rotation[(1, 2)]],
+            [rotation[(2, 0)], rotation[(2, 1)], rotation[(2, 2)]],
+        ],
+        force_limit_n,
+        stiffness_range_n_per_m: [0.5 * eig_min, 1.5 * k_max],
+        xd_box,
+        f_e_box,
+        scene: recordings[0].sidecar.scene.clone(),
+        training: serde_json::to_value(&report).unwrap_or_default(),
+    };
+    Ok((
+        Skill {
+            motion,
+            stiffness,
+            meta,
+        },
+        report,
+    ))
+}
+
+/// A planning problem in the robot base frame (m).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PlanRequest {
+    pub start: Vector3<f64>,
+    pub goal: Vector3<f64>,
+    pub via_points: Vec<Vector3<f64>>,
+    /// Safety spheres `(centre, radius)` to avoid (empty for `learned`).
+    pub obstacles: Vec<(Vector3<f64>, f64)>,
+}
+
+impl PlanRequest {
+    /// The scene's via points and goal from `start`; obstacles (their safety spheres)
+    /// only when `avoid`.
+    pub fn from_scene(scene: &TaskScene, start: Vector3<f64>, avoid: bool) -> Self {
+        Self {
+            start,
+            goal: Vector3::from(scene.goal_m),
+            via_points: scene
+                .via_points_m
+                .iter()
+                .map(|v| Vector3::from(*v))
+                .collect(),
+            obstacles: if avoid {
+                scene
+                    .obstacles
+                    .iter()
+                    .map(|o| (Vector3::from(o.center_m), o.safety_radius_m))
+                    .collect()
+            } else {
+                Vec::new()
+            },
+        }
+    }
+}
+
+impl Skill {
+    /// Saves `skill.json`, `stiffness.json` and the motion model in `motion/` into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<(), SkillError> {
+        let file_err = |path: &Path, e: &dyn std::fmt::Display| SkillError::File {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        };
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, &e))?;
+        self.motion.save(&dir.join("motion"))?;
+        save_net(&self.stiffness, &dir.join("stiffness.json"))?;
+        let path = dir.join("skill.json");
+        let text = serde_json::to_string_pretty(&self.meta).map_err(|e| file_err(&path, &e))?;
+        crate::fsutil::write_atomic(&path, text.as_bytes()).map_err(|e| file_err(&path, &e))?;
+        Ok(())
+    }
+
+    /// Loads what [`Skill::save`] wrote; errors name the file, line and field.
+    pub fn load(dir: &Path) -> Result<Self, SkillError> {
+        let path = dir.join("skill.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| SkillError::File {
+            path: path.clone(),
+            reason: format!("cannot read the skill ({e})"),
+        })?;
+        let meta: SkillMeta = serde_json::from_str(&text).map_err(|e| SkillError::File {
+            path: path.clone(),
+            reason: format!("line {}, column {}: {e}", e.line(), e.column()),
+        })?;
+        if meta.format_version != SKILL_FORMAT_VERSION {
+            return Err(SkillError::File {
+                path,
+                reason: format!(
+                    "format_version {} , this build reads {SKILL_FORMAT_VERSION}",
+                    meta.format_version
+                ),
+            });
+        }
+        let motion = MotionModel::load(&dir.join("motion"))?;
+        if motion.dim() != 3 {
+            return Err(SkillError::File {
+                path: dir.join("motion"),
+                reason: format!("a {}-D motion model, a skill needs 3-D", motion.dim()),
+            });
+        }
+        let stiffness = load_net(&dir.join("stiffness.json"))?;
+        RealtimeStiffness3::from_net(&stiffness)?;
+        Ok(Self {
+            motion,
+            stiffness,
+            meta,
+        })
+    }
+
+    /// The planned reference for `request`: the rollout (with via points and obstacles)
+    /// over three demonstration durations plus the lead, sampled every 10 ms, in the base
+    /// frame. Obstacles: see [`Skill::wrap_points`].
+    pub fn plan(&self, request: &PlanRequest) -> Result<ModulatedMotion, SkillError> {
+        let mut vias: Vec<(f64, Vector3<f64>)> = Vec::new();
+        let mut plan = self.plan_through(request, &request.via_points)?;
+        if request.obstacles.is_empty() {
+            return Ok(plan);
+        }
+        let mut margin = WRAP_MARGIN;
+        let mut outcomes = Vec::new();
+        for attempt in 0..=WRAP_REFINEMENTS {
+            let nominal = if attempt == 0 {
+                plan.clone()
+            } else {
+                self.plan_through(request, &request.via_points)?
+            };
+            vias.clear();
+            outcomes.clear();
+            for (centre, radius) in &request.obstacles {
+                let wrap = wrap_points(&nominal, centre, radius * (1.0 + margin));
+                outcomes.push((
+                    *centre,
+                    *radius,
+                    wrap.iter().map(|(_, p)| *p).collect::<Vec<_>>(),
+                ));
+                vias.extend(wrap);
+            }
+            // The scene's via points keep their place in time along the nominal motion.
+            for v in &request.via_points {
+                vias.push((closest_time(&nominal, v), *v));
+            }
+            vias.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let points: Vec<Vector3<f64>> = vias.iter().map(|(_, p)| *p).collect();
+            plan = self.plan_through(request, &points)?;
+            let clear = request
+                .obstacles
+                .iter()
+                .all(|(c, r)| clearance(&plan, c, *r) >= 0.0);
+            if clear {
+                break;
+            }
+            margin *= 2.0;
+        }
+        plan.obstacles = outcomes
+            .into_iter()
+            .map(|(c, r, wrap)| ObstacleOutcome {
+                obstacle: Obstacle {
+                    center: c.as_slice().to_vec(),
+                    radius: r,
+                },
+                clearance: clearance(&plan, &c, r),
+                modulated: !wrap.is_empty(),
+                wrap_points: wrap.iter().map(|p| p.as_slice().to_vec()).collect(),
+            })
+            .collect();
+        plan.min_clearance = plan
+            .obstacles
+            .iter()
+            .map(|o| o.clearance)
+            .min_by(f64::total_cmp);
+        if plan.min_clearance.is_some_and(|c| c < 0.0) {
+            plan.warnings
+                .push("the plan still enters a safety sphere after the wrap refinements".into());
+        }
+        Ok(plan)
+    }
+
+    /// The rollout from `request.start` to `request.goal` through `via_points` (eq. 11-13,
+    /// `Passing` switching), in the base frame.
+    fn plan_through(
+        &self,
+        request: &PlanRequest,
+        via_points: &[Vector3<f64>],
+    ) -> Result<ModulatedMotion, SkillError> {
+        let r = self.rotation();
+        let into = |v: &Vector3<f64>| (r * v).as_slice().to_vec();
+        let goal = into(&request.goal);
+        let shifted = GoalShift::new(&self.motion, &goal)?;
+        let samples =
+            ((3.0 * self.meta.duration_s + self.meta.lead_s) / PLAN_DT_S).ceil() as usize + 2;
+        let via: Vec<Vec<f64>> = via_points.iter().map(into).collect();
+        let start = into(&request.start);
+        let mut plan = modulate(
+            &shifted,
+            &ModulationRequest {
+                start: &start,
+                via_points: &via,
+                obstacles: &[],
+                region: None,
+                options: ModulationOptions {
+                    rollout: RolloutOptions {
+                        dt_s: PLAN_DT_S,
+                        samples,
+                    },
+                    region_policy: RegionPolicy::Warn,
+                    ..ModulationOptions::default()
+                },
+            },
+        )?;
+        // Back into the base frame (distances are unchanged).
+        let back = |p: &mut [f64]| {
+            let q = r.transpose() * Vector3::new(p[0], p[1], p[2]);
+            p.copy_from_slice(q.as_slice());
+        };
+        for p in plan.trajectory.x.chunks_exact_mut(3) {
+            back(p);
+        }
+        for v in &mut plan.via {
+            back(&mut v.point);
+        }
+        Ok(plan)
+    }
+
+    /// The rotation from the base frame into the motion model's frame.
+    pub fn rotation(&self) -> Matrix3<f64> {
+        let m = &self.meta.model_rotation;
+        Matrix3::new(
+            m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+        )
+    }
+
+    /// The controller's learning parts for a scene: a [`PlannedReference`] (re-planned
+    /// from wherever the arm is when the controller starts) and the encoder-decoder.
+    pub fn parts(
+        self: &Arc<Self>,
+        scene: &TaskScene,
+        avoid: bool,
+    ) -> Result<LearnedParts, SkillError> {
+        let v = |a: [f64; 3]| Vector3::from(a);
+        let policy = BoundedPolicy {
+            inner: RealtimeStiffness3::from_net(&self.stiffness)?,
+            min_n_per_m: self.meta.stiffness_range_n_per_m[0],
+            max_n_per_m: self.meta.stiffness_range_n_per_m[1],
+            xd_box: (v(self.meta.xd_box[0]), v(self.meta.xd_box[1])),
+            f_e_box: (v(self.meta.f_e_box[0]), v(self.meta.f_e_box[1])),
+            damping_factor: self.stiffness.zeta,
+        };
+        Ok(LearnedParts {
+            reference: Box::new(PlannedReference::new(self.clone(), scene.clone(), avoid)),
+            policy: Box::new(policy),
+            modulation: None,
+            max_force_n: Some(self.meta.force_limit_n),
+        })
+    }
+}
+
+/// The learned reference: on reset, the skill's plan from the end effector through the
+/// scene; each tick, the plan at `time since reset - onset_s + lead_s` (held at its start
+/// before), linearly interpolated (allocation-free between resets).
+pub struct PlannedReference {
+    skill: Arc<Skill>,
+    scene: TaskScene,
+    avoid: bool,
+    points: Vec<Vector3<f64>>,
+    elapsed_s: f64,
+    /// The last planning error, if the plan failed (the reference then holds still).
+    pub last_error: Option<String>,
+}
+
+impl PlannedReference {
+    pub fn new(skill: Arc<Skill>, scene: TaskScene, avoid: bool) -> Self {
+        Self {
+            skill,
+            scene,
+            avoid,
+            points: Vec::new(),
+            elapsed_s: 0.0,
+            last_error: None,
+        }
+    }
+
+    /// The planned points (base frame, m, every 10 ms).
+    pub fn points(&self) -> &[Vector3<f64>] {
+        &self.points
+    }
+
+    fn at(&self, t_s: f64) -> Vector3<f64> {
+        let u = (t_s / PLAN_DT_S).max(0.0);
+        let k = u.floor() as usize;
+        match (self.points.get(k), self.points.get(k + 1)) {
+            (Some(a), Some(b)) => a + (b - a) * (u - k as f64),
+            (Some(a), None) => *a,
+            _ => self.points.last().copied().unwrap_or_else(Vector3::zeros),
+        }
+    }
+}
+
+impl ReferenceSource for PlannedReference {
+    fn reset(&mut self, x0: &Vector3<f64>) {
+        self.elapsed_s = 0.0;
+        let request = PlanRequest::from_scene(&self.scene, *x0, self.avoid);
+        match self.skill.plan(&request) {
+            Ok(plan) => {
+                self.points = plan
+                    .trajectory
+                    .points()
+                    .iter()
+                    .map(|p| Vector3::new(p[0], p[1], p[2]))
+                    .collect();
+                self.last_error = None;
+            }
+            Err(e) => {
+                self.points = vec![*x0];
+                self.last_error = Some(e.to_string());
+            }
+        }
+    }
+
+    fn next_reference(&mut self, _x: &Vector3<f64>, _time_s: f64, dt_s: f64) -> Vector3<f64> {
+        self.elapsed_s += dt_s;
+        self.at(self.elapsed_s - self.skill.meta.onset_s + self.skill.meta.lead_s)
+    }
+}
