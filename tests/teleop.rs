@@ -719,7 +719,8 @@ fn a_scene_saved_as_json_loads_back_and_bad_files_name_the_problem() {
 
 #[test]
 fn the_virtual_human_walks_the_scene_from_start_to_goal_at_its_speed() {
-    let scene = transport_scene();
+    let mut scene = transport_scene();
+    scene.obstacles.clear();
     let speed = 0.15;
     let human = VirtualHuman::default().along_scene(&scene, speed, 1.0, HumanChannel::Teacher);
     let start = impedance_lfd::app::state::world_from_base(scene.start_m);
@@ -729,13 +730,14 @@ fn the_virtual_human_walks_the_scene_from_start_to_goal_at_its_speed() {
     assert_close(human.desired_position(0.5).unwrap(), start, 1e-6, "holding");
     assert_close(human.desired_position(1.0).unwrap(), start, 1e-6, "leaving");
     // The minimum-jerk move is symmetric: half way in time is half way in space.
+    // (The path is sampled every 20 ms and interpolated linearly in between.)
     let middle = human.desired_position(1.0 + travel / 2.0).unwrap();
-    assert_close(middle, (start + goal) / 2.0, 1e-5, "middle");
+    assert_close(middle, (start + goal) / 2.0, 1e-4, "middle");
     let quarter = human.desired_position(1.0 + travel / 4.0).unwrap();
     assert_close(
         quarter,
         minimum_jerk_reference(start, goal, 0.25),
-        1e-5,
+        1e-4,
         "quarter",
     );
     assert_close(
@@ -745,6 +747,36 @@ fn the_virtual_human_walks_the_scene_from_start_to_goal_at_its_speed() {
         "arrived",
     );
     assert_close(human.desired_position(100.0).unwrap(), goal, 1e-6, "stays");
+}
+
+/// With the obstacle in the way, the scripted person walks around its safety sphere, on
+/// the side where the straight line passes it, and still arrives at the goal.
+#[test]
+fn the_virtual_human_walks_around_the_obstacle() {
+    let scene = transport_scene();
+    let o = &scene.obstacles[0];
+    let centre = impedance_lfd::app::state::world_from_base(o.center_m);
+    let human = VirtualHuman::default().along_scene(&scene, 0.15, 0.0, HumanChannel::Partner);
+    let closest = human
+        .path
+        .iter()
+        .map(|w| w.position.distance(centre))
+        .fold(f32::INFINITY, f32::min);
+    assert!(
+        closest >= o.safety_radius_m as f32,
+        "passes {closest} m from the centre, safety radius {}",
+        o.safety_radius_m
+    );
+    // The straight line runs at base x = 0.45, the centre at 0.47: the detour is on the
+    // robot's side (smaller base x = world x).
+    let min_x = human
+        .path
+        .iter()
+        .map(|w| w.position.x)
+        .fold(f32::INFINITY, f32::min);
+    assert!(min_x < 0.45 - 0.02, "detour reaches world x {min_x}");
+    let goal = impedance_lfd::app::state::world_from_base(scene.goal_m);
+    assert_close(human.path.last().unwrap().position, goal, 1e-6, "arrives");
 }
 
 /// The drawn stiffness ellipsoid's axes are the eigenvectors of `K` (base frame) mapped to

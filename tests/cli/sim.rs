@@ -91,3 +91,140 @@ fn bad_scenarios_fail_with_the_file_line_and_field() {
     let stderr = run_failing(&["sim", "--headless", "--mode", "hover"]);
     assert!(stderr.contains("--mode"), "{stderr}");
 }
+
+/// The paper's comparison with the shipped skill: every mode carries the object to the
+/// goal, `learned-avoid` never enters the (physical) obstacle or its safety sphere by
+/// more than the contact, and the partner's effort falls from zero-gravity to learned to
+/// learned-avoid. The virtual human walks the same path in every mode (around the
+/// obstacle); only the robot differs.
+#[test]
+fn transport_with_the_shipped_skill_orders_the_efforts_like_the_paper() {
+    let out = scratch_dir("cli-sim-compare").unwrap();
+    let v = run_json(&[
+        "sim",
+        "--headless",
+        "--scenario",
+        "transport",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    let runs = v["runs"].as_array().unwrap();
+    let get = |mode: &str| {
+        runs.iter()
+            .find(|r| r["mode"] == mode)
+            .unwrap_or_else(|| panic!("no {mode} run: {v}"))
+    };
+    let effort = |mode: &str| get(mode)["effort_ns"].as_f64().unwrap();
+    for mode in ["zero-gravity", "learned", "learned-avoid"] {
+        let r = get(mode);
+        let d = r["final_goal_distance_m"].as_f64().unwrap();
+        assert!(d < 0.01, "{mode} ends {d} m from the goal");
+        assert!(
+            r["min_obstacle_clearance_m"].as_f64().unwrap() > 0.0,
+            "{mode} touched the obstacle: {r}"
+        );
+        if mode != "zero-gravity" {
+            let parts = r["learned_parts"].as_str().unwrap();
+            assert!(parts.starts_with("skill "), "{mode} ran {parts}");
+            assert_eq!(r["limiter_clips"].as_u64(), Some(0), "{r}");
+        }
+    }
+    let (zg, learned, avoid) = (
+        effort("zero-gravity"),
+        effort("learned"),
+        effort("learned-avoid"),
+    );
+    assert!(
+        zg > learned && learned > avoid,
+        "efforts zero-gravity {zg}, learned {learned}, learned-avoid {avoid}"
+    );
+}
+
+/// Determinism: the same scenario twice gives byte-identical recordings.
+#[test]
+fn the_same_scenario_twice_gives_identical_recordings() {
+    let mut texts = Vec::new();
+    for _ in 0..2 {
+        let out = scratch_dir("cli-sim-determinism").unwrap();
+        let v = run_json(&[
+            "sim",
+            "--headless",
+            "--mode",
+            "learned-avoid",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
+        let path = v["runs"][0]["recording"].as_str().unwrap().to_owned();
+        texts.push(std::fs::read(path).unwrap());
+    }
+    assert!(texts[0].len() > 10_000);
+    assert!(texts[0] == texts[1], "the two recordings differ");
+}
+
+/// `demos generate` then `train --demos` then `plan`: a skill trained from scratch on
+/// three scripted demonstrations (short training) plans a reference from the start to
+/// the goal, and with `--avoid` one that keeps out of the safety sphere.
+#[test]
+fn demos_train_and_plan_round_trip() {
+    let demos = scratch_dir("cli-demos").unwrap();
+    let v = run_json(&[
+        "demos",
+        "generate",
+        "--out",
+        demos.to_str().unwrap(),
+        "--count",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(v["demos"].as_array().unwrap().len(), 3);
+    let skill = scratch_dir("cli-skill").unwrap();
+    let t = run_json(&[
+        "train",
+        "--demos",
+        demos.to_str().unwrap(),
+        "--out",
+        skill.to_str().unwrap(),
+        "--motion-steps",
+        "300",
+        "--stiffness-steps",
+        "300",
+        "--json",
+    ]);
+    assert_eq!(t["report"]["demos"], 3);
+    assert!(t["force_limit_n"].as_f64().unwrap() > 0.0);
+    for avoid in [false, true] {
+        let mut args = vec!["plan", "--skill", skill.to_str().unwrap(), "--json"];
+        if avoid {
+            args.push("--avoid");
+        }
+        let p = run_json(&args);
+        let points = p["points"].as_array().unwrap();
+        assert!(points.len() > 100);
+        let start: Vec<f64> = points[0]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!((start[1] + 0.3).abs() < 1e-6, "starts at {start:?}");
+        assert!(p["final_goal_distance_m"].as_f64().unwrap() < 0.01, "{p}");
+        if avoid {
+            assert!(p["min_clearance_m"].as_f64().unwrap() >= 0.0, "{p}");
+            assert_eq!(p["tangent_points"].as_array().unwrap().len(), 5);
+        }
+    }
+    // Bad input: an empty directory and a missing skill are clear errors.
+    let empty = scratch_dir("cli-empty").unwrap();
+    let err = run_failing(&[
+        "train",
+        "--demos",
+        empty.to_str().unwrap(),
+        "--out",
+        skill.to_str().unwrap(),
+    ]);
+    assert!(err.contains("no recordings"), "{err}");
+    let err = run_failing(&["plan", "--skill", empty.to_str().unwrap()]);
+    assert!(err.contains("skill.json"), "{err}");
+}

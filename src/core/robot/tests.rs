@@ -570,6 +570,7 @@ fn learned(
             2.0,
         )),
         modulation: avoid.map(|m| Box::new(m) as Box<dyn ReferenceModulation>),
+        max_force_n: None,
     };
     let kind = if avoid.is_some() {
         ControllerKind::LearnedAvoid
