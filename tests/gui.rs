@@ -94,3 +94,49 @@ fn the_window_renders_the_scene_into_a_screenshot() {
         distinct.len()
     );
 }
+
+/// The learned mode as a new user first sees it: the shipped skill's planned reference
+/// (teal) bends around the obstacle (purple sphere), the virtual human pushes, and the
+/// panel shows the readouts.
+#[test]
+fn the_learned_mode_draws_its_plan_around_the_obstacle() {
+    if !display_or_skip("the_learned_mode_draws_its_plan_around_the_obstacle") {
+        return;
+    }
+    let dir = fsutil::scratch_dir("gui-learned").unwrap();
+    let path = dir.join("learned-avoid.png");
+    let (ok, stderr) = run_with_timeout(
+        &[
+            "--mode",
+            "learned-avoid",
+            "--virtual-human",
+            "--screenshot",
+            path.to_str().unwrap(),
+            "--frames",
+            "20",
+        ],
+        Duration::from_secs(180),
+    );
+    assert!(ok, "the app failed: {stderr}");
+    assert!(
+        !stderr.contains("skill:"),
+        "the shipped skill did not load: {stderr}"
+    );
+    let (_, _, pixels) = plot::read_png_rgb(&path).expect("a PNG was written");
+    // The planned reference, drawn in the plan colour sRGB (0.0, 0.8, 0.8), which
+    // nothing else uses.
+    let plan = pixels
+        .chunks_exact(3)
+        .filter(|p| p[0] < 60 && p[1] > 160 && p[2] > 160)
+        .count();
+    assert!(plan > 150, "only {plan} plan-coloured pixels");
+    // The obstacle sphere: purple, red and blue well above green.
+    let obstacle = pixels
+        .chunks_exact(3)
+        .filter(|p| p[0] as i32 - p[1] as i32 > 40 && p[2] as i32 - p[1] as i32 > 40)
+        .count();
+    assert!(obstacle > 300, "only {obstacle} obstacle-coloured pixels");
+    // The panel: the dark egui window covers a good part of the left side.
+    let dark = share_near(&pixels, [27, 27, 27], 12);
+    assert!(dark > 0.05, "panel colour covers {dark:.3} of the image");
+}

@@ -125,6 +125,40 @@ pub struct ScreenshotRequest {
 pub struct WindowOptions {
     /// Render N frames, save a PNG and exit.
     pub screenshot: Option<ScreenshotRequest>,
+    /// Start in this controller mode instead of zero-gravity.
+    pub mode: Option<impedance_lfd_core::robot::ControllerKind>,
+    /// Start the virtual human (partner channel) along the scene.
+    pub virtual_human: bool,
+}
+
+/// What the window starts with, applied once after start-up.
+#[derive(Resource, Debug, Clone, Default)]
+struct InitialSetup {
+    mode: Option<impedance_lfd_core::robot::ControllerKind>,
+    virtual_human: bool,
+}
+
+/// The window starts with the arm at rest at the scene's start (when it can reach it),
+/// the chosen mode and, if asked, the virtual human.
+fn apply_initial_setup(
+    setup: Res<InitialSetup>,
+    layout: Res<state::SceneLayout>,
+    mut arm: ResMut<robot::RobotArm>,
+    mut end_effector: ResMut<state::EndEffectorState>,
+    mut mode: ResMut<state::ControlMode>,
+    mut human: ResMut<human::VirtualHuman>,
+) {
+    if robot::place_arm_at_start(&mut arm, &layout.scene) {
+        // The sources of the first physics step read where the tip is now.
+        end_effector.position = arm.tip_world();
+        end_effector.velocity = Vec3::ZERO;
+    }
+    if let Some(kind) = setup.mode {
+        mode.0 = kind;
+    }
+    if setup.virtual_human && !human.active {
+        human::toggle_virtual_human_along(&mut human, &layout.scene, state::HumanChannel::Partner);
+    }
 }
 
 /// Builds the windowed app: Bevy's default plugins (as far as our features enable them),
@@ -140,7 +174,12 @@ pub fn windowed_app(options: WindowOptions) -> App {
         ..default()
     }))
     .insert_resource(ClearColor(Color::srgb(0.80, 0.85, 0.90)))
-    .add_plugins((plugin, camera::plugin, ui::plugin));
+    .add_plugins((plugin, camera::plugin, ui::plugin))
+    .insert_resource(InitialSetup {
+        mode: options.mode,
+        virtual_human: options.virtual_human,
+    })
+    .add_systems(PostStartup, apply_initial_setup);
     if let Some(request) = options.screenshot {
         app.insert_resource(screenshot::PendingScreenshot::new(request))
             .add_plugins(screenshot::plugin);

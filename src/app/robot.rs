@@ -328,6 +328,19 @@ impl RobotArm {
     }
 }
 
+/// Puts the arm at rest with its tip at the scene's start (position IK from the ready
+/// pose, orientation kept); warns and leaves it where it is if the start is out of reach.
+pub fn place_arm_at_start(arm: &mut RobotArm, scene: &TaskScene) -> bool {
+    let start = Vector3::from(scene.start_m);
+    let placed = crate::core_lib::robot::position_ik(&arm.sim.chain, &start, &PANDA_READY, 1e-5)
+        .map_err(|e| e.to_string())
+        .and_then(|q| arm.place_at(&q));
+    if let Err(e) = &placed {
+        warn!("robot: cannot start at the scene's start: {e}");
+    }
+    placed.is_ok()
+}
+
 /// A moving body of the arm (`body` = index of its joint + 1) or the fixed base (0).
 #[derive(Component, Debug, Clone, Copy)]
 pub struct ArmLink {

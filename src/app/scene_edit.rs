@@ -476,7 +476,7 @@ pub mod palette {
     pub const SAFETY: Color = Color::srgba(0.85, 0.35, 0.9, 0.6);
     pub const HOVER: Color = Color::srgb(1.0, 0.9, 0.1);
     /// The learned reference and its tangent points.
-    pub const PLAN: Color = Color::srgb(1.0, 0.55, 0.0);
+    pub const PLAN: Color = Color::srgb(0.0, 0.8, 0.8);
 }
 
 fn draw_scene(mut gizmos: Gizmos, layout: Res<SceneLayout>, editor: Res<SceneEditor>) {

@@ -15,6 +15,7 @@ use nalgebra::Matrix3;
 use super::human::{KeyboardForce, VirtualHuman, toggle_virtual_human_along};
 use super::recording::{Recorder, RecordingSystems, Replay, toggle_recording, toggle_replay};
 use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
+use super::skill::{ActiveSkill, PlannedPath, SkillTraining, start_training};
 use super::state::{
     ControlMode, EndEffectorState, HumanChannel, HumanEffort, HumanIntent, JointState,
     LimiterStatus, SceneLayout, UiCapture, world_vector_from_base,
@@ -184,6 +185,7 @@ fn panel(
     effort: Res<HumanEffort>,
     limiter: Res<LimiterStatus>,
     traces: Res<LiveTraces>,
+    (skill, mut training, planned): (Res<ActiveSkill>, ResMut<SkillTraining>, Res<PlannedPath>),
 ) -> Result {
     let ctx = contexts.ctx_mut()?;
     let height = (ctx.content_rect().height() - 24.0).max(200.0);
@@ -201,6 +203,52 @@ fn panel(
                         ui.selectable_value(&mut mode.0, kind, kind.name());
                     }
                 });
+
+            match (&skill.skill, &skill.source) {
+                (Some(s), Some(source)) => ui.label(format!(
+                    "skill: {} ({} demos, lead {:.2} s, limit {:.0} N)",
+                    source.file_name().map_or_else(
+                        || source.display().to_string(),
+                        |n| n.to_string_lossy().into_owned()
+                    ),
+                    s.meta.recordings.len(),
+                    s.meta.lead_s,
+                    s.meta.force_limit_n
+                )),
+                _ => ui.label("skill: stand-ins (no trained skill loaded)"),
+            };
+            if let Some(error) = &skill.error {
+                ui.small(format!("skill error: {error}"));
+            }
+            if let Some(c) = planned.min_clearance_m {
+                ui.small(format!(
+                    "planned reference: {} points, clearance {:.3} m",
+                    planned.points.len(),
+                    c
+                ));
+            }
+            let progress = training
+                .progress
+                .as_ref()
+                .and_then(|p| p.lock().ok().map(|p| p.clone()));
+            match progress {
+                Some(p) if p.finished.is_none() => {
+                    ui.label(format!(
+                        "training: {} step {} loss {:.3e}",
+                        p.stage, p.step, p.loss
+                    ));
+                }
+                progress => {
+                    if ui.button("train on the recordings (T)").clicked() {
+                        start_training(&mut training, super::recording::default_demos_dir());
+                    }
+                    match progress.and_then(|p| p.finished) {
+                        Some(Ok(dir)) => ui.small(format!("trained: {}", dir.display())),
+                        Some(Err(e)) => ui.small(format!("training failed: {e}")),
+                        None => ui.small(""),
+                    };
+                }
+            }
 
             ui.separator();
             ui.heading("Readouts");

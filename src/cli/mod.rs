@@ -36,6 +36,12 @@ pub struct WindowArgs {
     /// Frames to render before the screenshot.
     #[arg(long, default_value_t = 30, requires = "screenshot")]
     pub frames: u32,
+    /// Start in this mode: zero-gravity, fixed, learned or learned-avoid.
+    #[arg(long)]
+    pub mode: Option<String>,
+    /// Start the virtual human pushing the object along the scene (as H does).
+    #[arg(long)]
+    pub virtual_human: bool,
 }
 
 #[derive(Debug, Subcommand)]

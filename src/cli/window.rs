@@ -4,7 +4,15 @@
 use super::WindowArgs;
 
 pub fn open(args: &WindowArgs) -> anyhow::Result<()> {
+    let mode = args
+        .mode
+        .as_deref()
+        .map(str::parse)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--mode: {e}"))?;
     let options = impedance_lfd::app::WindowOptions {
+        mode,
+        virtual_human: args.virtual_human,
         screenshot: args
             .screenshot
             .clone()
