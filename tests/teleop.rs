@@ -814,3 +814,85 @@ fn the_stiffness_ellipsoid_axes_are_the_principal_directions_in_the_world() {
     // The stiffest direction is base z, the world's up.
     assert!(axes[2].1.y.abs() > 0.999);
 }
+
+/// Scene edits re-plan: in `learned-avoid` the shipped skill's reference from the start
+/// wraps the obstacle (tangent points, positive clearance); moving the obstacle onto the
+/// path elsewhere re-plans around it, removing it gives the plain learned motion; the
+/// controller is re-planned for each revision, and each obstacle is a fixed collider.
+#[test]
+fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
+    use impedance_lfd::app::robot::RobotArm;
+    use impedance_lfd::app::scene_edit::ObstacleBody;
+    use impedance_lfd::app::skill::{ActiveSkill, PlannedPath};
+    use impedance_lfd::app::state::ControlMode;
+    use impedance_lfd::core_lib::robot::ControllerKind;
+
+    let mut app = headless_app(10);
+    prime_headless(&mut app);
+    assert!(
+        app.world().resource::<ActiveSkill>().skill.is_some(),
+        "the shipped skill loads: {:?}",
+        app.world().resource::<ActiveSkill>().error
+    );
+    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
+    app.update();
+    let planned = app.world().resource::<PlannedPath>().clone();
+    assert!(planned.error.is_none(), "{:?}", planned.error);
+    assert_eq!(planned.tangent_points.len(), 5);
+    assert!(planned.min_clearance_m.unwrap() >= 0.0);
+    let bodies = app
+        .world_mut()
+        .query::<&ObstacleBody>()
+        .iter(app.world())
+        .count();
+    assert_eq!(bodies, 1, "one fixed collider per obstacle");
+    assert_eq!(
+        app.world_mut()
+            .resource_mut::<RobotArm>()
+            .controller()
+            .controller_name(),
+        "learned-avoid"
+    );
+
+    // Move the obstacle 10 cm towards the goal: a new wrap, around the new place.
+    let moved = {
+        let mut layout = app.world_mut().resource_mut::<SceneLayout>();
+        layout.scene.obstacles[0].center_m[1] += 0.1;
+        layout.revision += 1;
+        layout.scene.obstacles[0].center_m
+    };
+    app.update();
+    let replanned = app.world().resource::<PlannedPath>().clone();
+    assert_eq!(replanned.tangent_points.len(), 5);
+    let mean_y = replanned.tangent_points.iter().map(|p| p.y).sum::<f64>()
+        / replanned.tangent_points.len() as f64;
+    assert!(
+        (mean_y - moved[1]).abs() < 0.05,
+        "the wrap is centred at y {mean_y}, the obstacle at {}",
+        moved[1]
+    );
+    for p in &replanned.points {
+        let d = (p - nalgebra::Vector3::from(moved)).norm();
+        assert!(
+            d >= transport_scene().obstacles[0].safety_radius_m - 1e-9,
+            "{p} is {d} m from the centre"
+        );
+    }
+
+    // Without obstacles the reference is the learned motion itself.
+    {
+        let mut layout = app.world_mut().resource_mut::<SceneLayout>();
+        layout.scene.obstacles.clear();
+        layout.revision += 1;
+    }
+    app.update();
+    let free = app.world().resource::<PlannedPath>().clone();
+    assert!(free.tangent_points.is_empty() && free.min_clearance_m.is_none());
+    assert_ne!(free.points, replanned.points);
+    let bodies = app
+        .world_mut()
+        .query::<&ObstacleBody>()
+        .iter(app.world())
+        .count();
+    assert_eq!(bodies, 0);
+}

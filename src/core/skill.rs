@@ -824,3 +824,195 @@ impl ReferenceSource for PlannedReference {
         self.at(self.elapsed_s - self.skill.meta.onset_s + self.skill.meta.lead_s)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recording::{RecordingSample, RecordingSidecar, SceneObstacle};
+
+    const K_TEACHER: f64 = 200.0;
+    const LEAD_S: f64 = 0.3;
+
+    fn minimum_jerk(u: f64) -> (f64, f64) {
+        let u = u.clamp(0.0, 1.0);
+        (
+            u * u * u * (10.0 + u * (-15.0 + 6.0 * u)),
+            30.0 * u * u * (1.0 - u) * (1.0 - u),
+        )
+    }
+
+    /// A straight minimum-jerk reach from `start` to `goal` in `duration` s at 100 Hz,
+    /// held 1 s at each end, with a teacher who is a spring of `K_TEACHER` (critically
+    /// damped for a unit mass) towards the path `LEAD_S` ahead and a partner pushing
+    /// along with a quarter of that.
+    fn recording(name: &str, start: Vector3<f64>, goal: Vector3<f64>, duration: f64) -> Recording {
+        let total = duration + 2.0;
+        let position = |t: f64| start + (goal - start) * minimum_jerk((t - 1.0) / duration).0;
+        let samples: Vec<RecordingSample> = (0..=(total * 100.0) as usize)
+            .map(|k| {
+                let t = k as f64 * 0.01;
+                let x = position(t);
+                let xd = (goal - start) * minimum_jerk((t - 1.0) / duration).1 / duration;
+                let f_teacher =
+                    (position(t + LEAD_S) - x) * K_TEACHER - xd * (2.0 * K_TEACHER.sqrt());
+                RecordingSample {
+                    t_s: t,
+                    x: x.into(),
+                    xd: xd.into(),
+                    f_e: (f_teacher * 0.25).into(),
+                    f_teacher: f_teacher.into(),
+                    ..RecordingSample::default()
+                }
+            })
+            .collect();
+        Recording {
+            sidecar: RecordingSidecar {
+                format_version: 1,
+                name: name.into(),
+                rate_hz: 100.0,
+                joints: 0,
+                mode: "zero-gravity".into(),
+                source: "script".into(),
+                samples: samples.len(),
+                duration_s: total,
+                scene: TaskScene {
+                    start_m: start.into(),
+                    goal_m: goal.into(),
+                    ..TaskScene::default()
+                },
+                columns: Vec::new(),
+            },
+            samples,
+        }
+    }
+
+    fn trained() -> (Skill, SkillReport) {
+        let goal = Vector3::new(0.45, 0.3, 0.2);
+        let recordings: Vec<Recording> = (0..6)
+            .map(|i| {
+                let a = std::f64::consts::TAU * i as f64 / 6.0;
+                let start = Vector3::new(0.45 + 0.03 * a.cos(), -0.3, 0.2 + 0.03 * a.sin());
+                recording(&format!("r{i}"), start, goal, 4.0)
+            })
+            .collect();
+        let mut options = SkillOptions::default();
+        options.stiffness.steps = 600;
+        train_skill(&recordings, &options, |_, _, _| {}).unwrap()
+    }
+
+    /// Trained on recordings made by a known spring teacher, the skill explains the
+    /// teacher's force with a leading reference and a stiffness of the teacher's size,
+    /// plans back to the demonstrated path, and its learned-avoid plan keeps out of a
+    /// safety sphere on the path.
+    #[test]
+    fn a_skill_learned_from_a_spring_teacher_recovers_it_and_plans_around_obstacles() {
+        let (skill, report) = trained();
+        assert_eq!(report.demos, 6);
+        assert!(report.motion_mean_error_m < 0.02, "{report:?}");
+        // The reference leads; its lead also absorbs the difference between the plan's
+        // timing (latent exponential) and the minimum-jerk demonstrations, so it is not
+        // the generating spring's 0.3 s (0.54 s measured).
+        assert!(
+            report.lead_s > 0.1 && report.lead_s < 1.0,
+            "lead {}",
+            report.lead_s
+        );
+        assert!(
+            report.stiffness_mean_n_per_m > 0.3 * K_TEACHER
+                && report.stiffness_mean_n_per_m < 3.0 * K_TEACHER,
+            "{report:?}"
+        );
+        assert!(report.stiffness_nmse < 0.1, "{report:?}");
+        // The diagonal model frame is a rotation.
+        let r = skill.rotation();
+        assert!((r * r.transpose() - Matrix3::identity()).norm() < 1e-9);
+        assert!((r.determinant() - 1.0).abs() < 1e-9);
+
+        let start = Vector3::new(0.45, -0.3, 0.2);
+        let scene = TaskScene {
+            start_m: start.into(),
+            goal_m: [0.45, 0.3, 0.2],
+            obstacles: vec![SceneObstacle {
+                center_m: [0.47, 0.0, 0.2],
+                radius_m: 0.04,
+                safety_radius_m: 0.07,
+            }],
+            via_points_m: Vec::new(),
+        };
+        let nominal = skill
+            .plan(&PlanRequest::from_scene(&scene, start, false))
+            .unwrap();
+        let avoid = skill
+            .plan(&PlanRequest::from_scene(&scene, start, true))
+            .unwrap();
+        let centre = Vector3::new(0.47, 0.0, 0.2);
+        assert!(
+            clearance(&nominal, &centre, 0.07) < 0.0,
+            "the nominal plan crosses"
+        );
+        assert!(
+            avoid.min_clearance.unwrap() >= 0.0,
+            "{:?}",
+            avoid.min_clearance
+        );
+        assert_eq!(avoid.obstacles[0].wrap_points.len(), WRAP_ANGLES_DEG.len());
+        for plan in [&nominal, &avoid] {
+            let end = plan_point(plan, plan.trajectory.len() - 1);
+            assert!(
+                (end - Vector3::new(0.45, 0.3, 0.2)).norm() < 5e-3,
+                "ends at {end}"
+            );
+        }
+    }
+
+    /// The reference holds the plan's start for `onset - lead`, then follows the plan
+    /// `lead - onset` ahead, interpolating between its 10 ms samples.
+    #[test]
+    fn the_planned_reference_follows_the_plan_with_its_lead_and_onset() {
+        let (mut skill, _) = trained();
+        skill.meta.onset_s = 0.5;
+        skill.meta.lead_s = 0.2;
+        let skill = Arc::new(skill);
+        let scene = TaskScene {
+            start_m: [0.45, -0.3, 0.2],
+            goal_m: [0.45, 0.3, 0.2],
+            ..TaskScene::default()
+        };
+        let mut reference = PlannedReference::new(skill.clone(), scene, false);
+        let x0 = Vector3::new(0.45, -0.3, 0.2);
+        reference.reset(&x0);
+        assert!(reference.last_error.is_none());
+        let points = reference.points().to_vec();
+        let mut x_r = Vector3::zeros();
+        for k in 0..1000 {
+            x_r = reference.next_reference(&x0, 0.0, 0.001);
+            let t = (k + 1) as f64 * 0.001;
+            if t < 0.3 - 1e-9 {
+                assert!((x_r - points[0]).norm() < 1e-12, "held at t {t}");
+            }
+        }
+        // At t = 1 s: plan time 0.7 s, i.e. sample 70.
+        assert!((x_r - points[70]).norm() < 1e-9, "{x_r} vs {}", points[70]);
+    }
+
+    #[test]
+    fn loading_names_the_missing_or_bad_file() {
+        let dir = crate::fsutil::scratch_dir("skill-load").unwrap();
+        let err = Skill::load(&dir).unwrap_err().to_string();
+        assert!(err.contains("skill.json"), "{err}");
+        std::fs::write(
+            dir.join("skill.json"),
+            "{\"format_version\": 1,\n \"lead_s\": \"x\"}",
+        )
+        .unwrap();
+        let err = Skill::load(&dir).unwrap_err().to_string();
+        assert!(
+            err.contains("skill.json") && err.contains("line 2"),
+            "{err}"
+        );
+        assert!(matches!(
+            train_skill(&[], &SkillOptions::default(), |_, _, _| {}),
+            Err(SkillError::NoRecordings)
+        ));
+    }
+}
