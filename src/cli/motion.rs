@@ -138,7 +138,7 @@ fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>, String> {
 
 /// Method and model options shared by `train` and `bench`; unset options take the method's
 /// defaults (sdsef: 8 layers x 128 features, length scale 0.8, 1500 steps of 128 samples, lr 1e-3;
-/// sdsef-velocity: 10 x 200, 300 full-batch epochs, lr 1e-4).
+/// sdsef-velocity: 10 x 200, 2000 full-batch epochs, lr 1e-4).
 #[derive(Debug, Clone, Args)]
 pub struct ModelArgs {
     /// sdsef (this project's modified SDS-EF), sdsef-velocity (the original's velocity

@@ -10,20 +10,38 @@
 //! - scaling: one factor for both axes, `x / (2 max |x - goal|)`, so the goal stays at the
 //!   origin (a per-axis min-max would move it);
 //! - `alpha` follows the same rule as the modified model (`e^{-alpha T} = 1e-3`);
-//! - epochs are capped ([`BaselineConfig::epochs`], default 300). A candle epoch (the
-//!   Jacobian carried as two tangents, 10 x 200 features, 1750 samples) costs about 1 s
-//!   here, so one shape takes 280-420 s (measured on the shared 2-core machine) and the
-//!   reference's 5000 epochs would take well over an hour per shape;
-//! - f32 on candle, the Jacobian carried forward as two tangent vectors through the layers
-//!   and inverted in closed form (2-D only).
+//! - epochs capped at 2000 ([`DEFAULT_EPOCHS`]; the reference runs up to 5000). The
+//!   gradient is hand-written ([`VelocityEngine`]: the Jacobian carried forward as two
+//!   tangents through the layers, inverted in closed form, then reverse mode through all
+//!   of it, f64 on two threads, the feature loops vectorised with AVX2 where available):
+//!   30 ms per epoch single-threaded, 20-33 ms on two threads on the 2-core machine while
+//!   a parallel build runs (10 x 200 features, 1750 samples), so 2000 epochs take about
+//!   65 s per shape and the 30-shape bench about 35 min; 5000 epochs would take about
+//!   165 s per shape, 80+ min for the bench, which did not fit the time available. The
+//!   candle autograd graph of the same loss ([`reference::velocity_loss`], about 1 s per
+//!   epoch in f32, [`BaselineGradient::Candle`]) is kept as the reference the tests
+//!   check the analytic gradient against; with it the cap was 300 epochs (280-420 s per
+//!   shape);
+//! - 2-D only (the closed-form 2x2 inverse).
 
 use std::time::Instant;
 
-use candle_core::{DType, Device, Result as CResult, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
-use super::model::{Coupling, Flow, FlowConfig, ModelKind, ModelMeta, MotionModel};
+use super::model::{Flow, FlowConfig, ModelKind, ModelMeta, MotionModel};
 use super::train::{Demos, TrainError, TrainReport};
+
+/// How the baseline's gradient is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BaselineGradient {
+    /// [`VelocityEngine`]: hand-written reverse mode, f64, on [`BaselineConfig::threads`].
+    #[default]
+    Analytic,
+    /// candle autograd through [`reference::velocity_loss`] (f64): the slow reference.
+    Candle,
+}
 
 /// Settings of the velocity baseline; `Default` is the reference's, with the epoch cap.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -34,6 +52,15 @@ pub struct BaselineConfig {
     /// Keep every `stride`-th sample (reference: 4).
     pub stride: usize,
     pub end_ratio: f64,
+    #[serde(default)]
+    pub gradient: BaselineGradient,
+    /// Worker threads of the analytic gradient.
+    #[serde(default = "default_threads")]
+    pub threads: usize,
+}
+
+fn default_threads() -> usize {
+    2
 }
 
 impl Default for BaselineConfig {
@@ -46,107 +73,546 @@ impl Default for BaselineConfig {
                 length_scale: 0.45,
                 seed: 0,
             },
-            epochs: 300,
+            epochs: DEFAULT_EPOCHS,
             lr: 1e-4,
             stride: 4,
             end_ratio: 1e-3,
+            gradient: BaselineGradient::Analytic,
+            threads: default_threads(),
         }
     }
 }
 
-/// Constant feature tensors of one layer.
-struct LayerConsts {
-    freq_t: Tensor,
-    phase: Tensor,
-    gate_t: Tensor,
+/// Epoch cap of [`BaselineConfig::default`] (see the module documentation).
+pub const DEFAULT_EPOCHS: usize = 2000;
+
+/// Per-layer record of one sample's forward pass, for the backward pass (2-D: one `a` and
+/// one `b` coordinate per layer).
+#[derive(Debug, Clone, Copy, Default)]
+struct LayerRec {
+    za: f64,
+    zb: f64,
+    /// `a` and `b` components of the two tangents entering the layer.
+    ua: [f64; 2],
+    ub: [f64; 2],
+    /// `e^s`, `s'`, `s''`, `t'`, `t''` (derivatives with respect to `z^a`).
+    e: f64,
+    sp: f64,
+    spp: f64,
+    tp: f64,
+    tpp: f64,
 }
 
-fn consts(l: &Coupling, dev: &Device) -> CResult<LayerConsts> {
-    let m = l.phase.len();
-    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    Ok(LayerConsts {
-        freq_t: Tensor::from_vec(f32s(&l.freq), (m, l.a_len), dev)?
-            .t()?
-            .contiguous()?,
-        phase: Tensor::from_vec(f32s(&l.phase), (1, m), dev)?,
-        gate_t: Tensor::from_vec(f32s(&l.gate), (m, l.a_len), dev)?
-            .t()?
-            .contiguous()?,
-    })
+/// Scratch of one worker: gradient accumulator and the per-sample tape.
+struct Workspace {
+    grad: Vec<f64>,
+    recs: Vec<LayerRec>,
+    /// Per layer `4 m`: `cos`, `sin * freq`, `sigmoid`, `sigmoid' * gate` of the features.
+    feats: Vec<f64>,
 }
 
-fn join(l: &Coupling, za: Tensor, zb: Tensor) -> CResult<Tensor> {
-    if l.a_off == 0 {
-        Tensor::cat(&[za, zb], 1)
-    } else {
-        Tensor::cat(&[zb, za], 1)
-    }
-}
-
-/// The velocity loss (SmoothL1, mean over samples and axes) on a batch: positions `x` and
-/// velocities `v`, `n x 2`, normalised units.
-fn velocity_loss(
-    flow: &Flow,
-    consts: &[LayerConsts],
-    theta: &Tensor,
-    x: &Tensor,
-    v: &Tensor,
+/// The hand-written velocity loss and its gradient (f64, 2-D): forward tangent propagation
+/// of the Jacobian through the layers, closed-form 2x2 inverse, SmoothL1, then reverse mode
+/// through all of it. The same loss as the candle graph [`reference::velocity_loss`]
+/// (checked in the tests); workspaces are allocated once and reused every epoch.
+pub struct VelocityEngine {
+    /// Positions and velocities, row-major `n x 2`, normalised units.
+    x: Vec<f64>,
+    v: Vec<f64>,
     alpha: f64,
-) -> CResult<Tensor> {
-    let n = x.dim(0)?;
-    let dev = x.device();
-    let c = flow.feature_scale();
-    let one = Tensor::ones((n, 1), DType::F32, dev)?;
-    let zero = Tensor::zeros((n, 1), DType::F32, dev)?;
-    let mut z = x.clone();
-    let mut tangents = [
-        Tensor::cat(&[&one, &zero], 1)?,
-        Tensor::cat(&[&zero, &one], 1)?,
-    ];
-    for (l, k) in flow.layers.iter().zip(consts) {
-        let m = l.phase.len();
-        let (al, bl) = (l.a_len, l.b_len);
-        let ws = theta.narrow(0, l.ws_off, m * bl)?.reshape((m, bl))?;
-        let wt = theta
-            .narrow(0, l.wt_off, m * al * bl)?
-            .reshape((al * m, bl))?;
-        let za = z.narrow(1, l.a_off, al)?;
-        let zb = z.narrow(1, l.b_off, bl)?;
-        let arg = za.matmul(&k.freq_t)?.broadcast_add(&k.phase)?;
-        let s = (arg.cos()? * c)?.matmul(&ws)?;
-        let sin = arg.sin()?;
-        let sig = candle_nn::ops::sigmoid(&za.matmul(&k.gate_t)?)?;
-        let dsig = (&sig * sig.affine(-1.0, 1.0)?)?;
-        let t = (sig.broadcast_mul(&za)? * c)?.matmul(&wt)?;
-        let es = s.exp()?;
-        for tan in tangents.iter_mut() {
-            let va = tan.narrow(1, l.a_off, al)?;
-            let vb = tan.narrow(1, l.b_off, bl)?;
-            let ds = ((&sin * va.matmul(&k.freq_t)?)? * (-c))?.matmul(&ws)?;
-            let dzeta =
-                ((&dsig * va.matmul(&k.gate_t)?)?.broadcast_mul(&za)? + sig.broadcast_mul(&va)?)?;
-            let dt = (dzeta * c)?.matmul(&wt)?;
-            let vb = ((&vb * &es)? + (((&zb * &es)? * ds)? + dt)?)?;
-            *tan = join(l, va, vb)?;
+    workspaces: Vec<Workspace>,
+    /// Run the AVX2 build of the per-sample kernel (same results, faster).
+    avx2: bool,
+}
+
+impl VelocityEngine {
+    /// An engine for `flow` (2-D) on samples `x`, `v` (row-major `n x 2`), `threads` workers.
+    pub fn new(flow: &Flow, x: Vec<f64>, v: Vec<f64>, alpha: f64, threads: usize) -> Self {
+        assert_eq!(flow.dim(), 2, "the velocity engine is 2-D");
+        assert_eq!(x.len(), v.len());
+        let n = x.len() / 2;
+        let threads = threads.clamp(1, n.max(1));
+        let m = flow.config.features;
+        let workspaces = (0..threads)
+            .map(|_| Workspace {
+                grad: vec![0.0; flow.theta.len()],
+                recs: vec![LayerRec::default(); flow.layers.len()],
+                feats: vec![0.0; 4 * m * flow.layers.len()],
+            })
+            .collect();
+        Self {
+            x,
+            v,
+            alpha,
+            workspaces,
+            avx2: have_avx2(),
         }
-        let zb = ((&zb * &es)? + t)?;
-        z = join(l, za, zb)?;
     }
-    // J[r][e] = tangent_e[:, r]
-    let col = |t: &Tensor, r: usize| t.narrow(1, r, 1);
-    let (j00, j10) = (col(&tangents[0], 0)?, col(&tangents[0], 1)?);
-    let (j01, j11) = (col(&tangents[1], 0)?, col(&tangents[1], 1)?);
-    let det = ((&j00 * &j11)? - (&j01 * &j10)?)?;
-    let yd = (z * (-alpha))?;
-    let (yd0, yd1) = (col(&yd, 0)?, col(&yd, 1)?);
-    let xd0 = (((&j11 * &yd0)? - (&j01 * &yd1)?)? / &det)?;
-    let xd1 = (((&j00 * &yd1)? - (&j10 * &yd0)?)? / &det)?;
-    let xd = Tensor::cat(&[xd0, xd1], 1)?;
-    let r = (xd - v)?.abs()?;
-    let small = r.clamp(0f32, 1f32)?;
-    // SmoothL1 (beta 1): 0.5 min(r,1)^2 + (r - min(r,1))
-    let l = ((small.sqr()? * 0.5)? + (r - &small)?)?;
-    l.mean_all()
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.x.len() / 2
+    }
+
+    /// True without samples.
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    /// The velocity loss (SmoothL1, mean over samples and axes) at `flow.theta`, and its
+    /// gradient written to `grad`. Deterministic for a given number of threads.
+    pub fn loss_and_grad(&mut self, flow: &Flow, grad: &mut [f64]) -> f64 {
+        let n = self.len();
+        let chunk = n.div_ceil(self.workspaces.len()).max(1);
+        let inv = 1.0 / (2 * n) as f64;
+        let alpha = self.alpha;
+        let (x, v) = (&self.x, &self.v);
+        let avx2 = self.avx2;
+        let losses: Vec<f64> = std::thread::scope(|scope| {
+            let handles: Vec<_> = self
+                .workspaces
+                .iter_mut()
+                .enumerate()
+                .map(|(w, ws)| {
+                    let lo = (w * chunk).min(n);
+                    let hi = ((w + 1) * chunk).min(n);
+                    let (xs, vs) = (&x[2 * lo..2 * hi], &v[2 * lo..2 * hi]);
+                    scope.spawn(move || {
+                        ws.grad.fill(0.0);
+                        let mut loss = 0.0;
+                        for (xp, vp) in xs.chunks_exact(2).zip(vs.chunks_exact(2)) {
+                            loss += sample_dispatch(avx2, flow, ws, xp, vp, alpha, inv);
+                        }
+                        loss
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("velocity gradient worker"))
+                .collect()
+        });
+        grad.fill(0.0);
+        for ws in &self.workspaces {
+            for (a, b) in grad.iter_mut().zip(&ws.grad) {
+                *a += b;
+            }
+        }
+        losses.iter().sum()
+    }
+}
+
+/// [`sample_loss_grad`] compiled for AVX2 (the feature loops run four lanes wide). Rust
+/// never contracts to FMA, so the results are bit-identical to the baseline build.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sample_loss_grad_avx2(
+    flow: &Flow,
+    ws: &mut Workspace,
+    x: &[f64],
+    v: &[f64],
+    alpha: f64,
+    inv: f64,
+) -> f64 {
+    sample_loss_grad(flow, ws, x, v, alpha, inv)
+}
+
+/// [`sample_loss_grad`], in its AVX2 build if `avx2` (from [`have_avx2`]).
+#[inline]
+fn sample_dispatch(
+    avx2: bool,
+    flow: &Flow,
+    ws: &mut Workspace,
+    x: &[f64],
+    v: &[f64],
+    alpha: f64,
+    inv: f64,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` comes from `have_avx2`, true only if the CPU has AVX2.
+        return unsafe { sample_loss_grad_avx2(flow, ws, x, v, alpha, inv) };
+    }
+    let _ = avx2;
+    sample_loss_grad(flow, ws, x, v, alpha, inv)
+}
+
+/// Whether [`sample_loss_grad_avx2`] may run here.
+fn have_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// One layer's features of `za` written to `cs` (cos), `sf` (sin * freq), `sg` (sigmoid),
+/// `hg` (sigmoid' * gate), and the sums behind `s, s', s'', t, t', t''` (before the
+/// factors `c`, `-c` and `z^a`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn layer_features(
+    za: f64,
+    l: &super::model::Coupling,
+    ws_w: &[f64],
+    wt_w: &[f64],
+    cs: &mut [f64],
+    sf: &mut [f64],
+    sg: &mut [f64],
+    hg: &mut [f64],
+) -> [f64; 6] {
+    let m = l.phase.len();
+    // Equal lengths let the compiler drop the bounds checks and vectorise.
+    let (freq, phase, gate) = (&l.freq[..m], &l.phase[..m], &l.gate[..m]);
+    let (ws_w, wt_w) = (&ws_w[..m], &wt_w[..m]);
+    let (cs, sf, sg, hg) = (&mut cs[..m], &mut sf[..m], &mut sg[..m], &mut hg[..m]);
+    for i in 0..m {
+        let (f, gam) = (freq[i], gate[i]);
+        let (sn, co) = sin_cos_fast(f * za + phase[i]);
+        let g = 1.0 / (1.0 + exp_fast(-gam * za));
+        cs[i] = co;
+        sf[i] = sn * f;
+        sg[i] = g;
+        hg[i] = g * (1.0 - g) * gam;
+    }
+    // Six sums, four lanes each (a fixed order: deterministic).
+    let mut acc = [[0.0f64; 4]; 6];
+    let full = m - m % 4;
+    for base in (0..full).step_by(4) {
+        for lane in 0..4 {
+            let i = base + lane;
+            let (a, b) = (ws_w[i], wt_w[i]);
+            let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
+            acc[0][lane] += cs[i] * a;
+            acc[1][lane] += sf[i] * a;
+            acc[2][lane] += cs[i] * f * f * a;
+            acc[3][lane] += g * b;
+            acc[4][lane] += b * (hgi * za + g);
+            acc[5][lane] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
+        }
+    }
+    for i in full..m {
+        let (a, b) = (ws_w[i], wt_w[i]);
+        let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
+        acc[0][0] += cs[i] * a;
+        acc[1][0] += sf[i] * a;
+        acc[2][0] += cs[i] * f * f * a;
+        acc[3][0] += g * b;
+        acc[4][0] += b * (hgi * za + g);
+        acc[5][0] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
+    }
+    let total = |k: usize| (acc[k][0] + acc[k][1]) + (acc[k][2] + acc[k][3]);
+    [total(0), total(1), total(2), total(3), total(4), total(5)]
+}
+
+/// Loss of one sample (already divided by `2 n` through `inv`), gradient added to
+/// `ws.grad`.
+#[inline(always)]
+fn sample_loss_grad(
+    flow: &Flow,
+    ws: &mut Workspace,
+    x: &[f64],
+    v: &[f64],
+    alpha: f64,
+    inv: f64,
+) -> f64 {
+    let c = flow.feature_scale();
+    let m = flow.config.features;
+    let mut z = [x[0], x[1]];
+    // Tangent e = column e of the Jacobian.
+    let mut u = [[1.0, 0.0], [0.0, 1.0]];
+    for (k, l) in flow.layers.iter().enumerate() {
+        let (p, q) = (l.a_off, l.b_off);
+        let ws_w = &flow.theta[l.ws_off..l.ws_off + m];
+        let wt_w = &flow.theta[l.wt_off..l.wt_off + m];
+        let feats = &mut ws.feats[4 * m * k..4 * m * (k + 1)];
+        let (cs, rest) = feats.split_at_mut(m);
+        let (sf, rest) = rest.split_at_mut(m);
+        let (sg, hg) = rest.split_at_mut(m);
+        let (za, zb) = (z[p], z[q]);
+        let [s, sp, spp, t, tp, tpp] = layer_features(za, l, ws_w, wt_w, cs, sf, sg, hg);
+        let s = c * s;
+        let (sp, spp) = (-c * sp, -c * spp);
+        let t = c * t * za;
+        let (tp, tpp) = (c * tp, c * tpp);
+        let e = s.exp();
+        ws.recs[k] = LayerRec {
+            za,
+            zb,
+            ua: [u[0][p], u[1][p]],
+            ub: [u[0][q], u[1][q]],
+            e,
+            sp,
+            spp,
+            tp,
+            tpp,
+        };
+        let coef = zb * e * sp + tp;
+        for ue in &mut u {
+            ue[q] = ue[q] * e + coef * ue[p];
+        }
+        z[q] = zb * e + t;
+    }
+    // J[r][e] = u[e][r]; xd = J^{-1} (-alpha z).
+    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
+    let det = j00 * j11 - j01 * j10;
+    let (yd0, yd1) = (-alpha * z[0], -alpha * z[1]);
+    let xd = [(j11 * yd0 - j01 * yd1) / det, (j00 * yd1 - j10 * yd0) / det];
+    let mut loss = 0.0;
+    let mut g = [0.0; 2];
+    for a in 0..2 {
+        let r = xd[a] - v[a];
+        let ar = r.abs();
+        loss += if ar < 1.0 { 0.5 * r * r } else { ar - 0.5 };
+        g[a] = r.clamp(-1.0, 1.0) * inv;
+    }
+    // lambda = J^{-T} g; dL/dJ = -lambda xd^T; dL/d(yd) = lambda.
+    let lam = [
+        (j11 * g[0] - j10 * g[1]) / det,
+        (j00 * g[1] - j01 * g[0]) / det,
+    ];
+    let mut gz = [-alpha * lam[0], -alpha * lam[1]];
+    let mut gu = [
+        [-lam[0] * xd[0], -lam[1] * xd[0]],
+        [-lam[0] * xd[1], -lam[1] * xd[1]],
+    ];
+    for (k, l) in flow.layers.iter().enumerate().rev() {
+        let (p, q) = (l.a_off, l.b_off);
+        let r = ws.recs[k];
+        let coef = r.zb * r.e * r.sp + r.tp;
+        let gzb = gz[q];
+        let (mut pp, mut qq) = (0.0, 0.0);
+        for e in 0..2 {
+            pp += gu[e][q] * r.ua[e];
+            qq += gu[e][q] * r.ub[e];
+        }
+        // Adjoints of s, t, s', t'.
+        let gs = r.e * (gzb * r.zb + qq + pp * r.zb * r.sp);
+        let gt = gzb;
+        let gsp = pp * r.zb * r.e;
+        let gtp = pp;
+        gz[q] = gzb * r.e + pp * r.e * r.sp;
+        gz[p] += gs * r.sp + gt * r.tp + gsp * r.spp + gtp * r.tpp;
+        for ue in &mut gu {
+            let gb = ue[q];
+            ue[q] = gb * r.e;
+            ue[p] += gb * coef;
+        }
+        // Parameters: s = c sum cos w_s, s' = -c sum sin f w_s;
+        // t = c za sum sig w_t, t' = c sum (sig' gate za + sig) w_t.
+        let feats = &ws.feats[4 * m * k..4 * m * (k + 1)];
+        let (cs, rest) = feats.split_at(m);
+        let (sf, rest) = rest.split_at(m);
+        let (sg, hg) = rest.split_at(m);
+        let (a_cos, a_sf) = (c * gs, -c * gsp);
+        let (a_sig, a_hg) = (c * (gt * r.za + gtp), c * gtp * r.za);
+        let (gws, gwt) = {
+            let (lo, hi) = ws.grad.split_at_mut(l.wt_off);
+            (&mut lo[l.ws_off..l.ws_off + m], &mut hi[..m])
+        };
+        let (cs, sf, sg, hg) = (&cs[..m], &sf[..m], &sg[..m], &hg[..m]);
+        for i in 0..m {
+            gws[i] += a_cos * cs[i] + a_sf * sf[i];
+            gwt[i] += a_sig * sg[i] + a_hg * hg[i];
+        }
+    }
+    loss * inv
+}
+
+/// `(sin x, cos x)` without branches (so loops over it vectorise): Cody-Waite reduction by
+/// `pi/2` with a three-part constant (exact products for `|x| < 2^20`), fdlibm's kernel
+/// polynomials on `[-pi/4, pi/4]`, quadrant by bit operations. Within a few ulp of
+/// `f64::sin_cos` for the feature arguments here (`|x|` below about 1e5; tested).
+#[inline(always)]
+fn sin_cos_fast(x: f64) -> (f64, f64) {
+    // 1.5 * 2^52: adding it rounds to an integer, whose low bits the mantissa then holds.
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    const PIO2_1: f64 = 1.570_796_326_734_125_614_17;
+    const PIO2_2: f64 = 6.077_100_506_303_965_976_6e-11;
+    const PIO2_2T: f64 = 2.022_266_248_795_950_631_54e-21;
+    const S: [f64; 6] = [
+        -1.666_666_666_666_663_243_48e-1,
+        8.333_333_333_322_489_461_24e-3,
+        -1.984_126_982_985_794_931_34e-4,
+        2.755_731_370_707_006_767_89e-6,
+        -2.505_076_025_340_686_341_95e-8,
+        1.589_690_995_211_550_102_21e-10,
+    ];
+    const C: [f64; 6] = [
+        4.166_666_666_666_660_190_37e-2,
+        -1.388_888_888_887_410_957_49e-3,
+        2.480_158_728_947_672_941_78e-5,
+        -2.755_731_435_139_066_330_35e-7,
+        2.087_572_321_298_174_827_90e-9,
+        -1.135_964_755_778_819_482_65e-11,
+    ];
+    let kf = x * std::f64::consts::FRAC_2_PI + MAGIC;
+    let q = kf.to_bits();
+    let k = kf - MAGIC;
+    let r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_2T;
+    let z = r * r;
+    let sp = S[0] + z * (S[1] + z * (S[2] + z * (S[3] + z * (S[4] + z * S[5]))));
+    let sin = r + r * z * sp;
+    let cp = C[0] + z * (C[1] + z * (C[2] + z * (C[3] + z * (C[4] + z * C[5]))));
+    let cos = (1.0 - 0.5 * z) + z * z * cp;
+    // Quadrant q mod 4: (s, c), (c, -s), (-s, -c), (-c, s).
+    let swap = 0u64.wrapping_sub(q & 1);
+    let (sb, cb) = (sin.to_bits(), cos.to_bits());
+    let out_s = (sb & !swap) | (cb & swap);
+    let out_c = (cb & !swap) | (sb & swap);
+    (
+        f64::from_bits(out_s ^ ((q & 2) << 62)),
+        f64::from_bits(out_c ^ ((q.wrapping_add(1) & 2) << 62)),
+    )
+}
+
+/// `e^x` without branches, `x` clamped to `[-700, 700]`: reduction by `ln 2` (two-part
+/// constant), degree-12 Taylor polynomial on `|r| <= ln(2) / 2`, scaling by building
+/// `2^n`. Within a few ulp of `f64::exp` (tested).
+#[inline(always)]
+fn exp_fast(x: f64) -> f64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    let x = x.max(-700.0).min(700.0);
+    let nf = x * std::f64::consts::LOG2_E + MAGIC;
+    let n = nf - MAGIC;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 479_001_600.0;
+    for d in [
+        39_916_800.0,
+        3_628_800.0,
+        362_880.0,
+        40_320.0,
+        5040.0,
+        720.0,
+        120.0,
+        24.0,
+        6.0,
+        2.0,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + 1.0 / d;
+    }
+    // The low 12 bits of nf's mantissa are n mod 4096; n + 1023 lies in [1, 2046].
+    let scale = f64::from_bits((nf.to_bits().wrapping_add(1023) & 0x7ff) << 52);
+    p * scale
+}
+
+/// candle graph of the velocity loss: the autograd reference of [`VelocityEngine`] (tests)
+/// and the optional candle training path ([`BaselineGradient::Candle`]).
+pub mod reference {
+    use candle_core::{DType, Device, Result as CResult, Tensor};
+
+    use super::super::model::{Coupling, Flow};
+
+    /// Constant feature tensors of one layer.
+    pub struct LayerConsts {
+        freq_t: Tensor,
+        phase: Tensor,
+        gate_t: Tensor,
+    }
+
+    /// The constant tensors of every layer of `flow`, in `dtype`.
+    pub fn consts(flow: &Flow, dtype: DType, dev: &Device) -> CResult<Vec<LayerConsts>> {
+        flow.layers
+            .iter()
+            .map(|l| layer_consts(l, dtype, dev))
+            .collect()
+    }
+
+    fn layer_consts(l: &Coupling, dtype: DType, dev: &Device) -> CResult<LayerConsts> {
+        let m = l.phase.len();
+        let t = |v: &[f64], shape: (usize, usize)| -> CResult<Tensor> {
+            Tensor::from_slice(v, shape, dev)?.to_dtype(dtype)
+        };
+        Ok(LayerConsts {
+            freq_t: t(&l.freq, (m, l.a_len))?.t()?.contiguous()?,
+            phase: t(&l.phase, (1, m))?,
+            gate_t: t(&l.gate, (m, l.a_len))?.t()?.contiguous()?,
+        })
+    }
+
+    fn join(l: &Coupling, za: Tensor, zb: Tensor) -> CResult<Tensor> {
+        if l.a_off == 0 {
+            Tensor::cat(&[za, zb], 1)
+        } else {
+            Tensor::cat(&[zb, za], 1)
+        }
+    }
+
+    /// The velocity loss (SmoothL1, mean over samples and axes) on a batch: positions `x`
+    /// and velocities `v`, `n x 2`, normalised units, in the dtype of `theta`.
+    pub fn velocity_loss(
+        flow: &Flow,
+        consts: &[LayerConsts],
+        theta: &Tensor,
+        x: &Tensor,
+        v: &Tensor,
+        alpha: f64,
+    ) -> CResult<Tensor> {
+        let n = x.dim(0)?;
+        let dev = x.device();
+        let c = flow.feature_scale();
+        let one = Tensor::ones((n, 1), x.dtype(), dev)?;
+        let zero = Tensor::zeros((n, 1), x.dtype(), dev)?;
+        let mut z = x.clone();
+        let mut tangents = [
+            Tensor::cat(&[&one, &zero], 1)?,
+            Tensor::cat(&[&zero, &one], 1)?,
+        ];
+        for (l, k) in flow.layers.iter().zip(consts) {
+            let m = l.phase.len();
+            let (al, bl) = (l.a_len, l.b_len);
+            let ws = theta.narrow(0, l.ws_off, m * bl)?.reshape((m, bl))?;
+            let wt = theta
+                .narrow(0, l.wt_off, m * al * bl)?
+                .reshape((al * m, bl))?;
+            let za = z.narrow(1, l.a_off, al)?;
+            let zb = z.narrow(1, l.b_off, bl)?;
+            let arg = za.matmul(&k.freq_t)?.broadcast_add(&k.phase)?;
+            let s = (arg.cos()? * c)?.matmul(&ws)?;
+            let sin = arg.sin()?;
+            let sig = candle_nn::ops::sigmoid(&za.matmul(&k.gate_t)?)?;
+            let dsig = (&sig * sig.affine(-1.0, 1.0)?)?;
+            let t = (sig.broadcast_mul(&za)? * c)?.matmul(&wt)?;
+            let es = s.exp()?;
+            for tan in tangents.iter_mut() {
+                let va = tan.narrow(1, l.a_off, al)?;
+                let vb = tan.narrow(1, l.b_off, bl)?;
+                let ds = ((&sin * va.matmul(&k.freq_t)?)? * (-c))?.matmul(&ws)?;
+                let dzeta = ((&dsig * va.matmul(&k.gate_t)?)?.broadcast_mul(&za)?
+                    + sig.broadcast_mul(&va)?)?;
+                let dt = (dzeta * c)?.matmul(&wt)?;
+                let vb = ((&vb * &es)? + (((&zb * &es)? * ds)? + dt)?)?;
+                *tan = join(l, va, vb)?;
+            }
+            let zb = ((&zb * &es)? + t)?;
+            z = join(l, za, zb)?;
+        }
+        // J[r][e] = tangent_e[:, r]
+        let col = |t: &Tensor, r: usize| t.narrow(1, r, 1);
+        let (j00, j10) = (col(&tangents[0], 0)?, col(&tangents[0], 1)?);
+        let (j01, j11) = (col(&tangents[1], 0)?, col(&tangents[1], 1)?);
+        let det = ((&j00 * &j11)? - (&j01 * &j10)?)?;
+        let yd = (z * (-alpha))?;
+        let (yd0, yd1) = (col(&yd, 0)?, col(&yd, 1)?);
+        let xd0 = (((&j11 * &yd0)? - (&j01 * &yd1)?)? / &det)?;
+        let xd1 = (((&j00 * &yd1)? - (&j10 * &yd0)?)? / &det)?;
+        let xd = Tensor::cat(&[xd0, xd1], 1)?;
+        let r = (xd - v)?.abs()?;
+        let small = r.clamp(0.0, 1.0)?;
+        // SmoothL1 (beta 1): 0.5 min(r,1)^2 + (r - min(r,1))
+        let l = ((small.sqr()? * 0.5)? + (r - &small)?)?;
+        l.mean_all()
+    }
 }
 
 /// Trains the velocity baseline on `demos` (2-D). `progress(epoch, loss)` after each epoch.
@@ -161,6 +627,13 @@ pub fn train_velocity(
             field: "dim",
             value: demos.dim.to_string(),
             reason: "the velocity baseline inverts the Jacobian in closed form in 2-D only",
+        });
+    }
+    if config.threads == 0 || config.threads > 64 || config.stride == 0 {
+        return Err(TrainError::BadOption {
+            field: "threads / stride",
+            value: format!("{} / {}", config.threads, config.stride),
+            reason: "threads must be between 1 and 64, stride positive",
         });
     }
     if config.epochs == 0 || !(config.lr.is_finite() && config.lr > 0.0) {
@@ -183,27 +656,15 @@ pub fn train_velocity(
     demos.scale /= factor;
     let alpha = demos.alpha_for(config.end_ratio);
     let mut flow = Flow::new(config.flow.clone())?;
-    let xs: Vec<f32> = demos
-        .pos
-        .iter()
-        .flat_map(|p| p.chunks_exact(2).step_by(config.stride).flatten())
-        .map(|&v| v as f32)
-        .collect();
-    let vs: Vec<f32> = demos
-        .vel
-        .iter()
-        .flat_map(|p| p.chunks_exact(2).step_by(config.stride).flatten())
-        .map(|&v| v as f32)
-        .collect();
+    let samples = |data: &[Vec<f64>]| -> Vec<f64> {
+        data.iter()
+            .flat_map(|p| p.chunks_exact(2).step_by(config.stride).flatten())
+            .copied()
+            .collect()
+    };
+    let (xs, vs) = (samples(&demos.pos), samples(&demos.vel));
     let n = xs.len() / 2;
-    let x = Tensor::from_vec(xs, (n, 2), &dev)?;
-    let v = Tensor::from_vec(vs, (n, 2), &dev)?;
-    let layer_consts: Vec<LayerConsts> = flow
-        .layers
-        .iter()
-        .map(|l| consts(l, &dev))
-        .collect::<CResult<_>>()?;
-    let theta = Var::zeros(flow.theta.len(), DType::F32, &dev)?;
+    let theta = Var::zeros(flow.theta.len(), DType::F64, &dev)?;
     let mut opt = AdamW::new(
         vec![theta.clone()],
         ParamsAdamW {
@@ -213,19 +674,43 @@ pub fn train_velocity(
         },
     )?;
     let mut last = f64::NAN;
-    for epoch in 0..config.epochs {
-        let loss = velocity_loss(&flow, &layer_consts, theta.as_tensor(), &x, &v, alpha)?;
-        last = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        if !last.is_finite() {
-            return Err(TrainError::Diverged {
-                step: epoch,
-                loss: last,
-            });
+    let diverged = |epoch, loss: f64| TrainError::Diverged { step: epoch, loss };
+    match config.gradient {
+        BaselineGradient::Analytic => {
+            let mut engine = VelocityEngine::new(&flow, xs, vs, alpha, config.threads);
+            let mut grad = vec![0.0; flow.theta.len()];
+            for epoch in 0..config.epochs {
+                last = engine.loss_and_grad(&flow, &mut grad);
+                if !last.is_finite() || grad.iter().any(|g| !g.is_finite()) {
+                    return Err(diverged(epoch, last));
+                }
+                let mut store = candle_core::backprop::GradStore::default();
+                store.insert(
+                    theta.as_tensor(),
+                    Tensor::from_slice(&grad, grad.len(), &dev)?,
+                );
+                opt.step(&store)?;
+                flow.theta = theta.as_tensor().to_vec1()?;
+                progress(epoch, last);
+            }
         }
-        opt.backward_step(&loss)?;
-        progress(epoch, last);
+        BaselineGradient::Candle => {
+            let x = Tensor::from_vec(xs, (n, 2), &dev)?;
+            let v = Tensor::from_vec(vs, (n, 2), &dev)?;
+            let consts = reference::consts(&flow, DType::F64, &dev)?;
+            for epoch in 0..config.epochs {
+                let loss =
+                    reference::velocity_loss(&flow, &consts, theta.as_tensor(), &x, &v, alpha)?;
+                last = loss.to_scalar::<f64>()?;
+                if !last.is_finite() {
+                    return Err(diverged(epoch, last));
+                }
+                opt.backward_step(&loss)?;
+                progress(epoch, last);
+            }
+            flow.theta = theta.as_tensor().to_vec1()?;
+        }
     }
-    flow.theta = theta.as_tensor().to_dtype(DType::F64)?.to_vec1()?;
     let seconds = started.elapsed().as_secs_f64();
     let mut info = demos.info.clone();
     info.samples_used = demos
@@ -257,4 +742,322 @@ pub fn train_velocity(
             loss: "velocity".into(),
         },
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random_flow(layers: usize, features: usize, seed: u64) -> Flow {
+        let mut flow = Flow::new(FlowConfig {
+            dim: 2,
+            layers,
+            features,
+            length_scale: 0.45,
+            seed,
+        })
+        .unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed + 7);
+        for w in &mut flow.theta {
+            *w = rng.random_range(-0.15..0.15);
+        }
+        flow
+    }
+
+    /// Velocities `J_G(x)^{-1} (-alpha G(x))` through [`Flow::jacobian`], the independent
+    /// forward reference.
+    fn velocities(flow: &Flow, x: &[f64], alpha: f64) -> Vec<f64> {
+        x.chunks_exact(2)
+            .flat_map(|p| {
+                let mut jac = [0.0; 4];
+                flow.jacobian(p, &mut jac);
+                let mut y = [p[0], p[1]];
+                flow.forward_point(&mut y);
+                let det = jac[0] * jac[3] - jac[1] * jac[2];
+                let (y0, y1) = (-alpha * y[0], -alpha * y[1]);
+                [
+                    (jac[3] * y0 - jac[1] * y1) / det,
+                    (jac[0] * y1 - jac[2] * y0) / det,
+                ]
+            })
+            .collect()
+    }
+
+    /// Samples around the model's own velocities, off by up to +-2 so that both branches of
+    /// SmoothL1 (|r| < 1 and |r| > 1) occur.
+    fn samples(flow: &Flow, n: usize, alpha: f64, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let x: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let v: Vec<f64> = velocities(flow, &x, alpha)
+            .iter()
+            .map(|xd| xd + rng.random_range(-2.0..2.0))
+            .collect();
+        let xd = velocities(flow, &x, alpha);
+        let big = xd.iter().zip(&v).filter(|(a, b)| (*a - *b).abs() > 1.0);
+        let big = big.count();
+        assert!(
+            big > 0 && big < 2 * n,
+            "{big} of {} residuals above 1",
+            2 * n
+        );
+        (x, v)
+    }
+
+    fn candle_loss_grad(
+        flow: &Flow,
+        x: &[f64],
+        v: &[f64],
+        alpha: f64,
+        dtype: DType,
+    ) -> (f64, Vec<f64>) {
+        let dev = Device::Cpu;
+        let n = x.len() / 2;
+        let theta = Var::from_tensor(
+            &Tensor::from_slice(&flow.theta, flow.theta.len(), &dev)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap(),
+        )
+        .unwrap();
+        let t = |d: &[f64]| {
+            Tensor::from_slice(d, (n, 2), &dev)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap()
+        };
+        let consts = reference::consts(flow, dtype, &dev).unwrap();
+        let loss = reference::velocity_loss(flow, &consts, theta.as_tensor(), &t(x), &t(v), alpha)
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let g = grads
+            .get(theta.as_tensor())
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let l = loss
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        (l, g)
+    }
+
+    /// The hand-written loss and gradient against candle autograd of the same graph, in f64
+    /// (tight) and in f32 (the original baseline's precision, loose), at a small and at the
+    /// reference architecture, on one and on two threads; plus central finite differences.
+    #[test]
+    fn analytic_velocity_gradient_matches_candle_autograd() {
+        for (layers, features, n, seed) in [(4, 24, 37, 1), (10, 200, 23, 2)] {
+            let flow = random_flow(layers, features, seed);
+            let alpha = 2.3;
+            let (x, v) = samples(&flow, n, alpha, seed + 3);
+            let mut grads = Vec::new();
+            let mut losses = Vec::new();
+            for threads in [1, 2] {
+                let mut engine = VelocityEngine::new(&flow, x.clone(), v.clone(), alpha, threads);
+                let mut grad = vec![0.0; flow.theta.len()];
+                losses.push(engine.loss_and_grad(&flow, &mut grad));
+                grads.push(grad);
+            }
+            let (loss, grad) = (losses[0], &grads[0]);
+            assert!((losses[1] - loss).abs() < 1e-14 * loss.abs().max(1.0));
+            let scale = grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            assert!(scale > 1e-4, "gradient {scale}");
+            for (a, b) in grads[1].iter().zip(grad) {
+                assert!((a - b).abs() < 1e-13 * scale);
+            }
+
+            let (l64, g64) = candle_loss_grad(&flow, &x, &v, alpha, DType::F64);
+            assert!((l64 - loss).abs() < 1e-12 * loss.abs(), "{l64} vs {loss}");
+            let mut worst64 = 0.0f64;
+            for (a, b) in grad.iter().zip(&g64) {
+                worst64 = worst64.max((a - b).abs() / scale);
+            }
+            eprintln!("{layers}x{features}: worst |analytic - candle| / max|g|: f64 {worst64:.2e}");
+            assert!(
+                worst64 < 1e-10,
+                "f64 candle: worst relative error {worst64}"
+            );
+
+            let (l32, g32) = candle_loss_grad(&flow, &x, &v, alpha, DType::F32);
+            assert!((l32 - loss).abs() < 1e-4 * loss.abs(), "{l32} vs {loss}");
+            let mut worst32 = 0.0f64;
+            for (a, b) in grad.iter().zip(&g32) {
+                worst32 = worst32.max((a - b).abs() / scale);
+            }
+            eprintln!("{layers}x{features}: worst |analytic - candle| / max|g|: f32 {worst32:.2e}");
+            assert!(worst32 < 1e-3, "f32 candle: worst relative error {worst32}");
+
+            let h = 1e-6;
+            let mut engine = VelocityEngine::new(&flow, x.clone(), v.clone(), alpha, 1);
+            let mut scratch = vec![0.0; flow.theta.len()];
+            for i in (0..flow.theta.len()).step_by(flow.theta.len() / 40) {
+                let mut f = flow.clone();
+                f.theta[i] += h;
+                let up = engine.loss_and_grad(&f, &mut scratch);
+                f.theta[i] -= 2.0 * h;
+                let down = engine.loss_and_grad(&f, &mut scratch);
+                let fd = (up - down) / (2.0 * h);
+                assert!(
+                    (fd - grad[i]).abs() < 1e-6 * scale,
+                    "theta[{i}]: finite difference {fd} vs {}",
+                    grad[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fast_sin_cos_and_exp_agree_with_std() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let ulp = |a: f64, b: f64| (a - b).abs() / b.abs().max(f64::MIN_POSITIVE) / f64::EPSILON;
+        let (mut worst_sc, mut worst_e) = (0.0f64, 0.0f64);
+        for k in 0..200_000 {
+            let x = if k % 2 == 0 {
+                rng.random_range(-60.0..60.0)
+            } else {
+                rng.random_range(-1e5..1e5)
+            };
+            let (s, c) = sin_cos_fast(x);
+            let (s0, c0) = x.sin_cos();
+            worst_sc = worst_sc.max((s - s0).abs()).max((c - c0).abs());
+            let y = rng.random_range(-700.0..700.0);
+            worst_e = worst_e.max(ulp(exp_fast(y), y.exp()));
+        }
+        assert!(worst_sc < 4.0 * f64::EPSILON, "sin/cos error {worst_sc:e}");
+        assert!(worst_e < 8.0, "exp error {worst_e} ulp");
+        assert_eq!(exp_fast(0.0), 1.0);
+        assert_eq!(sin_cos_fast(0.0), (0.0, 1.0));
+        assert!(exp_fast(-1e4) > 0.0 && exp_fast(1e4).is_finite());
+    }
+
+    fn angle() -> Demos {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa");
+        let shape = crate::lasa::load_shape("Angle", &dir).unwrap();
+        Demos::from_lasa(&shape, 1).unwrap()
+    }
+
+    /// Training with the analytic gradient is deterministic, lowers the loss, and follows
+    /// the candle-autograd training step for step.
+    #[test]
+    fn analytic_training_is_deterministic_and_follows_candle() {
+        let demos = angle();
+        let config = BaselineConfig {
+            flow: FlowConfig {
+                layers: 4,
+                features: 32,
+                ..BaselineConfig::default().flow
+            },
+            epochs: 20,
+            lr: 1e-3,
+            ..BaselineConfig::default()
+        };
+        let mut losses = Vec::new();
+        let (a, _) = train_velocity(&demos, &config, |_, l| losses.push(l)).unwrap();
+        let (b, _) = train_velocity(&demos, &config, |_, _| {}).unwrap();
+        assert_eq!(a.flow.theta, b.flow.theta);
+        assert!(losses[19] < losses[0], "{losses:?}");
+        let candle = BaselineConfig {
+            gradient: BaselineGradient::Candle,
+            ..config.clone()
+        };
+        let mut candle_losses = Vec::new();
+        let (c, _) = train_velocity(&demos, &candle, |_, l| candle_losses.push(l)).unwrap();
+        for (x, y) in losses.iter().zip(&candle_losses) {
+            assert!((x - y).abs() < 1e-9 * x.abs(), "{x} vs {y}");
+        }
+        for (x, y) in a.flow.theta.iter().zip(&c.flow.theta) {
+            assert!((x - y).abs() < 1e-8, "{x} vs {y}");
+        }
+    }
+}
+
+/// Timing of the reference architecture (run by hand: `cargo test --release -p
+/// impedance-lfd-core velocity_epoch_timing -- --ignored --nocapture`), `VELOCITY_EPOCHS`
+/// epochs (default 50) on `VELOCITY_SHAPE` (default Angle), `VELOCITY_THREADS` (default 2).
+#[cfg(test)]
+mod timing {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn velocity_epoch_timing() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa");
+        let name = std::env::var("VELOCITY_SHAPE").unwrap_or_else(|_| "Angle".into());
+        let epochs = std::env::var("VELOCITY_EPOCHS")
+            .map(|v| v.parse().unwrap())
+            .unwrap_or(50);
+        let shape = crate::lasa::load_shape(&name, &dir).unwrap();
+        let demos = Demos::from_lasa(&shape, 1).unwrap();
+        let threads = std::env::var("VELOCITY_THREADS")
+            .map(|v| v.parse().unwrap())
+            .unwrap_or(2);
+        let config = BaselineConfig {
+            epochs,
+            threads,
+            ..BaselineConfig::default()
+        };
+        let (model, report) = train_velocity(&demos, &config, |_, _| {}).unwrap();
+        let scores = super::super::train::score_lasa(&model, &shape).unwrap();
+        println!(
+            "{name}: {epochs} epochs {:.2} s ({:.1} ms/epoch), loss {:.4e}, dtw {:.3} sea {:.1} conv {:.3}",
+            report.seconds,
+            1e3 * report.seconds / epochs as f64,
+            report.final_loss,
+            scores.dtw_mm,
+            scores.sea_mm2,
+            scores.converged_fraction
+        );
+    }
+
+    /// What `impedance-lfd lasa bench --json` computes per shape, without the CLI binary
+    /// (run by hand, `--ignored --nocapture`): `VELOCITY_BENCH_METHOD` (`sdsef-velocity`,
+    /// default, or `sdsef`) on `VELOCITY_BENCH_SHAPES` (comma list, default all 30), one
+    /// JSON line per shape in the bench's row format, `VELOCITY_EPOCHS` overriding the
+    /// baseline's epochs.
+    #[test]
+    #[ignore]
+    fn velocity_bench_rows() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa");
+        let method =
+            std::env::var("VELOCITY_BENCH_METHOD").unwrap_or_else(|_| "sdsef-velocity".into());
+        let names: Vec<String> = match std::env::var("VELOCITY_BENCH_SHAPES") {
+            Ok(list) => list.split(',').map(str::to_owned).collect(),
+            Err(_) => crate::lasa::LASA_SHAPES
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+        };
+        for name in names {
+            let shape = crate::lasa::load_shape(&name, &dir).unwrap();
+            let started = Instant::now();
+            let model = match method.as_str() {
+                "sdsef-velocity" => {
+                    let mut config = BaselineConfig::default();
+                    if let Ok(v) = std::env::var("VELOCITY_EPOCHS") {
+                        config.epochs = v.parse().unwrap();
+                    }
+                    let demos = Demos::from_lasa(&shape, 1).unwrap();
+                    train_velocity(&demos, &config, |_, _| {}).unwrap().0
+                }
+                "sdsef" => {
+                    let config = super::super::train::TrainConfig::default();
+                    let demos = Demos::from_lasa(&shape, config.stride).unwrap();
+                    super::super::train::train(&demos, &config, |_, _| {})
+                        .unwrap()
+                        .0
+                }
+                other => panic!("unknown method {other}"),
+            };
+            let seconds = started.elapsed().as_secs_f64();
+            let scores = super::super::train::score_lasa(&model, &shape).unwrap();
+            let mut row = serde_json::to_value(scores).unwrap();
+            row["name"] = name.clone().into();
+            row["train_seconds"] = seconds.into();
+            println!("BENCHROW {row}");
+        }
+    }
 }
