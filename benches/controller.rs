@@ -11,17 +11,20 @@
 //!   with the carried box pressed onto the table.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use bevy::prelude::*;
 use impedance_lfd::app::robot::{RobotArm, RobotControl};
 use impedance_lfd::app::{headless_app, prime_headless};
+use impedance_lfd::core_lib::recording::{SceneObstacle, TaskScene};
 use impedance_lfd::core_lib::robot::{
     ArmSim, CartesianGains, Chain, ConstantImpedance, ControlInput, ControllerKind, Integrator,
     LearnedParts, PANDA_READY, PenaltyContact, PlaneContact, SafeController, SafetyLimits,
     SphereModulation, StraightLineReference, build_controller, panda,
 };
+use impedance_lfd::core_lib::skill::Skill;
 use nalgebra::{Matrix3, Vector3};
 
 /// Counts every allocation (alloc, alloc_zeroed, realloc) of the process.
@@ -59,13 +62,38 @@ fn stand_in_stiffness() -> Matrix3<f64> {
     Matrix3::new(400.0, 60.0, -30.0, 60.0, 300.0, 20.0, -30.0, 20.0, 500.0)
 }
 
-fn controller(kind: ControllerKind, chain: &Chain, x0: &Vector3<f64>) -> SafeController {
+fn controller(
+    kind: ControllerKind,
+    chain: &Chain,
+    x0: &Vector3<f64>,
+    skill: Option<&Arc<Skill>>,
+) -> SafeController {
     let goal = x0 + Vector3::new(0.0, 0.15, -0.05);
-    let parts = LearnedParts {
-        reference: Box::new(StraightLineReference::new(goal, 0.1)),
-        policy: Box::new(ConstantImpedance::new(stand_in_stiffness(), 2.0)),
-        modulation: Some(Box::new(SphereModulation::new((x0 + goal) / 2.0, 0.04))),
-        max_force_n: None,
+    let parts = match skill {
+        // The shipped skill: its planned reference (re-planned from the arm at the
+        // reset, through an obstacle at the midpoint in learned-avoid) and its bounded
+        // encoder-decoder.
+        Some(skill) => {
+            let scene = TaskScene {
+                start_m: (*x0).into(),
+                goal_m: goal.into(),
+                obstacles: vec![SceneObstacle {
+                    center_m: ((x0 + goal) / 2.0 + Vector3::new(0.02, 0.0, 0.0)).into(),
+                    radius_m: 0.03,
+                    safety_radius_m: 0.05,
+                }],
+                via_points_m: Vec::new(),
+            };
+            skill
+                .parts(&scene, kind == ControllerKind::LearnedAvoid)
+                .expect("skill parts")
+        }
+        None => LearnedParts {
+            reference: Box::new(StraightLineReference::new(goal, 0.1)),
+            policy: Box::new(ConstantImpedance::new(stand_in_stiffness(), 2.0)),
+            modulation: Some(Box::new(SphereModulation::new((x0 + goal) / 2.0, 0.04))),
+            max_force_n: None,
+        },
     };
     let built =
         build_controller(kind, chain, CartesianGains::default(), Some(parts)).expect("controller");
@@ -78,7 +106,7 @@ fn controller(kind: ControllerKind, chain: &Chain, x0: &Vector3<f64>) -> SafeCon
 fn recorded_states(chain: &Chain) -> Vec<(Vec<f64>, Vec<f64>, Vector3<f64>)> {
     let mut sim = ArmSim::new(chain.clone(), &PANDA_READY, 1e-3).expect("sim");
     let x0 = sim.tip_pose().translation.vector;
-    let mut c = controller(ControllerKind::Learned, chain, &x0);
+    let mut c = controller(ControllerKind::Learned, chain, &x0, None);
     (0..2000)
         .map(|k| {
             let t = k as f64 * 1e-3;
@@ -101,10 +129,11 @@ fn bench_tick(
     kind: ControllerKind,
     chain: &Chain,
     states: &[(Vec<f64>, Vec<f64>, Vector3<f64>)],
+    skill: Option<&Arc<Skill>>,
 ) -> TickFigures {
     let mut ws = chain.workspace();
     let x0 = chain.kinematics(&PANDA_READY, &mut ws).translation.vector;
-    let mut c = controller(kind, chain, &x0);
+    let mut c = controller(kind, chain, &x0, skill);
     let ticks = 50_000usize;
     let mut times = Vec::with_capacity(ticks);
     let tick = |c: &mut SafeController, k: usize| {
@@ -219,19 +248,25 @@ fn main() {
         "controller tick, 7-DoF Panda, safety limiter included, 50000 ticks over recorded states"
     );
     println!(
-        "{:<14} {:>11} {:>9} {:>9} {:>13} {:>8}",
+        "{:<22} {:>11} {:>9} {:>9} {:>13} {:>8}",
         "controller", "median_us", "p99_us", "max_us", "allocs/tick", "clips"
     );
-    for kind in ControllerKind::ALL {
-        let f = bench_tick(kind, &chain, &states);
+    let skill = Arc::new(
+        Skill::load(&impedance_lfd::assets_dir().join("skills").join("transport"))
+            .expect("the shipped skill"),
+    );
+    let runs = ControllerKind::ALL
+        .into_iter()
+        .map(|kind| (kind.name().to_owned(), kind, None))
+        .chain(
+            [ControllerKind::Learned, ControllerKind::LearnedAvoid]
+                .map(|kind| (format!("{} (skill)", kind.name()), kind, Some(&skill))),
+        );
+    for (name, kind, skill) in runs {
+        let f = bench_tick(kind, &chain, &states, skill);
         println!(
-            "{:<14} {:>11.3} {:>9.3} {:>9.2} {:>13.4} {:>8}",
-            kind.name(),
-            f.median_us,
-            f.p99_us,
-            f.max_us,
-            f.allocations_per_tick,
-            f.clips
+            "{:<22} {:>11.3} {:>9.3} {:>9.2} {:>13.4} {:>8}",
+            name, f.median_us, f.p99_us, f.max_us, f.allocations_per_tick, f.clips
         );
     }
     println!("\nheadless arm simulation at 1 kHz (10 s simulated), contact included");

@@ -896,3 +896,53 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
         .count();
     assert_eq!(bodies, 0);
 }
+
+/// Training in the app: a background run on the shipped demonstrations reports progress,
+/// saves the skill, and the learned modes hot-swap to it (the controller is rebuilt).
+#[test]
+fn training_in_the_app_runs_in_the_background_and_hot_swaps_the_skill() {
+    use impedance_lfd::app::robot::LearnedPartsFactory;
+    use impedance_lfd::app::skill::{ActiveSkill, SkillTraining, start_training};
+    use impedance_lfd::app::state::ControlMode;
+    use impedance_lfd::core_lib::robot::ControllerKind;
+
+    let mut app = headless_app(10);
+    prime_headless(&mut app);
+    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::Learned;
+    app.update();
+    let out = scratch_dir("app-training").unwrap().join("skill");
+    let demos = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/demos"));
+    start_training(
+        &mut app.world_mut().resource_mut::<SkillTraining>(),
+        demos,
+        out.clone(),
+    );
+    let started = std::time::Instant::now();
+    let mut saw_progress = false;
+    loop {
+        // The app keeps stepping while the thread trains.
+        app.update();
+        let progress = app
+            .world()
+            .resource::<SkillTraining>()
+            .progress
+            .clone()
+            .unwrap();
+        let p = progress.lock().unwrap().clone();
+        saw_progress |= p.step > 0;
+        if let Some(result) = p.finished {
+            assert_eq!(result.unwrap(), out);
+            break;
+        }
+        assert!(started.elapsed().as_secs() < 600, "training did not finish");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    app.update();
+    assert!(saw_progress, "no progress was reported");
+    let active = app.world().resource::<ActiveSkill>();
+    assert_eq!(active.source.as_deref(), Some(out.as_path()));
+    assert!(active.error.is_none(), "{:?}", active.error);
+    let description = &app.world().resource::<LearnedPartsFactory>().description;
+    assert!(description.contains(out.to_str().unwrap()), "{description}");
+    assert!(out.join("skill.json").exists() && out.join("motion/model.json").exists());
+}

@@ -582,8 +582,8 @@ fn toggle_channel(
 /// The virtual human's walking speed along the scene when started from the app, m/s.
 pub const VIRTUAL_HUMAN_SPEED_M_PER_S: f64 = 0.15;
 
-/// Starts the virtual human along the current scene (from its start, on the active
-/// channel), or stops it.
+/// Starts the virtual human along the current scene (from its start at once, on the
+/// active channel), or stops it.
 pub fn toggle_virtual_human_along(
     human: &mut VirtualHuman,
     scene: &TaskScene,
@@ -592,7 +592,7 @@ pub fn toggle_virtual_human_along(
     if human.active {
         human.active = false;
     } else {
-        *human = human.along_scene(scene, VIRTUAL_HUMAN_SPEED_M_PER_S, 1.0, channel);
+        *human = human.along_scene(scene, VIRTUAL_HUMAN_SPEED_M_PER_S, 0.0, channel);
     }
 }
 

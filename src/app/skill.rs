@@ -148,13 +148,15 @@ fn start_training_key(
     mut training: ResMut<SkillTraining>,
 ) {
     if !capture.keyboard && keys.just_pressed(KeyCode::KeyT) {
-        start_training(&mut training, default_demos_dir());
+        let demos = default_demos_dir();
+        let out = demos.join("skill");
+        start_training(&mut training, demos, out);
     }
 }
 
 /// Starts training on the recordings in `demos` in a background thread (no-op while one
-/// runs); the skill is saved to `demos/skill` and installed when done.
-pub fn start_training(training: &mut SkillTraining, demos: PathBuf) {
+/// runs); the skill is saved to `out` and installed when done.
+pub fn start_training(training: &mut SkillTraining, demos: PathBuf, out: PathBuf) {
     if training
         .progress
         .as_ref()
@@ -179,7 +181,6 @@ pub fn start_training(training: &mut SkillTraining, demos: PathBuf) {
             let recordings = load_recordings(&demos).map_err(|e| e.to_string())?;
             let (skill, _) = train_skill(&recordings, &SkillOptions::default(), report)
                 .map_err(|e| e.to_string())?;
-            let out = demos.join("skill");
             skill.save(&out).map_err(|e| e.to_string())?;
             Ok(out)
         })();

@@ -240,7 +240,9 @@ fn panel(
                 }
                 progress => {
                     if ui.button("train on the recordings (T)").clicked() {
-                        start_training(&mut training, super::recording::default_demos_dir());
+                        let demos = super::recording::default_demos_dir();
+                        let out = demos.join("skill");
+                        start_training(&mut training, demos, out);
                     }
                     match progress.and_then(|p| p.finished) {
                         Some(Ok(dir)) => ui.small(format!("trained: {}", dir.display())),
