@@ -12,7 +12,7 @@ use nalgebra::Vector3;
 
 use crate::core_lib::recording::load_recordings;
 use crate::core_lib::robot::ControllerKind;
-use crate::core_lib::skill::{PlanRequest, Skill, SkillOptions, train_skill};
+use crate::core_lib::skill::{PlanRequest, Skill, SkillOptions, plan_points, train_skill};
 
 use super::FrameSystems;
 use super::recording::default_demos_dir;
@@ -247,12 +247,7 @@ fn replan_path(
     let start = Vector3::from(layout.scene.start_m);
     match skill.plan(&PlanRequest::from_scene(&layout.scene, start, avoid)) {
         Ok(plan) => {
-            planned.points = plan
-                .trajectory
-                .points()
-                .iter()
-                .map(|p| Vector3::new(p[0], p[1], p[2]))
-                .collect();
+            planned.points = plan_points(&plan);
             planned.tangent_points = plan
                 .obstacles
                 .iter()

@@ -78,6 +78,13 @@ const WRAP_REFINEMENTS: usize = 3;
 /// Angles of the wrap's via points from the deepest point's direction, degrees.
 const WRAP_ANGLES_DEG: [f64; 5] = [-60.0, -30.0, 0.0, 30.0, 60.0];
 
+/// The samples of a planned trajectory as points (base frame, m).
+pub fn plan_points(plan: &ModulatedMotion) -> Vec<Vector3<f64>> {
+    (0..plan.trajectory.len())
+        .map(|k| plan_point(plan, k))
+        .collect()
+}
+
 /// Sample point `k` of a planned trajectory (base frame).
 fn plan_point(plan: &ModulatedMotion, k: usize) -> Vector3<f64> {
     let p = plan.trajectory.point(k);
@@ -804,12 +811,7 @@ impl ReferenceSource for PlannedReference {
         let request = PlanRequest::from_scene(&self.scene, *x0, self.avoid);
         match self.skill.plan(&request) {
             Ok(plan) => {
-                self.points = plan
-                    .trajectory
-                    .points()
-                    .iter()
-                    .map(|p| Vector3::new(p[0], p[1], p[2]))
-                    .collect();
+                self.points = plan_points(&plan);
                 self.last_error = None;
             }
             Err(e) => {
