@@ -246,8 +246,10 @@ fn distance_m(a: [f64; 3], b: [f64; 3]) -> f64 {
     (nalgebra::Vector3::from(a) - nalgebra::Vector3::from(b)).norm()
 }
 
-/// Steps per `update()` of the headless app.
-const STEPS_PER_UPDATE: u32 = 10;
+/// Steps per `update()` of the headless app: every update also runs the per-frame
+/// schedules, so fewer, longer updates are faster (a 30 s zero-gravity run: 45-67x real
+/// time with 10 steps per update, 82-96x with 100). Runs last a whole number of updates.
+const STEPS_PER_UPDATE: u32 = 100;
 
 /// One scripted run of the headless simulator: the arm starts at rest at the scene's
 /// start, the scripted people act, the controller `kind` runs, and everything is
