@@ -45,13 +45,13 @@ use crate::core_lib::robot::{
     Shape, StraightLineReference, build_controller,
 };
 
-use super::SimSystems;
 use super::physics::PHYSICS_HZ;
 use super::recording::RecordingSystems;
 use super::scene::palette;
 use super::state::{
     ControlMode, EndEffectorState, HumanIntent, JointState, LimiterStatus, SceneLayout,
 };
+use super::{FrameSystems, SimSystems};
 use crate::core_lib::recording::TaskScene;
 
 /// Conversions between the URDF root frame (Z-up, metres, f64) and the app's world
@@ -380,7 +380,8 @@ pub(super) fn plugin(app: &mut App) {
                 .in_set(RobotSystems::Publish)
                 .in_set(SimSystems::Record)
                 .before(RecordingSystems::Sample),
-        );
+        )
+        .add_systems(Update, mirror_link_bodies.before(FrameSystems::Input));
 }
 
 /// The robot's systems after the physics step, for plugins and tests that must run
@@ -660,7 +661,8 @@ fn apply_control_selection(
 fn step_arm(
     intent: Res<HumanIntent>,
     mut arm: ResMut<RobotArm>,
-    mut links: Query<(&ArmLink, &mut Transform, &mut GlobalTransform)>,
+    links: Query<(&ArmLink, &mut Transform, &mut GlobalTransform)>,
+    physics: Query<&RapierConfiguration>,
 ) {
     let arm = &mut *arm;
     // The partner pushes on the carried object, held rigidly at the tip: the wrist sensor
@@ -703,6 +705,18 @@ fn step_arm(
             arm.controller.get().reset(chain, &q);
         }
     }
+    // rapier needs the link bodies every step only while it solves (a dynamic body
+    // exists); otherwise [`mirror_link_bodies`] moves them once per frame.
+    if physics.iter().any(|c| c.physics_pipeline_active) {
+        write_link_transforms(arm, links);
+    }
+}
+
+/// Writes the link entities' transforms from the simulated poses.
+fn write_link_transforms(
+    arm: &mut RobotArm,
+    mut links: Query<(&ArmLink, &mut Transform, &mut GlobalTransform)>,
+) {
     let poses = arm.sim.body_poses();
     for (link, mut transform, mut global) in &mut links {
         if link.body > 0 {
@@ -713,6 +727,15 @@ fn step_arm(
             *global = GlobalTransform::from(*transform);
         }
     }
+}
+
+/// Once per frame (after the frame's physics steps): the link entities follow the arm
+/// for drawing and for everything that reads them between updates.
+fn mirror_link_bodies(
+    mut arm: ResMut<RobotArm>,
+    links: Query<(&ArmLink, &mut Transform, &mut GlobalTransform)>,
+) {
+    write_link_transforms(&mut arm, links);
 }
 
 /// After the physics step: every contact of an arm collider becomes a wrench on its body
@@ -733,7 +756,18 @@ fn read_arm_contacts(
     >,
     bodies: Query<&RigidBody>,
     globals: Query<&GlobalTransform>,
-    mut fixed_colliders: Local<Vec<(Entity, Pose, Aabb)>>,
+    moved: Query<
+        (),
+        (
+            Without<ArmCollider>,
+            Or<(
+                Changed<GlobalTransform>,
+                Changed<Collider>,
+                Changed<RigidBody>,
+            )>,
+        ),
+    >,
+    mut fixed_colliders: Local<(Vec<(Entity, Pose, Aabb)>, usize)>,
 ) {
     let arm = &mut *arm;
     arm.wrenches.clear();
@@ -749,18 +783,24 @@ fn read_arm_contacts(
             *world = frame::pose_to_world(pose);
         }
     }
-    // Fixed bodies (and colliders without a body), with their poses and boxes, once.
-    fixed_colliders.clear();
-    for (other, collider, global, rigid_body, parent) in &others {
-        let fixed = match rigid_body {
-            Some(RigidBody::Dynamic) => false,
-            Some(_) => true,
-            None => parent.is_none(),
-        };
-        if fixed {
-            let t = global.compute_transform();
-            let pose = Pose::from_parts(t.translation, t.rotation);
-            fixed_colliders.push((other, pose, collider.raw.compute_aabb(&pose)));
+    // Fixed bodies (and colliders without a body), with their poses and boxes: found
+    // again only when one was added, removed, moved or changed.
+    let (fixed_colliders, seen) = &mut *fixed_colliders;
+    let count = others.iter().len();
+    if !moved.is_empty() || count != *seen {
+        *seen = count;
+        fixed_colliders.clear();
+        for (other, collider, global, rigid_body, parent) in &others {
+            let fixed = match rigid_body {
+                Some(RigidBody::Dynamic) => false,
+                Some(_) => true,
+                None => parent.is_none(),
+            };
+            if fixed {
+                let t = global.compute_transform();
+                let pose = Pose::from_parts(t.translation, t.rotation);
+                fixed_colliders.push((other, pose, collider.raw.compute_aabb(&pose)));
+            }
         }
     }
     for (entity, collider, local, shape) in &arm_colliders {
