@@ -277,10 +277,7 @@ impl RobotArm {
     ) -> Result<(), String> {
         let tip = self.sim.tip_pose().translation.vector;
         let target = control.target_world.map(frame::point_to_root);
-        let learned = matches!(
-            control.kind,
-            ControllerKind::Learned | ControllerKind::LearnedAvoid
-        );
+        let learned = control.kind.is_learned();
         let rebuild = control.kind != self.active.kind
             || (learned
                 && (control.target_world != self.active.target_world
@@ -642,11 +639,7 @@ fn apply_control_selection(
     layout: Res<SceneLayout>,
     mut arm: ResMut<RobotArm>,
 ) {
-    let learned = matches!(
-        control.kind,
-        ControllerKind::Learned | ControllerKind::LearnedAvoid
-    );
-    let replan = learned && arm.planned_revision != Some(layout.revision);
+    let replan = control.kind.is_learned() && arm.planned_revision != Some(layout.revision);
     if arm.active == *control && !factory.is_changed() && !replan {
         return;
     }

@@ -223,15 +223,11 @@ fn replan_path(
     mode: Res<ControlMode>,
     active: Res<ActiveSkill>,
     mut planned: ResMut<PlannedPath>,
-    mut skill_generation: Local<usize>,
-    mut last_skill: Local<Option<usize>>,
 ) {
-    let id = active.skill.as_ref().map(|s| Arc::as_ptr(s) as usize);
-    if *last_skill != id {
-        *last_skill = id;
-        *skill_generation += 1;
-    }
-    let key = (layout.revision, mode.0, *skill_generation);
+    // The skill by identity: a hot-swapped skill is a new allocation while the old one
+    // is still alive, so the address changes.
+    let skill_id = active.skill.as_ref().map_or(0, |s| Arc::as_ptr(s) as usize);
+    let key = (layout.revision, mode.0, skill_id);
     if planned.planned_for == Some(key) {
         return;
     }

@@ -310,10 +310,8 @@ pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
     }
     prime_headless(&mut app);
     let world = app.world_mut();
-    if matches!(
-        run.kind,
-        ControllerKind::Learned | ControllerKind::LearnedAvoid
-    ) && let Some(error) = world.resource::<ActiveSkill>().error.clone()
+    if run.kind.is_learned()
+        && let Some(error) = world.resource::<ActiveSkill>().error.clone()
     {
         anyhow::bail!("{error} (pass --stand-ins to run the stand-ins)");
     }
@@ -345,10 +343,6 @@ pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
     let limiter = world.resource::<LimiterStatus>();
     let tracker = world.resource::<RunTracker>();
     let has_obstacles = !tracker.obstacles.is_empty();
-    let learned = matches!(
-        run.kind,
-        ControllerKind::Learned | ControllerKind::LearnedAvoid
-    );
     Ok(RunSummary {
         scenario: run.scenario,
         mode: run.kind.name().into(),
@@ -363,7 +357,7 @@ pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
         real_time_factor: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3 / wall_s,
         simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3,
         recording,
-        learned_parts: if learned {
+        learned_parts: if run.kind.is_learned() {
             world.resource::<LearnedPartsFactory>().description.clone()
         } else {
             "-".into()
@@ -377,17 +371,18 @@ fn run_mode(
     out: &Path,
     skill: Option<PathBuf>,
 ) -> anyhow::Result<RunSummary> {
+    let channel = scenario.channel()?;
     let human = VirtualHuman::new(
         Vec::new(),
         scenario.human_stiffness_n_per_m as f32,
         scenario.human_damping_n_s_per_m as f32,
-        scenario.channel()?,
+        channel,
     )
     .along_scene(
         &scenario.scene,
         scenario.speed_m_per_s,
         scenario.hold_s,
-        scenario.channel()?,
+        channel,
     );
     let script_s = human.path.last().map_or(0.0, |w| w.t_s);
     run_scripted(ScriptedRun {

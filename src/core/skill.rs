@@ -396,9 +396,12 @@ pub fn train_skill(
             .sum()
     };
     let lead_s = (0..=50)
-        .map(|i| i as f64 * 0.02)
-        .min_by(|a, b| fit(*a).total_cmp(&fit(*b)))
-        .unwrap_or(0.0);
+        .map(|i| {
+            let lead = i as f64 * 0.02;
+            (lead, fit(lead))
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(0.0, |(lead, _)| lead);
     let mut motion_error = 0.0;
     let mut samples = 0usize;
     let stiffness_demos: Vec<Demonstration> = demos
@@ -619,21 +622,18 @@ impl Skill {
 
     /// The planned reference for `request`: the rollout (with via points and obstacles)
     /// over three demonstration durations plus the lead, sampled every 10 ms, in the base
-    /// frame. Obstacles: see [`Skill::wrap_points`].
+    /// frame. Obstacles: see `wrap_points`; each refinement wraps the same nominal plan
+    /// with a doubled margin.
     pub fn plan(&self, request: &PlanRequest) -> Result<ModulatedMotion, SkillError> {
-        let mut vias: Vec<(f64, Vector3<f64>)> = Vec::new();
-        let mut plan = self.plan_through(request, &request.via_points)?;
+        let nominal = self.plan_through(request, &request.via_points)?;
         if request.obstacles.is_empty() {
-            return Ok(plan);
+            return Ok(nominal);
         }
+        let mut vias: Vec<(f64, Vector3<f64>)> = Vec::new();
+        let mut plan = nominal.clone();
         let mut margin = WRAP_MARGIN;
         let mut outcomes = Vec::new();
-        for attempt in 0..=WRAP_REFINEMENTS {
-            let nominal = if attempt == 0 {
-                plan.clone()
-            } else {
-                self.plan_through(request, &request.via_points)?
-            };
+        for _ in 0..=WRAP_REFINEMENTS {
             vias.clear();
             outcomes.clear();
             for (centre, radius) in &request.obstacles {

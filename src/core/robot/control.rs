@@ -132,6 +132,11 @@ impl ControllerKind {
             Self::LearnedAvoid => "learned-avoid",
         }
     }
+
+    /// `learned` or `learned-avoid`: the modes that run learning parts.
+    pub fn is_learned(self) -> bool {
+        matches!(self, Self::Learned | Self::LearnedAvoid)
+    }
 }
 
 impl fmt::Display for ControllerKind {
