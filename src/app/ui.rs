@@ -159,6 +159,17 @@ fn capture_input(wants: Option<Res<EguiWantsInput>>, mut capture: ResMut<UiCaptu
     }
 }
 
+/// A fixed live plot of `height` points: legend, no drag, zoom or scroll, y from 0.
+fn live_plot(id: &str, height: f32) -> Plot<'_> {
+    Plot::new(id)
+        .height(height)
+        .legend(Legend::default())
+        .allow_drag(false)
+        .allow_zoom(false)
+        .allow_scroll(false)
+        .include_y(0.0)
+}
+
 fn vector_label(v: Vec3) -> String {
     format!(
         "|{:6.2}| N  ({:6.2}, {:6.2}, {:6.2})",
@@ -387,31 +398,17 @@ fn panel(
                 .default_open(true)
                 .show(ui, |ui| {
                     ui.label("force (N)");
-                    Plot::new("force plot")
-                        .height(70.0)
-                        .legend(Legend::default())
-                        .allow_drag(false)
-                        .allow_zoom(false)
-                        .allow_scroll(false)
-                        .include_y(0.0)
-                        .show(ui, |plot| {
-                            plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
-                            plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
-                            plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
-                        });
+                    live_plot("force plot", 70.0).show(ui, |plot| {
+                        plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
+                        plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
+                        plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
+                    });
                     ui.label("principal stiffness (N/m)");
-                    Plot::new("stiffness plot")
-                        .height(70.0)
-                        .legend(Legend::default())
-                        .allow_drag(false)
-                        .allow_zoom(false)
-                        .allow_scroll(false)
-                        .include_y(0.0)
-                        .show(ui, |plot| {
-                            for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
-                                plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
-                            }
-                        });
+                    live_plot("stiffness plot", 70.0).show(ui, |plot| {
+                        for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
+                            plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
+                        }
+                    });
                     ui.label("effort (N s)");
                     Plot::new("effort plot")
                         .height(60.0)
