@@ -221,8 +221,9 @@ fn core_sim_speed(integrator: Integrator) -> (f64, usize) {
 }
 
 /// Simulated seconds per wall second of the headless app: the fixed controller pulls
-/// the carried box onto the table, 10 s at 1 kHz, 100 physics steps per update.
-fn app_sim_speed() -> (f64, usize) {
+/// the carried box onto the table, 10 s at 1 kHz, 100 physics steps per update. Also the
+/// wall time of each update (0.1 s simulated).
+fn app_sim_speed() -> (f64, usize, Vec<f64>) {
     let mut app = headless_app(100);
     prime_headless(&mut app);
     let start_tip = app.world_mut().resource_mut::<RobotArm>().tip_world();
@@ -232,16 +233,37 @@ fn app_sim_speed() -> (f64, usize) {
     };
     let updates = 100;
     let mut contact_steps = 0;
+    let mut update_wall_s = Vec::with_capacity(updates);
     let start = Instant::now();
     for _ in 0..updates {
+        let update_start = Instant::now();
         app.update();
+        update_wall_s.push(update_start.elapsed().as_secs_f64());
         contact_steps += usize::from(app.world().resource::<RobotArm>().contact_points > 0);
     }
     let wall = start.elapsed().as_secs_f64();
-    (updates as f64 * 0.1 / wall, contact_steps * 100)
+    (
+        updates as f64 * 0.1 / wall,
+        contact_steps * 100,
+        update_wall_s,
+    )
 }
 
 fn main() {
+    // `cargo bench --bench controller -- app` runs only the headless-app figure (to profile it).
+    if std::env::args().skip(1).any(|a| a == "app") {
+        let (speed, contacts, mut updates) = app_sim_speed();
+        updates.sort_by(f64::total_cmp);
+        let ms = |i: usize| updates[i] * 1e3;
+        println!(
+            "headless app: {speed:.1} x real time, {contacts} contact steps; update ms min {:.2} median {:.2} p90 {:.2} max {:.2}",
+            ms(0),
+            ms(updates.len() / 2),
+            ms(updates.len() * 9 / 10),
+            ms(updates.len() - 1)
+        );
+        return;
+    }
     let chain = panda();
     let states = recorded_states(&chain);
     println!(
@@ -269,11 +291,26 @@ fn main() {
             name, f.median_us, f.p99_us, f.max_us, f.allocations_per_tick, f.clips
         );
     }
-    println!("\nheadless arm simulation at 1 kHz (10 s simulated), contact included");
+    // This 2-core VM's speed varies by up to 1.5x between runs a second apart (the same
+    // binary gave 120-200x for the core RK4 run), so each figure is the median of
+    // `REPEATS` runs, with the slowest and fastest beside it.
+    const REPEATS: usize = 7;
     println!(
-        "{:<46} {:>12} {:>14}",
-        "run", "x real time", "contact steps"
+        "\nheadless arm simulation at 1 kHz (10 s simulated), contact included; x real time over {REPEATS} runs"
     );
+    println!(
+        "{:<46} {:>8} {:>8} {:>8} {:>14}",
+        "run", "median", "slowest", "fastest", "contact steps"
+    );
+    let row = |name: &str, mut speeds: Vec<f64>, contacts: usize| {
+        speeds.sort_by(f64::total_cmp);
+        println!(
+            "{name:<46} {:>8.0} {:>8.0} {:>8.0} {contacts:>14}",
+            speeds[speeds.len() / 2],
+            speeds[0],
+            speeds[speeds.len() - 1]
+        );
+    };
     for (name, integrator) in [
         ("core RK4 + learned + plane contact", Integrator::Rk4),
         (
@@ -281,10 +318,13 @@ fn main() {
             Integrator::SemiImplicitEuler,
         ),
     ] {
-        let (speed, contacts) = core_sim_speed(integrator);
-        println!("{name:<46} {speed:>12.0} {contacts:>14}");
+        let runs: Vec<(f64, usize)> = (0..REPEATS).map(|_| core_sim_speed(integrator)).collect();
+        row(name, runs.iter().map(|r| r.0).collect(), runs[0].1);
     }
-    let (speed, contacts) = app_sim_speed();
-    let name = "headless app: engine + rapier + robot (fixed)";
-    println!("{name:<46} {speed:>12.1} {contacts:>14}");
+    let runs: Vec<(f64, usize, Vec<f64>)> = (0..REPEATS).map(|_| app_sim_speed()).collect();
+    row(
+        "headless app: engine + rapier + robot (fixed)",
+        runs.iter().map(|r| r.0).collect(),
+        runs[0].1,
+    );
 }

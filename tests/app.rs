@@ -108,6 +108,75 @@ fn a_ball_lands_on_the_table() {
     );
 }
 
+#[derive(Resource, Default)]
+struct RapierRuns(u32);
+
+fn count_rapier_runs(mut runs: ResMut<RapierRuns>) {
+    runs.0 += 1;
+}
+
+/// rapier's systems run once per update while no dynamic body exists, every physics step
+/// once one does, and a ball spawned after a second without one falls the distance
+/// rapier's integration predicts (the test above's closed form) from where it was put.
+#[test]
+fn rapier_runs_every_step_only_while_a_dynamic_body_exists() {
+    let mut app = headless_app(10);
+    app.init_resource::<RapierRuns>()
+        .add_systems(FixedUpdate, count_rapier_runs.in_set(PhysicsSet::Writeback));
+    prime_headless(&mut app);
+    for _ in 0..100 {
+        app.update();
+    }
+    assert_eq!(
+        app.world().resource::<RapierRuns>().0,
+        100,
+        "1000 steps without a dynamic body: one rapier sync per update"
+    );
+
+    let start = Vec3::new(0.3, 2.0, 0.0);
+    app.world_mut().spawn((
+        Probe,
+        Transform::from_translation(start),
+        RigidBody::Dynamic,
+        Collider::ball(0.05),
+    ));
+    app.world_mut().resource_mut::<RapierRuns>().0 = 0;
+    for _ in 0..20 {
+        app.update();
+    }
+    // The first update's first step syncs the new body before anything knows it is
+    // dynamic; every step of it solves from then on.
+    assert_eq!(app.world().resource::<RapierRuns>().0, 200);
+    let y = app
+        .world_mut()
+        .query_filtered::<&Transform, With<Probe>>()
+        .single(app.world())
+        .unwrap()
+        .translation
+        .y;
+    let substeps = app
+        .world_mut()
+        .query::<&RapierContextSimulation>()
+        .single(app.world())
+        .unwrap()
+        .integration_parameters
+        .num_solver_iterations as f64;
+    let h = physics::PHYSICS_DT as f64 / substeps;
+    let fallen = (start.y - y) as f64;
+    // The body enters rapier in the first of the 200 steps; the solver may or may not
+    // integrate it in that same step.
+    let predicted = |n: f64| {
+        let m = n * substeps;
+        physics::GRAVITY as f64 * h * h * m * (m + 1.0) / 2.0
+    };
+    assert!(
+        (fallen - predicted(200.0)).abs() < 2e-5 || (fallen - predicted(199.0)).abs() < 2e-5,
+        "fell {fallen} m; 200 steps predict {} m, 199 predict {} m",
+        predicted(200.0),
+        predicted(199.0)
+    );
+}
+
 mod robot {
     //! The arm in the app: the core dynamics stepped at 1 kHz in `FixedUpdate`, the links
     //! mirrored as rapier kinematic bodies, contacts fed back as wrenches.

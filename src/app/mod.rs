@@ -21,7 +21,8 @@ pub mod ui;
 
 use std::path::PathBuf;
 
-use bevy::ecs::schedule::{ScheduleLabel, SingleThreadedExecutor};
+use bevy::app::FixedMainScheduleOrder;
+use bevy::ecs::schedule::{InternedScheduleLabel, ScheduleLabel, SingleThreadedExecutor};
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 
@@ -110,7 +111,24 @@ fn single_threaded(app: &mut App, schedule: impl ScheduleLabel) {
 pub fn prime_headless(app: &mut App) {
     app.finish();
     app.cleanup();
+    skip_empty_fixed_schedules(app);
     app.update();
+}
+
+/// An empty fixed schedule still costs a schedule lookup and an executor run in every
+/// physics step; the headless app drops those that have no systems once its plugins are
+/// built (FixedFirst, FixedPreUpdate and FixedLast here).
+fn skip_empty_fixed_schedules(app: &mut App) {
+    let world = app.world_mut();
+    let schedules = world.resource::<Schedules>();
+    let order = world.resource::<FixedMainScheduleOrder>();
+    let kept: Vec<InternedScheduleLabel> = order
+        .labels
+        .iter()
+        .copied()
+        .filter(|label| schedules.get(*label).is_some_and(|s| s.systems_len() > 0))
+        .collect();
+    world.resource_mut::<FixedMainScheduleOrder>().labels = kept;
 }
 
 /// A screenshot to take after rendering a number of frames.

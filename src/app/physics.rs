@@ -19,6 +19,7 @@ pub(super) fn plugin(app: &mut App) {
             dt: PHYSICS_DT,
             substeps: 1,
         })
+        .init_resource::<RapierWork>()
         .add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
         .configure_sets(
             FixedUpdate,
@@ -26,30 +27,71 @@ pub(super) fn plugin(app: &mut App) {
                 .chain()
                 .before(PhysicsSet::SyncBackend),
         )
+        .configure_sets(
+            FixedUpdate,
+            (
+                PhysicsSet::SyncBackend,
+                PhysicsSet::StepSimulation,
+                PhysicsSet::Writeback,
+            )
+                .run_if(rapier_has_work),
+        )
         .configure_sets(FixedUpdate, SimSystems::Record.after(PhysicsSet::Writeback))
         .add_systems(Startup, set_gravity)
+        .add_systems(First, sync_rapier_once_this_frame)
         .add_systems(
             FixedUpdate,
-            step_only_with_dynamic_bodies
-                .after(SimSystems::Control)
-                .before(PhysicsSet::SyncBackend),
+            (
+                decide_rapier_work
+                    .after(SimSystems::Control)
+                    .before(PhysicsSet::SyncBackend),
+                rapier_synced
+                    .after(PhysicsSet::Writeback)
+                    .before(SimSystems::Record),
+            ),
         );
 }
 
-/// rapier's solver only matters for dynamic bodies: the arm is integrated by the core
-/// and its contacts with fixed bodies are computed by the robot plugin from the shapes.
-/// Without a dynamic body the pipeline step is skipped (rapier still moves the
-/// colliders with their bodies), which made the headless transport run about 1.3x
-/// faster; a dynamic body (a box to push, the falling ball of the tests) switches it on
-/// again in the same step.
-fn step_only_with_dynamic_bodies(
+/// Whether rapier runs in this physics step, and whether its solver steps.
+///
+/// rapier's solver only matters for dynamic bodies: the arm is integrated by the core,
+/// and its contacts with fixed bodies are computed by the robot plugin from the shapes,
+/// so nothing reads rapier's state unless a dynamic body exists (a box to push, the
+/// falling ball of the tests). Without one, rapier's ~18 systems run once per frame
+/// (keeping its bodies and colliders at most a frame behind, so that a dynamic body
+/// spawned later starts from current poses) instead of at 1 kHz.
+#[derive(Resource, Debug, Default)]
+pub struct RapierWork {
+    /// A dynamic body exists: rapier syncs, solves and writes back every step.
+    pub solving: bool,
+    /// No step of this frame has synced rapier yet.
+    pub sync_due: bool,
+}
+
+fn rapier_has_work(work: Res<RapierWork>) -> bool {
+    work.solving || work.sync_due
+}
+
+fn sync_rapier_once_this_frame(mut work: ResMut<RapierWork>) {
+    work.sync_due = true;
+}
+
+fn rapier_synced(mut work: ResMut<RapierWork>) {
+    work.sync_due = false;
+}
+
+/// Turns rapier's solver on exactly while a dynamic body exists (in the same step that
+/// one appears); skipping the solver made the headless transport run about 1.3x faster.
+fn decide_rapier_work(
     bodies: Query<&RigidBody>,
     mut configs: Query<&mut RapierConfiguration>,
+    mut work: ResMut<RapierWork>,
 ) {
-    let active = bodies.iter().any(|b| matches!(b, RigidBody::Dynamic));
+    let solving = bodies.iter().any(|b| matches!(b, RigidBody::Dynamic));
+    work.solving = solving;
     for mut config in &mut configs {
-        if config.physics_pipeline_active != active {
-            config.physics_pipeline_active = active;
+        if config.physics_pipeline_active != solving {
+            config.physics_pipeline_active = solving;
         }
     }
 }

@@ -45,7 +45,7 @@ use crate::core_lib::robot::{
     Shape, StraightLineReference, build_controller,
 };
 
-use super::physics::PHYSICS_HZ;
+use super::physics::{PHYSICS_HZ, RapierWork};
 use super::recording::RecordingSystems;
 use super::scene::palette;
 use super::state::{
@@ -655,7 +655,7 @@ fn step_arm(
     intent: Res<HumanIntent>,
     mut arm: ResMut<RobotArm>,
     links: Query<(&ArmLink, &mut Transform, &mut GlobalTransform)>,
-    physics: Query<&RapierConfiguration>,
+    rapier: Res<RapierWork>,
 ) {
     let arm = &mut *arm;
     // The partner pushes on the carried object, held rigidly at the tip: the wrist sensor
@@ -700,7 +700,7 @@ fn step_arm(
     }
     // rapier needs the link bodies every step only while it solves (a dynamic body
     // exists); otherwise [`mirror_link_bodies`] moves them once per frame.
-    if physics.iter().any(|c| c.physics_pipeline_active) {
+    if rapier.solving {
         write_link_transforms(arm, links);
     }
 }
@@ -760,13 +760,19 @@ fn read_arm_contacts(
             )>,
         ),
     >,
+    rapier: Res<RapierWork>,
     mut fixed_colliders: Local<(Vec<(Entity, Pose, Aabb)>, usize)>,
 ) {
     let arm = &mut *arm;
     arm.wrenches.clear();
     arm.contact_points = 0;
     arm.contact_force_world = Vec3::ZERO;
-    let context = context.single().ok();
+    // rapier's narrow phase holds contacts with dynamic bodies only while it solves.
+    let context = if rapier.solving {
+        context.single().ok()
+    } else {
+        None
+    };
     let dt = 1.0 / PHYSICS_HZ;
     {
         let RobotArm {
@@ -803,7 +809,12 @@ fn read_arm_contacts(
         let body = collider.body - 1;
         let world = arm.body_world[body] * *local;
         let pose = Pose::from_parts(world.translation, world.rotation);
-        let aabb = shape.raw.compute_aabb(&pose);
+        // The broad phase on the shape's bounding sphere: one point to move, where the
+        // shape's own box would take six support queries for a cylinder.
+        let sphere = shape.raw.compute_local_bounding_sphere();
+        let reach = Vec3::splat(sphere.radius);
+        let center = world.transform_point(sphere.center);
+        let aabb = Aabb::new(center - reach, center + reach);
         // Fixed bodies: parry's contact at the link's current pose, a compliant normal force.
         for (other, other_pose, other_aabb) in fixed_colliders.iter() {
             if !aabb.intersects(other_aabb) {
