@@ -298,11 +298,78 @@ mod robot {
             end.y,
             end.y - 0.05
         );
+        // The table pushes back what the controller's spring pulls: down through the
+        // normal force, sideways (where the box landed off the target) through friction
+        // inside its cone.
         let f = arm.contact_force_world;
-        let pull = 200.0 * (end.y - target.y);
+        let pull = 200.0 * (target - end);
         assert!(
-            (f.y - pull).abs() < 0.3 && f.x.abs() < 0.1 && f.z.abs() < 0.1,
-            "contact force {f} N"
+            (f.y + pull.y).abs() < 0.3
+                && (f.x + pull.x).abs() < 0.3
+                && (f.z + pull.z).abs() < 0.3
+                && f.xz().length() <= 0.4 * f.y * 1.01,
+            "contact force {f} N against a pull of {pull} N"
+        );
+    }
+
+    /// Friction between the carried box and the table: the fixed controller presses the
+    /// box down (`f_n` = K x 8 cm, about 16 N) wherever it lands, then pulls it sideways
+    /// from there. A pull inside the cone (`K e < mu f_n`) leaves the box where it is; a
+    /// pull outside it drags the box until the pull falls back to the cone, so the box
+    /// stops with `K e = mu f_n` and the table holds it with `mu f_n`. A frictionless
+    /// table would let the box reach the target in both cases.
+    #[test]
+    fn the_table_holds_the_box_inside_the_friction_cone_and_lets_it_slide_outside() {
+        let mut app = headless_app(100);
+        prime_headless(&mut app);
+        let start = tip(&mut app);
+        let pull_to = |app: &mut App, x: f32, seconds: u32| {
+            *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
+                kind: ControllerKind::Fixed,
+                target_world: Some(Vec3::new(x, -0.03, start.z)),
+            };
+            run_seconds(app, seconds);
+            let end = tip(app);
+            let arm = app.world().resource::<RobotArm>();
+            (end, arm.contact_force_world, arm.contact_points)
+        };
+        let (pressed, f, points) = pull_to(&mut app, start.x, 3);
+        assert!(points > 0, "the box touches the table");
+        let (k, mu) = (200.0, 0.4);
+        assert!((14.0..18.0).contains(&f.y), "pressed with {f} N");
+        let (held, f, _) = pull_to(&mut app, pressed.x, 1);
+        let cone = mu * f.y;
+
+        // 2 cm: 4 N against a cone of about 6.4 N.
+        assert!(k * 0.02 < 0.8 * cone);
+        let (held_pulled, f, _) = pull_to(&mut app, pressed.x + 0.02, 2);
+        assert!(
+            (held_pulled.x - held.x).abs() < 1e-3,
+            "held: moved {} m under a {} N pull",
+            held_pulled.x - held.x,
+            k * 0.02
+        );
+        assert!(f.x.abs() <= mu * f.y * 1.01, "inside the cone: {f}");
+
+        // 6 cm: 12 N, outside the cone.
+        let target = pressed.x + 0.06;
+        let (slid, f, _) = pull_to(&mut app, target, 3);
+        assert!(
+            slid.x - held.x > 0.01,
+            "slid {} m under a {} N pull",
+            slid.x - held.x,
+            k * 0.06
+        );
+        let cone = mu * f.y;
+        let pull = k * (target - slid.x);
+        assert!(
+            (pull - cone).abs() < 0.15 * cone,
+            "stopped with the pull {pull} N, the cone is {cone} N"
+        );
+        assert!(
+            (-f.x - cone).abs() < 0.15 * cone,
+            "the table holds it back with {} N (cone {cone} N)",
+            f.x
         );
     }
 }

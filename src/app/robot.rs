@@ -15,12 +15,15 @@
 //! - against a *fixed* body (table, fixed obstacles), which rapier does not solve against
 //!   a kinematic body, a compliant normal contact ([`PenaltyContact`]) from the
 //!   penetration depth and its rate, found by parry (rapier's geometry) between the link
-//!   collider at its current pose and the fixed collider, after an AABB test. (rapier's
+//!   collider at its current pose and the fixed collider, after a bounding-box test, plus
+//!   Coulomb friction with a stick spring between the link's point that first touched
+//!   and the point of the fixed body it stuck to ([`Friction`](crate::core_lib::robot::Friction)). (rapier's
 //!   own narrow phase reported kinematic-fixed pairs only intermittently here: a box
 //!   pressed on the table sank 2 cm before a contact showed up; the link colliders
 //!   therefore keep rapier's default collision types and its narrow phase skips them.)
 //!
-//! Friction is not fed back. Fixed contacts use one (deepest) point per collider pair.
+//! Friction against dynamic bodies is rapier's (it acts on the body; the arm feels only
+//! the normal impulses). Fixed contacts use one (deepest) point per collider pair.
 //! The wrenches are found after the step and act during the next one (a 1 ms lag).
 //!
 //! Frames: the URDF is Z-up in its root frame; the app's world is Y-up with the table top
@@ -31,6 +34,7 @@
 use std::f32::consts::FRAC_PI_2;
 
 use bevy::platform::cell::SyncCell;
+use bevy::platform::collections::HashMap;
 use bevy::prelude::*;
 use bevy_rapier3d::parry::bounding_volume::{Aabb, BoundingVolume};
 use bevy_rapier3d::parry::query::contact;
@@ -762,7 +766,9 @@ fn read_arm_contacts(
     >,
     rapier: Res<RapierWork>,
     mut fixed_colliders: Local<(Vec<(Entity, Pose, Aabb)>, usize)>,
+    mut friction_anchors: Local<FrictionAnchors>,
 ) {
+    friction_anchors.step += 1;
     let arm = &mut *arm;
     arm.wrenches.clear();
     arm.contact_points = 0;
@@ -816,11 +822,11 @@ fn read_arm_contacts(
         let center = world.transform_point(sphere.center);
         let aabb = Aabb::new(center - reach, center + reach);
         // Fixed bodies: parry's contact at the link's current pose, a compliant normal force.
-        for (other, other_pose, other_aabb) in fixed_colliders.iter() {
+        for (other_entity, other_pose, other_aabb) in fixed_colliders.iter() {
             if !aabb.intersects(other_aabb) {
                 continue;
             }
-            let Ok((_, other, ..)) = others.get(*other) else {
+            let Ok((_, other, ..)) = others.get(*other_entity) else {
                 continue;
             };
             let Ok(Some(c)) = contact(&pose, &*shape.raw, other_pose, &*other.raw, 0.0) else {
@@ -833,14 +839,49 @@ fn read_arm_contacts(
             let n_root = frame::vector_to_root(-c.normal1);
             let p_root = frame::point_to_root(c.point1);
             let v = arm.sim.point_velocity(body, &p_root);
-            if let Some(w) = arm
+            let Some(normal) = arm
                 .contact
                 .wrench(body, p_root, n_root, -c.dist as f64, &v, 1.0)
-            {
-                arm.contact_points += 1;
+            else {
+                continue;
+            };
+            // Friction between two material points: the link's point that first touched
+            // (kept in the link's frame) and the point of the other body it stuck to.
+            let step = friction_anchors.step;
+            let body_pose = arm.sim.body_poses()[body];
+            let stuck = friction_anchors
+                .anchors
+                .entry((entity, *other_entity))
+                .or_insert(StuckContact {
+                    on_link: body_pose.inverse_transform_point(&p_root.into()).coords,
+                    on_other: p_root,
+                    step,
+                });
+            stuck.step = step;
+            let material = (body_pose * nalgebra::Point3::from(stuck.on_link)).coords;
+            let material_velocity = arm.sim.point_velocity(body, &material);
+            let (friction, anchor) = arm.contact.friction.tangential_force(
+                normal.force.norm(),
+                &n_root,
+                &material,
+                &material_velocity,
+                &stuck.on_other,
+                1.0,
+            );
+            stuck.on_other = anchor;
+            for w in [
+                normal,
+                ExternalWrench {
+                    body,
+                    point: material,
+                    force: friction,
+                    moment: Vector3::zeros(),
+                },
+            ] {
                 arm.contact_force_world += frame::vector_to_world(&w.force);
                 arm.wrenches.push(w);
             }
+            arm.contact_points += 1;
         }
         // Dynamic bodies: the impulses of rapier's solver, from its narrow phase.
         let Some(context) = context.as_ref() else {
@@ -901,4 +942,27 @@ fn read_arm_contacts(
             }
         }
     }
+    // A contact that ended forgets where it stuck.
+    let step = friction_anchors.step;
+    friction_anchors
+        .anchors
+        .retain(|_, stuck| stuck.step == step);
+}
+
+/// Where each touching pair (arm collider, fixed collider) sticks (see
+/// [`Friction`](crate::core_lib::robot::Friction)).
+#[derive(Default)]
+struct FrictionAnchors {
+    anchors: HashMap<(Entity, Entity), StuckContact>,
+    step: u64,
+}
+
+/// The two material points of a contact's friction spring, root frame.
+struct StuckContact {
+    /// The link's point, in the link's body frame.
+    on_link: Vector3<f64>,
+    /// The other body's point (it is fixed).
+    on_other: Vector3<f64>,
+    /// The last step that saw the pair touch.
+    step: u64,
 }

@@ -21,7 +21,7 @@ pub mod sim;
 #[cfg(test)]
 mod tests;
 
-pub use contact::{PenaltyContact, PlaneContact};
+pub use contact::{Friction, PenaltyContact, PlaneContact};
 pub use control::{
     BoundedPolicy, CartesianGains, ConstantImpedance, ControlError, ControlInput, ControlOutput,
     Controller, ControllerKind, FixedImpedance, Impedance, ImpedancePolicy, LearnedImpedance,

@@ -975,3 +975,81 @@ fn fixed_controller_at_rest_settles_with_the_armature_and_rings_without_it() {
         peak[1]
     );
 }
+
+/// Coulomb's law for any contact state: the friction force lies in the tangent plane,
+/// never exceeds `mu f_n`, and a slipping contact's new anchor reproduces the same force
+/// (on the cone) when asked again at the same point and velocity.
+#[test]
+fn friction_stays_in_the_cone_and_a_slipping_anchor_reproduces_its_force() {
+    let friction = Friction::default();
+    let mut rng = StdRng::seed_from_u64(11);
+    let mut slipped = 0;
+    for _ in 0..2000 {
+        let normal = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            1.0,
+        )
+        .normalize();
+        let normal_force = rng.random_range(0.0..50.0);
+        let point = Vector3::from_fn(|_, _| rng.random_range(-0.5..0.5));
+        let anchor = point + Vector3::from_fn(|_, _| rng.random_range(-0.002..0.002));
+        let velocity = Vector3::from_fn(|_, _| rng.random_range(-0.05..0.05));
+        let share = rng.random_range(0.25..1.0);
+        let (force, moved) =
+            friction.tangential_force(normal_force, &normal, &point, &velocity, &anchor, share);
+        let limit = friction.coefficient * normal_force;
+        assert!(force.dot(&normal).abs() < 1e-9 * (1.0 + force.norm()));
+        assert!(force.norm() <= limit * (1.0 + 1e-12) + 1e-12);
+        if moved != anchor {
+            slipped += 1;
+            assert!(
+                (force.norm() - limit).abs() < 1e-9 * (1.0 + limit),
+                "on the cone"
+            );
+            let (again, _) =
+                friction.tangential_force(normal_force, &normal, &point, &velocity, &moved, share);
+            assert!((again - force).norm() < 1e-9 * (1.0 + limit));
+        }
+    }
+    assert!(
+        (200..1800).contains(&slipped),
+        "both regimes drawn: {slipped}"
+    );
+}
+
+/// A 2 kg block on a table (`f_n = m g`), pushed sideways for 1 s at 1 kHz: below the
+/// cone it sticks, held by the stick spring at `F / k`; above it, it slides with
+/// Coulomb's closed-form acceleration `(F - mu m g) / m` (less the short stick phase).
+#[test]
+fn a_block_pushed_below_the_cone_sticks_and_above_it_slides_at_coulombs_acceleration() {
+    let friction = Friction::default();
+    let (m, g, dt) = (2.0, 9.81, 1e-3);
+    let normal_force = m * g;
+    let cone = friction.coefficient * normal_force;
+    let push = |push_n: f64| {
+        let (mut x, mut v) = (Vector3::zeros(), Vector3::zeros());
+        let mut anchor = x;
+        for _ in 0..1000 {
+            let (f, moved) =
+                friction.tangential_force(normal_force, &Vector3::z(), &x, &v, &anchor, 1.0);
+            anchor = moved;
+            v += (Vector3::x() * push_n + f) / m * dt;
+            x += v * dt;
+        }
+        (x.x, v.x)
+    };
+    let (x, v) = push(0.5 * cone);
+    let held = 0.5 * cone / friction.stiffness_n_per_m;
+    assert!(
+        (x - held).abs() < 0.05 * held,
+        "stuck at {x} m, spring {held} m"
+    );
+    assert!(v.abs() < 1e-4, "at rest: {v} m/s");
+    let (x, _) = push(2.0 * cone);
+    let expected = 0.5 * (2.0 * cone - cone) / m * 1.0_f64.powi(2);
+    assert!(
+        (x - expected).abs() < 0.02 * expected,
+        "slid {x} m, Coulomb gives {expected} m"
+    );
+}
