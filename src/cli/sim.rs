@@ -207,7 +207,12 @@ pub struct RunSummary {
     /// (N/m; 0 for zero-gravity).
     pub peak_stiffness_n_per_m: f64,
     pub mean_stiffness_n_per_m: f64,
+    /// Simulated over wall time of the physics steps after the first update.
     pub real_time_factor: f64,
+    /// Wall time of the first update, ms: where the learned modes plan their reference
+    /// and build their controller (tens of ms), which would otherwise dominate the speed
+    /// of a short run.
+    pub first_update_ms: f64,
     pub simulated_s: f64,
     pub recording: PathBuf,
     /// What `learned` / `learned-avoid` ran: the skill's directory or the stand-ins.
@@ -247,8 +252,9 @@ fn distance_m(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 /// Steps per `update()` of the headless app: every update also runs the per-frame
-/// schedules, so fewer, longer updates are faster (a 30 s zero-gravity run: 45-67x real
-/// time with 10 steps per update, 82-96x with 100). Runs last a whole number of updates.
+/// schedules, so fewer, longer updates are faster (a 30 s zero-gravity run, measured
+/// before rapier idled without dynamic bodies: 45-67x real time with 10 steps per
+/// update, 82-96x with 100). Runs last a whole number of updates.
 const STEPS_PER_UPDATE: u32 = 100;
 
 /// One scripted run of the headless simulator: the arm starts at rest at the scene's
@@ -326,12 +332,16 @@ pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
         .start(&run.name, joints, run.kind.name(), "script", run.scene)
         .with_context(|| format!("cannot start the recording in {}", run.out.display()))?;
 
-    let updates = (run.duration_s * 1000.0 / STEPS_PER_UPDATE as f64).ceil() as usize;
+    // At least two: the first update's time is reported apart from the rest.
+    let updates = ((run.duration_s * 1000.0 / STEPS_PER_UPDATE as f64).ceil() as usize).max(2);
     let started = Instant::now();
-    for _ in 0..updates {
+    app.update();
+    let first_update_ms = started.elapsed().as_secs_f64() * 1e3;
+    let steady = Instant::now();
+    for _ in 1..updates {
         app.update();
     }
-    let wall_s = started.elapsed().as_secs_f64();
+    let steady_s = steady.elapsed().as_secs_f64();
     let world = app.world_mut();
     let recording = world
         .resource_mut::<Recorder>()
@@ -354,7 +364,9 @@ pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
         limiter_clips: limiter.clips,
         peak_stiffness_n_per_m: tracker.peak_stiffness_n_per_m,
         mean_stiffness_n_per_m: tracker.stiffness_sum / tracker.steps.max(1) as f64,
-        real_time_factor: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3 / wall_s,
+        real_time_factor: (updates - 1) as f64 * STEPS_PER_UPDATE as f64 * 1e-3
+            / steady_s.max(1e-9),
+        first_update_ms,
         simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3,
         recording,
         learned_parts: if run.kind.is_learned() {
@@ -442,6 +454,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         "clips",
         "K_mean/peak",
         "x_real_time",
+        "first_update_ms",
     ]);
     for r in &runs {
         table.row(vec![
@@ -457,6 +470,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
                 r.mean_stiffness_n_per_m, r.peak_stiffness_n_per_m
             ),
             format!("{:.1}", r.real_time_factor),
+            format!("{:.1}", r.first_update_ms),
         ]);
     }
     println!(

@@ -33,6 +33,7 @@ fn the_transport_scenario_in_zero_gravity_reaches_the_goal_and_is_recorded() {
         "peak_torque_nm",
         "limiter_clips",
         "real_time_factor",
+        "first_update_ms",
     ] {
         assert!(!r[field].is_null(), "missing {field}: {r}");
     }
