@@ -14,11 +14,44 @@ fn count_fixed_steps(mut steps: ResMut<FixedSteps>) {
 #[derive(Component)]
 struct Probe;
 
+/// A 5 cm ball, free to fall, at `at` (world, m).
+fn spawn_probe_ball(app: &mut App, at: Vec3) {
+    app.world_mut().spawn((
+        Probe,
+        Transform::from_translation(at),
+        RigidBody::Dynamic,
+        Collider::ball(0.05),
+    ));
+}
+
+fn probe_height(app: &mut App) -> f32 {
+    app.world_mut()
+        .query_filtered::<&Transform, With<Probe>>()
+        .single(app.world())
+        .unwrap()
+        .translation
+        .y
+}
+
+/// rapier's TGS solver splits each step into `s = num_solver_iterations` substeps of
+/// `h = dt / s`, each a semi-implicit Euler step (v += g h, then x += v h), so a free body
+/// falls `g h^2 m (m + 1) / 2` in `n` steps, `m = n s` substeps.
+fn rapier_free_fall_m(app: &mut App, steps: f64) -> f64 {
+    let substeps = app
+        .world_mut()
+        .query::<&RapierContextSimulation>()
+        .single(app.world())
+        .unwrap()
+        .integration_parameters
+        .num_solver_iterations as f64;
+    let h = physics::PHYSICS_DT as f64 / substeps;
+    let m = steps * substeps;
+    physics::GRAVITY as f64 * h * h * m * (m + 1.0) / 2.0
+}
+
 /// Each `update()` of the primed headless app runs exactly `steps_per_update` physics
-/// steps, and a free body falls the distance rapier's integration predicts. Rapier's TGS
-/// solver splits each step into `s = num_solver_iterations` substeps of `h = dt / s`, each
-/// a semi-implicit Euler step (v += g h, then x += v h), so after n steps, m = n s
-/// substeps: `drop = g h^2 m (m + 1) / 2`.
+/// steps, and a free body falls the distance rapier's integration predicts
+/// ([`rapier_free_fall_m`]).
 #[test]
 fn a_dropped_ball_falls_the_distance_physics_predicts() {
     for steps_per_update in [1u32, 10] {
@@ -26,12 +59,7 @@ fn a_dropped_ball_falls_the_distance_physics_predicts() {
         app.init_resource::<FixedSteps>()
             .add_systems(FixedUpdate, count_fixed_steps);
         let start = Vec3::new(0.3, 2.0, 0.0);
-        app.world_mut().spawn((
-            Probe,
-            Transform::from_translation(start),
-            RigidBody::Dynamic,
-            Collider::ball(0.05),
-        ));
+        spawn_probe_ball(&mut app, start);
         prime_headless(&mut app);
         assert_eq!(
             app.world().resource::<FixedSteps>().0,
@@ -50,29 +78,14 @@ fn a_dropped_ball_falls_the_distance_physics_predicts() {
             "one update = {steps_per_update} steps"
         );
 
-        let y = app
-            .world_mut()
-            .query_filtered::<&Transform, With<Probe>>()
-            .single(app.world())
-            .unwrap()
-            .translation
-            .y;
-        let substeps = app
-            .world_mut()
-            .query::<&RapierContextSimulation>()
-            .single(app.world())
-            .unwrap()
-            .integration_parameters
-            .num_solver_iterations as f64;
+        let y = probe_height(&mut app);
+        let predicted = rapier_free_fall_m(&mut app, n as f64);
         let dt = physics::PHYSICS_DT as f64;
-        let h = dt / substeps;
-        let m = n as f64 * substeps;
-        let predicted = physics::GRAVITY as f64 * h * h * m * (m + 1.0) / 2.0;
         let fallen = (start.y - y) as f64;
         // f32 positions: each of the m additions rounds by up to 2^-23 * 2 m.
         assert!(
             (fallen - predicted).abs() < 2e-5,
-            "fell {fallen} m in {n} steps of {substeps} substeps, rapier's integration predicts {predicted} m"
+            "fell {fallen} m in {n} steps, rapier's integration predicts {predicted} m"
         );
         let n = n as f64;
         // Sanity: close to the continuous 1/2 g t^2 as well (differs by g dt t / 2).
@@ -85,23 +98,12 @@ fn a_dropped_ball_falls_the_distance_physics_predicts() {
 #[test]
 fn a_ball_lands_on_the_table() {
     let mut app = headless_app(10);
-    app.world_mut().spawn((
-        Probe,
-        Transform::from_xyz(0.3, 0.3, 0.0),
-        RigidBody::Dynamic,
-        Collider::ball(0.05),
-    ));
+    spawn_probe_ball(&mut app, Vec3::new(0.3, 0.3, 0.0));
     prime_headless(&mut app);
     for _ in 0..150 {
         app.update();
     }
-    let y = app
-        .world_mut()
-        .query_filtered::<&Transform, With<Probe>>()
-        .single(app.world())
-        .unwrap()
-        .translation
-        .y;
+    let y = probe_height(&mut app);
     assert!(
         (y - 0.05).abs() < 0.01,
         "ball rests at y = {y}, table top is at 0"
@@ -117,7 +119,7 @@ fn count_rapier_runs(mut runs: ResMut<RapierRuns>) {
 
 /// rapier's systems run once per update while no dynamic body exists, every physics step
 /// once one does, and a ball spawned after a second without one falls the distance
-/// rapier's integration predicts (the test above's closed form) from where it was put.
+/// rapier's integration predicts ([`rapier_free_fall_m`]) from where it was put.
 #[test]
 fn rapier_runs_every_step_only_while_a_dynamic_body_exists() {
     let mut app = headless_app(10);
@@ -134,46 +136,21 @@ fn rapier_runs_every_step_only_while_a_dynamic_body_exists() {
     );
 
     let start = Vec3::new(0.3, 2.0, 0.0);
-    app.world_mut().spawn((
-        Probe,
-        Transform::from_translation(start),
-        RigidBody::Dynamic,
-        Collider::ball(0.05),
-    ));
+    spawn_probe_ball(&mut app, start);
     app.world_mut().resource_mut::<RapierRuns>().0 = 0;
     for _ in 0..20 {
         app.update();
     }
-    // The first update's first step syncs the new body before anything knows it is
-    // dynamic; every step of it solves from then on.
+    // rapier runs in every step from the one in which the dynamic body appears.
     assert_eq!(app.world().resource::<RapierRuns>().0, 200);
-    let y = app
-        .world_mut()
-        .query_filtered::<&Transform, With<Probe>>()
-        .single(app.world())
-        .unwrap()
-        .translation
-        .y;
-    let substeps = app
-        .world_mut()
-        .query::<&RapierContextSimulation>()
-        .single(app.world())
-        .unwrap()
-        .integration_parameters
-        .num_solver_iterations as f64;
-    let h = physics::PHYSICS_DT as f64 / substeps;
-    let fallen = (start.y - y) as f64;
+    let fallen = (start.y - probe_height(&mut app)) as f64;
     // The body enters rapier in the first of the 200 steps; the solver may or may not
     // integrate it in that same step.
-    let predicted = |n: f64| {
-        let m = n * substeps;
-        physics::GRAVITY as f64 * h * h * m * (m + 1.0) / 2.0
-    };
+    let mut predicted = |n: f64| rapier_free_fall_m(&mut app, n);
+    let (p200, p199) = (predicted(200.0), predicted(199.0));
     assert!(
-        (fallen - predicted(200.0)).abs() < 2e-5 || (fallen - predicted(199.0)).abs() < 2e-5,
-        "fell {fallen} m; 200 steps predict {} m, 199 predict {} m",
-        predicted(200.0),
-        predicted(199.0)
+        (fallen - p200).abs() < 2e-5 || (fallen - p199).abs() < 2e-5,
+        "fell {fallen} m; 200 steps predict {p200} m, 199 predict {p199} m"
     );
 }
 

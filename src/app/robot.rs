@@ -17,7 +17,8 @@
 //!   penetration depth and its rate, found by parry (rapier's geometry) between the link
 //!   collider at its current pose and the fixed collider, after a bounding-box test, plus
 //!   Coulomb friction with a stick spring between the link's point that first touched
-//!   and the point of the fixed body it stuck to ([`Friction`](crate::core_lib::robot::Friction)). (rapier's
+//!   and the point of the fixed body it stuck to
+//!   ([`Friction`](crate::core_lib::robot::Friction)). (rapier's
 //!   own narrow phase reported kinematic-fixed pairs only intermittently here: a box
 //!   pressed on the table sank 2 cm before a contact showed up; the link colliders
 //!   therefore keep rapier's default collision types and its narrow phase skips them.)
@@ -765,7 +766,7 @@ fn read_arm_contacts(
         ),
     >,
     rapier: Res<RapierWork>,
-    mut fixed_colliders: Local<(Vec<(Entity, Pose, Aabb)>, usize)>,
+    mut fixed_colliders: Local<(Vec<(Entity, Transform, Pose, Aabb)>, usize)>,
     mut friction_anchors: Local<FrictionAnchors>,
 ) {
     friction_anchors.step += 1;
@@ -804,7 +805,7 @@ fn read_arm_contacts(
             if fixed {
                 let t = global.compute_transform();
                 let pose = Pose::from_parts(t.translation, t.rotation);
-                fixed_colliders.push((other, pose, collider.raw.compute_aabb(&pose)));
+                fixed_colliders.push((other, t, pose, collider.raw.compute_aabb(&pose)));
             }
         }
     }
@@ -822,7 +823,7 @@ fn read_arm_contacts(
         let center = world.transform_point(sphere.center);
         let aabb = Aabb::new(center - reach, center + reach);
         // Fixed bodies: parry's contact at the link's current pose, a compliant normal force.
-        for (other_entity, other_pose, other_aabb) in fixed_colliders.iter() {
+        for (other_entity, other_transform, other_pose, other_aabb) in fixed_colliders.iter() {
             if !aabb.intersects(other_aabb) {
                 continue;
             }
@@ -845,30 +846,34 @@ fn read_arm_contacts(
             else {
                 continue;
             };
-            // Friction between two material points: the link's point that first touched
-            // (kept in the link's frame) and the point of the other body it stuck to.
+            // Friction between two material points, each kept in its body's frame (so a
+            // fixed body moved by the editor drags the point it holds): the link's point
+            // that first touched and the point of the other body it stuck to.
             let step = friction_anchors.step;
             let body_pose = arm.sim.body_poses()[body];
+            let other_to_world = other_transform.to_matrix();
+            let world_to_other = other_to_world.inverse();
             let stuck = friction_anchors
                 .anchors
                 .entry((entity, *other_entity))
                 .or_insert(StuckContact {
                     on_link: body_pose.inverse_transform_point(&p_root.into()).coords,
-                    on_other: p_root,
+                    on_other: world_to_other.transform_point3(c.point1),
                     step,
                 });
             stuck.step = step;
             let material = (body_pose * nalgebra::Point3::from(stuck.on_link)).coords;
             let material_velocity = arm.sim.point_velocity(body, &material);
+            let anchor = frame::point_to_root(other_to_world.transform_point3(stuck.on_other));
             let (friction, anchor) = arm.contact.friction.tangential_force(
                 normal.force.norm(),
                 &n_root,
                 &material,
                 &material_velocity,
-                &stuck.on_other,
+                &anchor,
                 1.0,
             );
-            stuck.on_other = anchor;
+            stuck.on_other = world_to_other.transform_point3(frame::point_to_world(&anchor));
             for w in [
                 normal,
                 ExternalWrench {
@@ -957,12 +962,12 @@ struct FrictionAnchors {
     step: u64,
 }
 
-/// The two material points of a contact's friction spring, root frame.
+/// The two material points of a contact's friction spring.
 struct StuckContact {
-    /// The link's point, in the link's body frame.
+    /// The link's point, in the link's body frame (the core's, Z-up, m).
     on_link: Vector3<f64>,
-    /// The other body's point (it is fixed).
-    on_other: Vector3<f64>,
+    /// The other body's point, in its collider's frame (Bevy's).
+    on_other: Vec3,
     /// The last step that saw the pair touch.
     step: u64,
 }
