@@ -696,6 +696,67 @@ fn clicking_the_table_places_an_obstacle_dragging_moves_it_delete_removes_it() {
     assert_close3(layout.scene.goal_m, [0.6, 0.2, height], 1e-6, "goal");
 }
 
+/// Dragging an obstacle in `learned-avoid`: the drawn plan follows every frame of the
+/// drag, the controller keeps its plan until the obstacle is let go and then re-plans
+/// once, around the new place.
+#[test]
+fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
+    use impedance_lfd::app::robot::RobotArm;
+    use impedance_lfd::app::skill::PlannedPath;
+    use impedance_lfd::app::state::ControlMode;
+    use impedance_lfd::core_lib::robot::ControllerKind;
+
+    let mut app = headless_app(10);
+    prime_headless(&mut app);
+    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
+    app.update();
+    let before = app.world().resource::<SceneLayout>().revision;
+    assert_eq!(
+        app.world().resource::<RobotArm>().planned_revision(),
+        Some(before)
+    );
+    let centre = app.world().resource::<SceneLayout>().scene.obstacles[0].center_m;
+
+    // Grab the obstacle from above (base (x, y) is world (x, -y)) and drag it 3 and 6 cm.
+    app.world_mut()
+        .insert_resource(ray_down_at(centre[0] as f32, -centre[1] as f32));
+    app.update();
+    mouse(&mut app, ButtonState::Pressed);
+    app.update();
+    for dy in [0.03, 0.06] {
+        app.world_mut()
+            .insert_resource(ray_down_at(centre[0] as f32, -(centre[1] + dy) as f32));
+        app.update();
+        app.update();
+        let layout = app.world().resource::<SceneLayout>().clone();
+        assert!(layout.editing, "dragging");
+        assert!(layout.revision > before);
+        assert!((layout.scene.obstacles[0].center_m[1] - (centre[1] + dy)).abs() < 1e-4);
+        let drawn = app.world().resource::<PlannedPath>().clone();
+        let mean_y = drawn.tangent_points.iter().map(|p| p.y).sum::<f64>()
+            / drawn.tangent_points.len() as f64;
+        assert!(
+            (mean_y - (centre[1] + dy)).abs() < 0.05,
+            "the drawn wrap follows the drag: y {mean_y}"
+        );
+        assert_eq!(
+            app.world().resource::<RobotArm>().planned_revision(),
+            Some(before),
+            "the controller waits for the drag to end"
+        );
+    }
+    mouse(&mut app, ButtonState::Released);
+    app.update();
+    app.update();
+    let layout = app.world().resource::<SceneLayout>().clone();
+    assert!(!layout.editing);
+    assert_eq!(
+        app.world().resource::<RobotArm>().planned_revision(),
+        Some(layout.revision),
+        "re-planned once the obstacle was let go"
+    );
+}
+
 #[test]
 fn a_scene_saved_as_json_loads_back_and_bad_files_name_the_problem() {
     let dir = scratch_dir("teleop-scene").unwrap();

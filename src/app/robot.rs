@@ -247,6 +247,11 @@ impl RobotArm {
         frame::point_to_world(&self.sim.tip_pose().translation.vector)
     }
 
+    /// The scene revision the learned controller last planned for.
+    pub fn planned_revision(&self) -> Option<u64> {
+        self.planned_revision
+    }
+
     /// The limited controller (name, clip statistics, last torques).
     pub fn controller(&mut self) -> &mut SafeController {
         self.controller.get()
@@ -644,7 +649,10 @@ fn apply_control_selection(
     layout: Res<SceneLayout>,
     mut arm: ResMut<RobotArm>,
 ) {
-    let replan = control.kind.is_learned() && arm.planned_revision != Some(layout.revision);
+    // A drag re-plans once, when it ends.
+    let replan = control.kind.is_learned()
+        && arm.planned_revision != Some(layout.revision)
+        && !layout.editing;
     if arm.active == *control && !factory.is_changed() && !replan {
         return;
     }

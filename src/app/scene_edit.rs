@@ -314,6 +314,7 @@ pub(super) fn plugin(app: &mut App) {
                 edit_keys,
                 hover_and_drag.after(grab_with_mouse),
                 save_and_load_keys,
+                publish_editing,
             )
                 .chain()
                 .in_set(FrameSystems::Input),
@@ -326,6 +327,14 @@ pub(super) fn plugin(app: &mut App) {
             )
                 .in_set(FrameSystems::Ui),
         );
+}
+
+/// Tells the scene's readers whether a drag is in progress ([`SceneLayout::editing`]).
+fn publish_editing(editor: Res<SceneEditor>, mut layout: ResMut<SceneLayout>) {
+    let editing = editor.dragging.is_some();
+    if layout.editing != editing {
+        layout.editing = editing;
+    }
 }
 
 /// An empty scene becomes the transport task, so the app starts with something to do.

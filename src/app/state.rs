@@ -138,6 +138,10 @@ pub struct SceneLayout {
     pub scene: TaskScene,
     /// Bumped on every edit, so readers can tell that they must re-plan.
     pub revision: u64,
+    /// An item is being dragged: the revision changes every frame until it is let go,
+    /// so the controller re-plans once at the end instead of at every step of the drag
+    /// (the drawn plan still follows the drag).
+    pub editing: bool,
 }
 
 /// The controller the arm runs, switchable live.
