@@ -757,6 +757,65 @@ fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
     );
 }
 
+/// The window plans the drawn path on a worker thread: it arrives a few frames later and
+/// equals the frame-thread plan, and of two edits made while a plan is in flight the
+/// newest is the one drawn in the end.
+#[test]
+fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() {
+    use impedance_lfd::app::skill::{PlanInBackground, PlannedPath};
+    use impedance_lfd::app::state::ControlMode;
+    use impedance_lfd::core_lib::robot::ControllerKind;
+
+    let mut on_frame = headless_app(10);
+    prime_headless(&mut on_frame);
+    on_frame.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
+    on_frame.update();
+    let expected = on_frame.world().resource::<PlannedPath>().clone();
+    assert_eq!(expected.tangent_points.len(), 5);
+
+    let mut app = headless_app(10);
+    app.insert_resource(PlanInBackground(true));
+    prime_headless(&mut app);
+    let settle = |app: &mut App, until: &dyn Fn(&PlannedPath) -> bool| {
+        for _ in 0..500 {
+            app.update();
+            if until(app.world().resource::<PlannedPath>()) {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        panic!("no background plan within 5 s");
+    };
+    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
+    settle(&mut app, &|p| !p.tangent_points.is_empty());
+    let drawn = app.world().resource::<PlannedPath>().clone();
+    assert_eq!(drawn.points, expected.points);
+    assert_eq!(drawn.tangent_points, expected.tangent_points);
+    assert_eq!(drawn.min_clearance_m, expected.min_clearance_m);
+
+    // Two moves in quick succession (one update apart): the second one is drawn.
+    let y0 = app.world().resource::<SceneLayout>().scene.obstacles[0].center_m[1];
+    for dy in [0.05, 0.1] {
+        let mut layout = app.world_mut().resource_mut::<SceneLayout>();
+        layout.scene.obstacles[0].center_m[1] = y0 + dy;
+        layout.revision += 1;
+        drop(layout);
+        app.update();
+    }
+    let near_last = |p: &PlannedPath| {
+        let n = p.tangent_points.len().max(1) as f64;
+        let mean_y = p.tangent_points.iter().map(|t| t.y).sum::<f64>() / n;
+        (mean_y - (y0 + 0.1)).abs() < 0.03
+    };
+    settle(&mut app, &near_last);
+    // And it stays: nothing older arrives afterwards.
+    for _ in 0..20 {
+        app.update();
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    assert!(near_last(app.world().resource::<PlannedPath>()));
+}
+
 #[test]
 fn a_scene_saved_as_json_loads_back_and_bad_files_name_the_problem() {
     let dir = scratch_dir("teleop-scene").unwrap();

@@ -193,6 +193,7 @@ pub fn windowed_app(options: WindowOptions) -> App {
     }))
     .insert_resource(ClearColor(Color::srgb(0.80, 0.85, 0.90)))
     .add_plugins((plugin, camera::plugin, ui::plugin))
+    .insert_resource(skill::PlanInBackground(true))
     .insert_resource(InitialSetup {
         mode: options.mode,
         virtual_human: options.virtual_human,

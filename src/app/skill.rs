@@ -1,7 +1,8 @@
 //! The learned skill in the app: loads the shipped (or a given) skill at start-up and
 //! makes it the `learned` / `learned-avoid` controllers' parts, re-plans and draws the
-//! learned reference when the scene or the mode changes, and trains a new skill from the
-//! recordings in the background (T), hot-swapping the controller when it is done.
+//! learned reference when the scene or the mode changes (on a worker thread in the
+//! window), and trains a new skill from the recordings in the background (T),
+//! hot-swapping the controller when it is done.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -60,8 +61,25 @@ pub struct PlannedPath {
     pub tangent_points: Vec<Vector3<f64>>,
     pub min_clearance_m: Option<f64>,
     pub error: Option<String>,
-    planned_for: Option<(u64, ControllerKind, usize)>,
+    planned_for: Option<PlanKey>,
 }
+
+/// What a drawn plan depends on: the scene's revision, the mode and the skill (by
+/// identity: a hot-swapped skill is a new allocation while the old one is still alive,
+/// so the address changes).
+type PlanKey = (u64, ControllerKind, usize);
+
+/// Where [`PlannedPath`] is computed. On the frame's thread (the default, headless): a
+/// test or run sees the new plan after the update that changed the scene. On a worker
+/// thread (the window): a plan takes tens of ms (`learned-avoid` wraps it up to four
+/// times), so dragging an obstacle stays smooth and the drawn plan follows a few frames
+/// behind.
+#[derive(Resource, Debug, Default, Clone, Copy)]
+pub struct PlanInBackground(pub bool);
+
+/// The plan being computed on the worker thread, and for what.
+#[derive(Default)]
+struct PlanInFlight(Option<(PlanKey, std::sync::mpsc::Receiver<PlannedPath>)>);
 
 /// Where the skill a run loads comes from (set before the app starts to override
 /// [`default_skill_dir`]; `None` runs the stand-ins).
@@ -78,6 +96,7 @@ pub(super) fn plugin(app: &mut App) {
     app.init_resource::<ActiveSkill>()
         .init_resource::<SkillTraining>()
         .init_resource::<PlannedPath>()
+        .init_resource::<PlanInBackground>()
         .init_resource::<SkillSource>()
         .add_systems(Startup, load_skill_at_startup)
         .add_systems(
@@ -222,37 +241,78 @@ fn replan_path(
     layout: Res<SceneLayout>,
     mode: Res<ControlMode>,
     active: Res<ActiveSkill>,
+    background: Res<PlanInBackground>,
     mut planned: ResMut<PlannedPath>,
+    mut in_flight: Local<PlanInFlight>,
 ) {
-    // The skill by identity: a hot-swapped skill is a new allocation while the old one
-    // is still alive, so the address changes.
+    // A finished background plan is shown, even if the scene has moved on since: the
+    // next one starts below (one in flight at a time, the newest scene wins).
+    if let Some((key, receiver)) = &in_flight.0 {
+        match receiver.try_recv() {
+            Ok(mut done) => {
+                done.planned_for = Some(*key);
+                *planned = done;
+                in_flight.0 = None;
+            }
+            Err(std::sync::mpsc::TryRecvError::Empty) => return,
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                // Not retried: the same scene would stop it again.
+                *planned = PlannedPath {
+                    error: Some("the planning thread stopped".into()),
+                    planned_for: Some(*key),
+                    ..default()
+                };
+                in_flight.0 = None;
+            }
+        }
+    }
     let skill_id = active.skill.as_ref().map_or(0, |s| Arc::as_ptr(s) as usize);
     let key = (layout.revision, mode.0, skill_id);
     if planned.planned_for == Some(key) {
         return;
     }
-    planned.planned_for = Some(key);
-    planned.points.clear();
-    planned.tangent_points.clear();
-    planned.min_clearance_m = None;
-    planned.error = None;
-    let Some(skill) = active.skill.as_ref() else {
+    let Some(skill) = active.skill.clone() else {
+        *planned = PlannedPath {
+            planned_for: Some(key),
+            ..default()
+        };
         return;
     };
     let avoid = mode.0 == ControllerKind::LearnedAvoid;
     let start = Vector3::from(layout.scene.start_m);
-    match skill.plan(&PlanRequest::from_scene(&layout.scene, start, avoid)) {
-        Ok(plan) => {
-            planned.points = plan_points(&plan);
-            planned.tangent_points = plan
+    let request = PlanRequest::from_scene(&layout.scene, start, avoid);
+    if background.0 {
+        let (sender, receiver) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            // The app may have closed the receiver: nothing to report then.
+            let _ = sender.send(draw_plan(&skill, &request));
+        });
+        in_flight.0 = Some((key, receiver));
+    } else {
+        *planned = draw_plan(&skill, &request);
+        planned.planned_for = Some(key);
+    }
+}
+
+/// The plan for `request` in the form [`PlannedPath`] draws.
+fn draw_plan(skill: &Skill, request: &PlanRequest) -> PlannedPath {
+    match skill.plan(request) {
+        Ok(plan) => PlannedPath {
+            points: plan_points(&plan),
+            tangent_points: plan
                 .obstacles
                 .iter()
                 .flat_map(|o| o.wrap_points.iter())
                 .map(|p| Vector3::new(p[0], p[1], p[2]))
-                .collect();
-            planned.min_clearance_m = plan.min_clearance;
-        }
-        Err(e) => planned.error = Some(e.to_string()),
+                .collect(),
+            min_clearance_m: plan.min_clearance,
+            error: None,
+            planned_for: None,
+        },
+        Err(e) => PlannedPath {
+            error: Some(e.to_string()),
+            ..default()
+        },
     }
 }
 
