@@ -384,10 +384,23 @@ impl Chain {
         mass: &mut DMatrix<f64>,
         qdd: &mut [f64],
     ) -> Result<(), DynamicsError> {
+        self.kinematics(q, ws);
+        self.forward_dynamics_after_kinematics(qd, tau, ws, mass, qdd)
+    }
+
+    /// [`Chain::forward_dynamics`] with `ws` already holding the kinematics at `q` (from
+    /// [`Chain::kinematics`] at the same configuration).
+    pub fn forward_dynamics_after_kinematics(
+        &self,
+        qd: &[f64],
+        tau: &[f64],
+        ws: &mut Workspace,
+        mass: &mut DMatrix<f64>,
+        qdd: &mut [f64],
+    ) -> Result<(), DynamicsError> {
         let n = self.dof();
         let mut zeros = std::mem::take(&mut ws.scratch[3]);
         zeros.fill(0.0);
-        self.kinematics(q, ws);
         self.rnea_after_kinematics(qd, &zeros, true, ws, qdd);
         ws.scratch[3] = zeros;
         for i in 0..n {

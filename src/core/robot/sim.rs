@@ -157,7 +157,10 @@ impl ArmSim {
                 *t = t.clamp(-j.effort_limit, j.effort_limit);
             }
         }
-        if !wrenches.is_empty() || tip_force.is_some() {
+        // The kinematics at the step's start, when the wrenches need them, also serve
+        // the first dynamics evaluation.
+        let kinematics_at_start = !wrenches.is_empty() || tip_force.is_some();
+        if kinematics_at_start {
             let tip = self
                 .chain
                 .kinematics(&self.state.q, &mut self.ws)
@@ -188,8 +191,10 @@ impl ArmSim {
         match self.integrator {
             Integrator::SemiImplicitEuler => {
                 let [qdd, ..] = &mut self.k;
-                self.chain.forward_dynamics(
-                    &self.state.q,
+                if !kinematics_at_start {
+                    self.chain.kinematics(&self.state.q, &mut self.ws);
+                }
+                self.chain.forward_dynamics_after_kinematics(
                     &self.state.qd,
                     &self.tau,
                     &mut self.ws,
@@ -216,8 +221,10 @@ impl ArmSim {
                         }
                     }
                     vel[s].copy_from_slice(&self.tmp_qd);
-                    self.chain.forward_dynamics(
-                        &self.tmp_q,
+                    if s > 0 || !kinematics_at_start {
+                        self.chain.kinematics(&self.tmp_q, &mut self.ws);
+                    }
+                    self.chain.forward_dynamics_after_kinematics(
                         &self.tmp_qd,
                         &self.tau,
                         &mut self.ws,
