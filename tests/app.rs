@@ -267,7 +267,7 @@ mod robot {
         };
         run_seconds(&mut app, 4);
         let end = tip(&mut app);
-        let arm = app.world_mut().resource_mut::<RobotArm>();
+        let arm = app.world().resource::<RobotArm>();
         assert!(arm.contact_points > 0, "the box touches the table");
         assert!(
             (0.04..0.052).contains(&end.y),
@@ -286,6 +286,24 @@ mod robot {
                 && (f.z + pull.z).abs() < 0.3
                 && f.xz().length() <= 0.4 * f.y * 1.01,
             "contact force {f} N against a pull of {pull} N"
+        );
+        // At rest on its face the box is carried by the manifold's four corners and the
+        // force is steady (one deepest point per pair rocked between the corners: the
+        // normal force chattered by about 1.4 %).
+        assert_eq!(arm.contact_points, 4, "four corners on the table");
+        let f = arm.contact_force_world;
+        run_seconds(&mut app, 3); // the landing's sway has died down
+        let mut normal = Vec::new();
+        for _ in 0..10 {
+            app.update();
+            normal.push(app.world().resource::<RobotArm>().contact_force_world.y);
+        }
+        let (lo, hi) = normal
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        assert!(
+            hi - lo < 1e-3 * f.y,
+            "normal force between {lo} and {hi} N from 7 to 8 s"
         );
     }
 
@@ -314,14 +332,16 @@ mod robot {
         assert!(points > 0, "the box touches the table");
         let (k, mu) = (200.0, 0.4);
         assert!((14.0..18.0).contains(&f.y), "pressed with {f} N");
-        let (held, f, _) = pull_to(&mut app, pressed.x, 1);
+        let (held, f, _) = pull_to(&mut app, pressed.x, 2);
         let cone = mu * f.y;
 
         // 2 cm: 4 N against a cone of about 6.4 N.
         assert!(k * 0.02 < 0.8 * cone);
         let (held_pulled, f, _) = pull_to(&mut app, pressed.x + 0.02, 2);
+        // The box gives a little: the stick spring (0.4 mm at 4 N) and the box tilting on
+        // its contact springs under the pull's moment; it does not slide.
         assert!(
-            (held_pulled.x - held.x).abs() < 1e-3,
+            (held_pulled.x - held.x).abs() < 2e-3,
             "held: moved {} m under a {} N pull",
             held_pulled.x - held.x,
             k * 0.02

@@ -13,18 +13,19 @@
 //!   the step, is the force the arm feels (rapier treats the kinematic links as infinitely
 //!   heavy, so the arm is slowed by the reaction, the box by the solver);
 //! - against a *fixed* body (table, fixed obstacles), which rapier does not solve against
-//!   a kinematic body, a compliant normal contact ([`PenaltyContact`]) from the
-//!   penetration depth and its rate, found by parry (rapier's geometry) between the link
+//!   a kinematic body, a compliant normal contact ([`PenaltyContact`]) at each
+//!   penetrating point of parry's contact manifold (rapier's geometry; up to four points
+//!   for a box face on the table, the stiffness split between them) between the link
 //!   collider at its current pose and the fixed collider, after a bounding-box test, plus
 //!   Coulomb friction with a stick spring between the link's point that first touched
 //!   and the point of the fixed body it stuck to
-//!   ([`Friction`](crate::core_lib::robot::Friction)). (rapier's
-//!   own narrow phase reported kinematic-fixed pairs only intermittently here: a box
-//!   pressed on the table sank 2 cm before a contact showed up; the link colliders
-//!   therefore keep rapier's default collision types and its narrow phase skips them.)
+//!   ([`Friction`](crate::core_lib::robot::Friction)). (rapier's own narrow phase
+//!   reported kinematic-fixed pairs only intermittently here: a box pressed on the table
+//!   sank 2 cm before a contact showed up; the link colliders therefore keep rapier's
+//!   default collision types and its narrow phase skips them.)
 //!
 //! Friction against dynamic bodies is rapier's (it acts on the body; the arm feels only
-//! the normal impulses). Fixed contacts use one (deepest) point per collider pair.
+//! the normal impulses).
 //! The wrenches are found after the step and act during the next one (a 1 ms lag).
 //!
 //! Frames: the URDF is Z-up in its root frame; the app's world is Y-up with the table top
@@ -38,7 +39,9 @@ use bevy::platform::cell::SyncCell;
 use bevy::platform::collections::HashMap;
 use bevy::prelude::*;
 use bevy_rapier3d::parry::bounding_volume::{Aabb, BoundingVolume};
-use bevy_rapier3d::parry::query::contact;
+use bevy_rapier3d::parry::query::{
+    ContactManifold, ContactManifoldsWorkspace, DefaultQueryDispatcher, PersistentQueryDispatcher,
+};
 use bevy_rapier3d::prelude::*;
 use bevy_rapier3d::rapier::math::Pose;
 use nalgebra::{Isometry3, Vector3};
@@ -830,7 +833,10 @@ fn read_arm_contacts(
         let reach = Vec3::splat(sphere.radius);
         let center = world.transform_point(sphere.center);
         let aabb = Aabb::new(center - reach, center + reach);
-        // Fixed bodies: parry's contact at the link's current pose, a compliant normal force.
+        // Fixed bodies: parry's contact manifold at the link's current pose (kept per pair,
+        // so parry tracks its features from step to step), a compliant normal force at
+        // each penetrating point, and friction.
+        let step = friction_anchors.step;
         for (other_entity, other_transform, other_pose, other_aabb) in fixed_colliders.iter() {
             if !aabb.intersects(other_aabb) {
                 continue;
@@ -838,43 +844,73 @@ fn read_arm_contacts(
             let Ok((_, other, ..)) = others.get(*other_entity) else {
                 continue;
             };
-            let Ok(Some(c)) = contact(&pose, &*shape.raw, other_pose, &*other.raw, 0.0) else {
-                continue;
-            };
-            if c.dist >= 0.0 {
+            let pair = friction_anchors
+                .anchors
+                .entry((entity, *other_entity))
+                .or_default();
+            pair.step = step;
+            let found = DefaultQueryDispatcher.contact_manifolds(
+                &pose.inv_mul(other_pose),
+                &*shape.raw,
+                &*other.raw,
+                0.0,
+                &mut pair.manifolds,
+                &mut pair.workspace,
+            );
+            if found.is_err() {
                 continue;
             }
-            // normal1 points out of the link towards the other body.
-            let n_root = frame::vector_to_root(-c.normal1);
-            let p_root = frame::point_to_root(c.point1);
-            let v = arm.sim.point_velocity(body, &p_root);
-            let Some(normal) = arm
-                .contact
-                .wrench(body, p_root, n_root, -c.dist as f64, &v, 1.0)
-            else {
+            let RobotArm {
+                sim,
+                contact,
+                wrenches,
+                contact_points,
+                contact_force_world,
+                ..
+            } = &mut *arm;
+            let mut normal_force = 0.0;
+            let mut first_touch = None;
+            for manifold in &pair.manifolds {
+                let penetrating = manifold.points.iter().filter(|p| p.dist < 0.0).count();
+                // local_n1 points out of the link towards the other body.
+                let n_root = frame::vector_to_root(-(pose.rotation * manifold.local_n1));
+                for point in manifold.points.iter().filter(|p| p.dist < 0.0) {
+                    let p_world = pose.transform_point(point.local_p1);
+                    let p_root = frame::point_to_root(p_world);
+                    let v = sim.point_velocity(body, &p_root);
+                    let share = 1.0 / penetrating as f64;
+                    if let Some(w) =
+                        contact.wrench(body, p_root, n_root, -point.dist as f64, &v, share)
+                    {
+                        normal_force += w.force.norm();
+                        *contact_force_world += frame::vector_to_world(&w.force);
+                        wrenches.push(w);
+                        *contact_points += 1;
+                        first_touch.get_or_insert((p_world, n_root));
+                    }
+                }
+            }
+            let Some((touch_world, n_root)) = first_touch else {
+                pair.stuck = None;
                 continue;
             };
             // Friction between two material points, each kept in its body's frame (so a
             // fixed body moved by the editor drags the point it holds): the link's point
             // that first touched and the point of the other body it stuck to.
-            let step = friction_anchors.step;
-            let body_pose = arm.sim.body_poses()[body];
+            let body_pose = sim.body_poses()[body];
             let other_to_world = other_transform.to_matrix();
             let world_to_other = other_to_world.inverse();
-            let stuck = friction_anchors
-                .anchors
-                .entry((entity, *other_entity))
-                .or_insert(StuckContact {
-                    on_link: body_pose.inverse_transform_point(&p_root.into()).coords,
-                    on_other: world_to_other.transform_point3(c.point1),
-                    step,
-                });
-            stuck.step = step;
+            let stuck = pair.stuck.get_or_insert_with(|| StuckContact {
+                on_link: body_pose
+                    .inverse_transform_point(&frame::point_to_root(touch_world).into())
+                    .coords,
+                on_other: world_to_other.transform_point3(touch_world),
+            });
             let material = (body_pose * nalgebra::Point3::from(stuck.on_link)).coords;
-            let material_velocity = arm.sim.point_velocity(body, &material);
+            let material_velocity = sim.point_velocity(body, &material);
             let anchor = frame::point_to_root(other_to_world.transform_point3(stuck.on_other));
-            let (friction, anchor) = arm.contact.friction.tangential_force(
-                normal.force.norm(),
+            let (friction, anchor) = contact.friction.tangential_force(
+                normal_force,
                 &n_root,
                 &material,
                 &material_velocity,
@@ -882,19 +918,13 @@ fn read_arm_contacts(
                 1.0,
             );
             stuck.on_other = world_to_other.transform_point3(frame::point_to_world(&anchor));
-            for w in [
-                normal,
-                ExternalWrench {
-                    body,
-                    point: material,
-                    force: friction,
-                    moment: Vector3::zeros(),
-                },
-            ] {
-                arm.contact_force_world += frame::vector_to_world(&w.force);
-                arm.wrenches.push(w);
-            }
-            arm.contact_points += 1;
+            *contact_force_world += frame::vector_to_world(&friction);
+            wrenches.push(ExternalWrench {
+                body,
+                point: material,
+                force: friction,
+                moment: Vector3::zeros(),
+            });
         }
         // Dynamic bodies: the impulses of rapier's solver, from its narrow phase.
         let Some(context) = context.as_ref() else {
@@ -957,16 +987,26 @@ fn read_arm_contacts(
     }
     // A contact that ended forgets where it stuck.
     let step = friction_anchors.step;
-    friction_anchors
-        .anchors
-        .retain(|_, stuck| stuck.step == step);
+    friction_anchors.anchors.retain(|_, pair| pair.step == step);
 }
 
-/// Where each touching pair (arm collider, fixed collider) sticks (see
+/// The fixed colliders whose boxes an arm collider's overlaps, by pair (arm collider,
+/// fixed collider): their contact manifolds and friction (see
 /// [`Friction`](crate::core_lib::robot::Friction)).
 #[derive(Default)]
 struct FrictionAnchors {
-    anchors: HashMap<(Entity, Entity), StuckContact>,
+    anchors: HashMap<(Entity, Entity), FixedPair>,
+    step: u64,
+}
+
+/// One arm collider near one fixed collider.
+#[derive(Default)]
+struct FixedPair {
+    manifolds: Vec<ContactManifold<(), ()>>,
+    workspace: Option<ContactManifoldsWorkspace>,
+    /// The friction spring while they touch.
+    stuck: Option<StuckContact>,
+    /// The last step that saw their boxes overlap.
     step: u64,
 }
 
@@ -976,6 +1016,4 @@ struct StuckContact {
     on_link: Vector3<f64>,
     /// The other body's point, in its collider's frame (Bevy's).
     on_other: Vec3,
-    /// The last step that saw the pair touch.
-    step: u64,
 }
