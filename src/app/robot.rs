@@ -17,8 +17,8 @@
 //!   penetrating point of parry's contact manifold (rapier's geometry; up to four points
 //!   for a box face on the table, the stiffness split between them) between the link
 //!   collider at its current pose and the fixed collider, after a bounding-box test, plus
-//!   Coulomb friction with a stick spring between the link's point that first touched
-//!   and the point of the fixed body it stuck to
+//!   Coulomb friction at each point with a stick spring between the link's point that
+//!   first touched there and the point of the fixed body it stuck to
 //!   ([`Friction`](crate::core_lib::robot::Friction)). (rapier's own narrow phase
 //!   reported kinematic-fixed pairs only intermittently here: a box pressed on the table
 //!   sank 2 cm before a contact showed up; the link colliders therefore keep rapier's
@@ -868,63 +868,77 @@ fn read_arm_contacts(
                 contact_force_world,
                 ..
             } = &mut *arm;
-            let mut normal_force = 0.0;
-            let mut first_touch = None;
-            for manifold in &pair.manifolds {
+            let body_pose = sim.body_poses()[body];
+            let other_to_world = other_transform.to_matrix();
+            let world_to_other = other_to_world.inverse();
+            for stuck in &mut pair.stuck {
+                stuck.touching = false;
+            }
+            for (m, manifold) in pair.manifolds.iter().enumerate() {
                 let penetrating = manifold.points.iter().filter(|p| p.dist < 0.0).count();
+                let share = 1.0 / penetrating as f64;
                 // local_n1 points out of the link towards the other body.
                 let n_root = frame::vector_to_root(-(pose.rotation * manifold.local_n1));
                 for point in manifold.points.iter().filter(|p| p.dist < 0.0) {
                     let p_world = pose.transform_point(point.local_p1);
                     let p_root = frame::point_to_root(p_world);
                     let v = sim.point_velocity(body, &p_root);
-                    let share = 1.0 / penetrating as f64;
-                    if let Some(w) =
+                    let Some(normal) =
                         contact.wrench(body, p_root, n_root, -point.dist as f64, &v, share)
-                    {
-                        normal_force += w.force.norm();
+                    else {
+                        continue;
+                    };
+                    // Friction at each point, between two material points each kept in
+                    // its body's frame (so a fixed body moved by the editor drags the
+                    // point it holds): the link's point that first touched there and the
+                    // point of the other body it stuck to. A point is known by the
+                    // features that touch (the same corner on the same face).
+                    let key = (m, point.fid1.0, point.fid2.0);
+                    let index = match pair.stuck.iter().position(|s| s.key == key && !s.touching) {
+                        Some(i) => i,
+                        None => {
+                            pair.stuck.push(StuckContact {
+                                key,
+                                on_link: body_pose.inverse_transform_point(&p_root.into()).coords,
+                                on_other: world_to_other.transform_point3(p_world),
+                                touching: false,
+                            });
+                            pair.stuck.len() - 1
+                        }
+                    };
+                    let stuck = &mut pair.stuck[index];
+                    stuck.touching = true;
+                    let material = (body_pose * nalgebra::Point3::from(stuck.on_link)).coords;
+                    let material_velocity = sim.point_velocity(body, &material);
+                    let anchor =
+                        frame::point_to_root(other_to_world.transform_point3(stuck.on_other));
+                    let (friction, anchor) = contact.friction.tangential_force(
+                        normal.force.norm(),
+                        &n_root,
+                        &material,
+                        &material_velocity,
+                        &anchor,
+                        share,
+                    );
+                    stuck.on_other =
+                        world_to_other.transform_point3(frame::point_to_world(&anchor));
+                    for w in [
+                        normal,
+                        ExternalWrench {
+                            body,
+                            point: material,
+                            force: friction,
+                            moment: Vector3::zeros(),
+                        },
+                    ] {
                         *contact_force_world += frame::vector_to_world(&w.force);
                         wrenches.push(w);
-                        *contact_points += 1;
-                        first_touch.get_or_insert((p_world, n_root));
                     }
+                    *contact_points += 1;
                 }
             }
-            let Some((touch_world, n_root)) = first_touch else {
-                pair.stuck = None;
-                continue;
-            };
-            // Friction between two material points, each kept in its body's frame (so a
-            // fixed body moved by the editor drags the point it holds): the link's point
-            // that first touched and the point of the other body it stuck to.
-            let body_pose = sim.body_poses()[body];
-            let other_to_world = other_transform.to_matrix();
-            let world_to_other = other_to_world.inverse();
-            let stuck = pair.stuck.get_or_insert_with(|| StuckContact {
-                on_link: body_pose
-                    .inverse_transform_point(&frame::point_to_root(touch_world).into())
-                    .coords,
-                on_other: world_to_other.transform_point3(touch_world),
-            });
-            let material = (body_pose * nalgebra::Point3::from(stuck.on_link)).coords;
-            let material_velocity = sim.point_velocity(body, &material);
-            let anchor = frame::point_to_root(other_to_world.transform_point3(stuck.on_other));
-            let (friction, anchor) = contact.friction.tangential_force(
-                normal_force,
-                &n_root,
-                &material,
-                &material_velocity,
-                &anchor,
-                1.0,
-            );
-            stuck.on_other = world_to_other.transform_point3(frame::point_to_world(&anchor));
-            *contact_force_world += frame::vector_to_world(&friction);
-            wrenches.push(ExternalWrench {
-                body,
-                point: material,
-                force: friction,
-                moment: Vector3::zeros(),
-            });
+            // A point that stopped touching forgets where it stuck.
+            pair.stuck.retain(|s| s.touching);
         }
         // Dynamic bodies: the impulses of rapier's solver, from its narrow phase.
         let Some(context) = context.as_ref() else {
@@ -1004,14 +1018,18 @@ struct FrictionAnchors {
 struct FixedPair {
     manifolds: Vec<ContactManifold<(), ()>>,
     workspace: Option<ContactManifoldsWorkspace>,
-    /// The friction spring while they touch.
-    stuck: Option<StuckContact>,
+    /// The friction springs of the points that touch.
+    stuck: Vec<StuckContact>,
     /// The last step that saw their boxes overlap.
     step: u64,
 }
 
-/// The two material points of a contact's friction spring.
+/// The two material points of a contact point's friction spring.
 struct StuckContact {
+    /// The manifold and the two features that touch there.
+    key: (usize, u32, u32),
+    /// Seen in this step.
+    touching: bool,
     /// The link's point, in the link's body frame (the core's, Z-up, m).
     on_link: Vector3<f64>,
     /// The other body's point, in its collider's frame (Bevy's).
