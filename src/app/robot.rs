@@ -778,9 +778,9 @@ fn read_arm_contacts(
     >,
     rapier: Res<RapierWork>,
     mut fixed_colliders: Local<(Vec<(Entity, Transform, Pose, Aabb)>, usize)>,
-    mut friction_anchors: Local<FrictionAnchors>,
+    mut fixed_pairs: Local<FixedPairs>,
 ) {
-    friction_anchors.step += 1;
+    fixed_pairs.step += 1;
     let arm = &mut *arm;
     arm.wrenches.clear();
     arm.contact_points = 0;
@@ -836,7 +836,7 @@ fn read_arm_contacts(
         // Fixed bodies: parry's contact manifold at the link's current pose (kept per pair,
         // so parry tracks its features from step to step), a compliant normal force at
         // each penetrating point, and friction.
-        let step = friction_anchors.step;
+        let step = fixed_pairs.step;
         for (other_entity, other_transform, other_pose, other_aabb) in fixed_colliders.iter() {
             if !aabb.intersects(other_aabb) {
                 continue;
@@ -844,8 +844,8 @@ fn read_arm_contacts(
             let Ok((_, other, ..)) = others.get(*other_entity) else {
                 continue;
             };
-            let pair = friction_anchors
-                .anchors
+            let pair = fixed_pairs
+                .pairs
                 .entry((entity, *other_entity))
                 .or_default();
             pair.step = step;
@@ -999,17 +999,17 @@ fn read_arm_contacts(
             }
         }
     }
-    // A contact that ended forgets where it stuck.
-    let step = friction_anchors.step;
-    friction_anchors.anchors.retain(|_, pair| pair.step == step);
+    // A pair whose boxes no longer overlap forgets its manifolds and springs.
+    let step = fixed_pairs.step;
+    fixed_pairs.pairs.retain(|_, pair| pair.step == step);
 }
 
 /// The fixed colliders whose boxes an arm collider's overlaps, by pair (arm collider,
 /// fixed collider): their contact manifolds and friction (see
 /// [`Friction`](crate::core_lib::robot::Friction)).
 #[derive(Default)]
-struct FrictionAnchors {
-    anchors: HashMap<(Entity, Entity), FixedPair>,
+struct FixedPairs {
+    pairs: HashMap<(Entity, Entity), FixedPair>,
     step: u64,
 }
 
