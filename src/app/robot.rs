@@ -777,7 +777,7 @@ fn read_arm_contacts(
         ),
     >,
     rapier: Res<RapierWork>,
-    mut fixed_colliders: Local<(Vec<(Entity, Transform, Pose, Aabb)>, usize)>,
+    mut fixed_colliders: Local<(Vec<(Entity, Pose, Aabb)>, usize)>,
     mut fixed_pairs: Local<FixedPairs>,
 ) {
     fixed_pairs.step += 1;
@@ -816,7 +816,7 @@ fn read_arm_contacts(
             if fixed {
                 let t = global.compute_transform();
                 let pose = Pose::from_parts(t.translation, t.rotation);
-                fixed_colliders.push((other, t, pose, collider.raw.compute_aabb(&pose)));
+                fixed_colliders.push((other, pose, collider.raw.compute_aabb(&pose)));
             }
         }
     }
@@ -837,7 +837,7 @@ fn read_arm_contacts(
         // so parry tracks its features from step to step), a compliant normal force at
         // each penetrating point, and friction.
         let step = fixed_pairs.step;
-        for (other_entity, other_transform, other_pose, other_aabb) in fixed_colliders.iter() {
+        for (other_entity, other_pose, other_aabb) in fixed_colliders.iter() {
             if !aabb.intersects(other_aabb) {
                 continue;
             }
@@ -869,8 +869,6 @@ fn read_arm_contacts(
                 ..
             } = &mut *arm;
             let body_pose = sim.body_poses()[body];
-            let other_to_world = other_transform.to_matrix();
-            let world_to_other = other_to_world.inverse();
             for stuck in &mut pair.stuck {
                 stuck.touching = false;
             }
@@ -900,7 +898,7 @@ fn read_arm_contacts(
                             pair.stuck.push(StuckContact {
                                 key,
                                 on_link: body_pose.inverse_transform_point(&p_root.into()).coords,
-                                on_other: world_to_other.transform_point3(p_world),
+                                on_other: other_pose.inverse_transform_point(p_world),
                                 touching: false,
                             });
                             pair.stuck.len() - 1
@@ -910,8 +908,7 @@ fn read_arm_contacts(
                     stuck.touching = true;
                     let material = (body_pose * nalgebra::Point3::from(stuck.on_link)).coords;
                     let material_velocity = sim.point_velocity(body, &material);
-                    let anchor =
-                        frame::point_to_root(other_to_world.transform_point3(stuck.on_other));
+                    let anchor = frame::point_to_root(other_pose.transform_point(stuck.on_other));
                     let (friction, anchor) = contact.friction.tangential_force(
                         normal.force.norm(),
                         &n_root,
@@ -921,7 +918,7 @@ fn read_arm_contacts(
                         share,
                     );
                     stuck.on_other =
-                        world_to_other.transform_point3(frame::point_to_world(&anchor));
+                        other_pose.inverse_transform_point(frame::point_to_world(&anchor));
                     for w in [
                         normal,
                         ExternalWrench {
