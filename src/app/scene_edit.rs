@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
 use bevy_rapier3d::prelude::{Collider, RigidBody};
+pub use impedance_lfd_core::recording::transport_scene;
 use impedance_lfd_core::recording::{SceneObstacle, TaskScene};
 
 use super::FrameSystems;
@@ -85,21 +86,6 @@ impl Default for SceneEditor {
             scene_path: super::recording::default_demos_dir().join("scene.json"),
             status: String::new(),
         }
-    }
-}
-
-/// The transport task of the paper's co-manipulation experiment (base frame, m): carry
-/// the object 0.6 m across the table in front of the robot, past one obstacle.
-pub fn transport_scene() -> TaskScene {
-    TaskScene {
-        start_m: [0.45, -0.3, 0.2],
-        goal_m: [0.45, 0.3, 0.2],
-        obstacles: vec![SceneObstacle {
-            center_m: [0.47, 0.0, 0.2],
-            radius_m: 0.04,
-            safety_radius_m: 0.07,
-        }],
-        via_points_m: Vec::new(),
     }
 }
 

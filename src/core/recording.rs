@@ -70,6 +70,21 @@ pub struct TaskScene {
     pub via_points_m: Vec<[f64; 3]>,
 }
 
+/// The transport task of the paper's co-manipulation experiment (base frame, m): carry
+/// the object 0.6 m across the table in front of the robot, past one obstacle.
+pub fn transport_scene() -> TaskScene {
+    TaskScene {
+        start_m: [0.45, -0.3, 0.2],
+        goal_m: [0.45, 0.3, 0.2],
+        obstacles: vec![SceneObstacle {
+            center_m: [0.47, 0.0, 0.2],
+            radius_m: 0.04,
+            safety_radius_m: 0.07,
+        }],
+        via_points_m: Vec::new(),
+    }
+}
+
 /// The JSON sidecar of a recording (`NAME.json` next to `NAME.csv`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RecordingSidecar {

@@ -830,7 +830,7 @@ impl ReferenceSource for PlannedReference {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::recording::{RecordingSample, RecordingSidecar, SceneObstacle};
+    use crate::recording::{RecordingSample, RecordingSidecar, transport_scene};
 
     const K_TEACHER: f64 = 200.0;
     const LEAD_S: f64 = 0.3;
@@ -930,26 +930,18 @@ mod tests {
         assert!((r * r.transpose() - Matrix3::identity()).norm() < 1e-9);
         assert!((r.determinant() - 1.0).abs() < 1e-9);
 
-        let start = Vector3::new(0.45, -0.3, 0.2);
-        let scene = TaskScene {
-            start_m: start.into(),
-            goal_m: [0.45, 0.3, 0.2],
-            obstacles: vec![SceneObstacle {
-                center_m: [0.47, 0.0, 0.2],
-                radius_m: 0.04,
-                safety_radius_m: 0.07,
-            }],
-            via_points_m: Vec::new(),
-        };
+        let scene = transport_scene();
+        let start = Vector3::from(scene.start_m);
         let nominal = skill
             .plan(&PlanRequest::from_scene(&scene, start, false))
             .unwrap();
         let avoid = skill
             .plan(&PlanRequest::from_scene(&scene, start, true))
             .unwrap();
-        let centre = Vector3::new(0.47, 0.0, 0.2);
+        let obstacle = &scene.obstacles[0];
+        let centre = Vector3::from(obstacle.center_m);
         assert!(
-            clearance(&nominal, &centre, 0.07) < 0.0,
+            clearance(&nominal, &centre, obstacle.safety_radius_m) < 0.0,
             "the nominal plan crosses"
         );
         assert!(
@@ -961,7 +953,7 @@ mod tests {
         for plan in [&nominal, &avoid] {
             let end = plan_point(plan, plan.trajectory.len() - 1);
             assert!(
-                (end - Vector3::new(0.45, 0.3, 0.2)).norm() < 5e-3,
+                (end - Vector3::from(scene.goal_m)).norm() < 5e-3,
                 "ends at {end}"
             );
         }
