@@ -696,6 +696,27 @@ fn clicking_the_table_places_an_obstacle_dragging_moves_it_delete_removes_it() {
     assert_close3(layout.scene.goal_m, [0.6, 0.2, height], 1e-6, "goal");
 }
 
+/// A headless app in `learned-avoid` with the shipped skill, one update after the switch
+/// (the drawn plan on the frame's thread, or on the worker thread as in the window).
+fn learned_avoid_app(plan_in_background: bool) -> App {
+    use impedance_lfd::app::skill::PlanInBackground;
+    use impedance_lfd::app::state::ControlMode;
+    use impedance_lfd::core_lib::robot::ControllerKind;
+
+    let mut app = headless_app(10);
+    app.insert_resource(PlanInBackground(plan_in_background));
+    prime_headless(&mut app);
+    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
+    app.update();
+    app
+}
+
+/// The mean base-frame y of the drawn plan's wrap points: where the wrap is centred
+/// along the transport (NaN without wrap points).
+fn mean_wrap_y(path: &impedance_lfd::app::skill::PlannedPath) -> f64 {
+    path.tangent_points.iter().map(|p| p.y).sum::<f64>() / path.tangent_points.len() as f64
+}
+
 /// Dragging an obstacle in `learned-avoid`: the drawn plan follows every frame of the
 /// drag, the controller keeps its plan until the obstacle is let go and then re-plans
 /// once, around the new place.
@@ -703,13 +724,8 @@ fn clicking_the_table_places_an_obstacle_dragging_moves_it_delete_removes_it() {
 fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
     use impedance_lfd::app::robot::RobotArm;
     use impedance_lfd::app::skill::PlannedPath;
-    use impedance_lfd::app::state::ControlMode;
-    use impedance_lfd::core_lib::robot::ControllerKind;
 
-    let mut app = headless_app(10);
-    prime_headless(&mut app);
-    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
-    app.update();
+    let mut app = learned_avoid_app(false);
     let before = app.world().resource::<SceneLayout>().revision;
     assert_eq!(
         app.world().resource::<RobotArm>().planned_revision(),
@@ -732,9 +748,7 @@ fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
         assert!(layout.editing, "dragging");
         assert!(layout.revision > before);
         assert!((layout.scene.obstacles[0].center_m[1] - (centre[1] + dy)).abs() < 1e-4);
-        let drawn = app.world().resource::<PlannedPath>().clone();
-        let mean_y = drawn.tangent_points.iter().map(|p| p.y).sum::<f64>()
-            / drawn.tangent_points.len() as f64;
+        let mean_y = mean_wrap_y(app.world().resource::<PlannedPath>());
         assert!(
             (mean_y - (centre[1] + dy)).abs() < 0.05,
             "the drawn wrap follows the drag: y {mean_y}"
@@ -762,20 +776,13 @@ fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
 /// newest is the one drawn in the end.
 #[test]
 fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() {
-    use impedance_lfd::app::skill::{PlanInBackground, PlannedPath};
-    use impedance_lfd::app::state::ControlMode;
-    use impedance_lfd::core_lib::robot::ControllerKind;
+    use impedance_lfd::app::skill::PlannedPath;
 
-    let mut on_frame = headless_app(10);
-    prime_headless(&mut on_frame);
-    on_frame.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
-    on_frame.update();
+    let on_frame = learned_avoid_app(false);
     let expected = on_frame.world().resource::<PlannedPath>().clone();
     assert_eq!(expected.tangent_points.len(), 5);
 
-    let mut app = headless_app(10);
-    app.insert_resource(PlanInBackground(true));
-    prime_headless(&mut app);
+    let mut app = learned_avoid_app(true);
     let settle = |app: &mut App, until: &dyn Fn(&PlannedPath) -> bool| {
         for _ in 0..500 {
             app.update();
@@ -786,7 +793,6 @@ fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() 
         }
         panic!("no background plan within 5 s");
     };
-    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
     settle(&mut app, &|p| !p.tangent_points.is_empty());
     let drawn = app.world().resource::<PlannedPath>().clone();
     assert_eq!(drawn.points, expected.points);
@@ -802,11 +808,7 @@ fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() 
         drop(layout);
         app.update();
     }
-    let near_last = |p: &PlannedPath| {
-        let n = p.tangent_points.len().max(1) as f64;
-        let mean_y = p.tangent_points.iter().map(|t| t.y).sum::<f64>() / n;
-        (mean_y - (y0 + 0.1)).abs() < 0.03
-    };
+    let near_last = |p: &PlannedPath| (mean_wrap_y(p) - (y0 + 0.1)).abs() < 0.03;
     settle(&mut app, &near_last);
     // And it stays: nothing older arrives afterwards.
     for _ in 0..20 {
@@ -984,8 +986,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
     app.update();
     let replanned = app.world().resource::<PlannedPath>().clone();
     assert_eq!(replanned.tangent_points.len(), 5);
-    let mean_y = replanned.tangent_points.iter().map(|p| p.y).sum::<f64>()
-        / replanned.tangent_points.len() as f64;
+    let mean_y = mean_wrap_y(&replanned);
     assert!(
         (mean_y - moved[1]).abs() < 0.05,
         "the wrap is centred at y {mean_y}, the obstacle at {}",
