@@ -199,6 +199,8 @@ pub struct RobotArm {
     planned_revision: Option<u64>,
     /// The rest pose: where the arm starts and the seed of the start IK.
     pub ready_q: Vec<f64>,
+    /// The Cartesian controllers' gains, taken when a controller is (re)built.
+    pub gains: CartesianGains,
 }
 
 impl RobotArm {
@@ -276,6 +278,7 @@ impl RobotArm {
             active: RobotControl::default(),
             planned_revision: None,
             ready_q: ready_q.to_vec(),
+            gains: CartesianGains::default(),
         })
     }
 
@@ -356,7 +359,7 @@ impl RobotArm {
             } else {
                 None
             };
-            let built = build_controller(control.kind, chain, CartesianGains::default(), parts)
+            let built = build_controller(control.kind, chain, self.gains, parts)
                 .map_err(|e| e.to_string())?;
             controller.switch(chain, built, &self.sim.state.q);
             controller

@@ -228,6 +228,7 @@ pub fn run(command: DemosCommand) -> anyhow::Result<()> {
                 duration_s: script_s + 1.5,
                 out: &args.out,
                 skill: None,
+                orientation_hold_nm_per_rad: 0.0,
             })?);
             continue;
         }
@@ -261,6 +262,7 @@ pub fn run(command: DemosCommand) -> anyhow::Result<()> {
             duration_s: script_s + 1.0,
             out: &args.out,
             skill: None,
+            orientation_hold_nm_per_rad: 0.0,
         })?;
         runs.push(summary);
     }

@@ -94,6 +94,10 @@ pub struct Scenario {
     /// and applies no force; 0: the partner never pushes.
     #[serde(default)]
     pub human_release_s: Option<f64>,
+    /// Orientation hold of the `learned` modes, N m/rad (0, the default: none, as the
+    /// paper's position-only control). See `CartesianGains::learned_orientation_nm_per_rad`.
+    #[serde(default)]
+    pub orientation_hold_nm_per_rad: f64,
 }
 
 fn default_channel() -> String {
@@ -134,6 +138,7 @@ impl Scenario {
             human_damping_n_s_per_m: default_human_damping(),
             human_waypoints_m: Vec::new(),
             human_release_s: None,
+            orientation_hold_nm_per_rad: 0.0,
         }
     }
 
@@ -203,6 +208,14 @@ impl Scenario {
         if let Some(release) = self.human_release_s {
             check_range("human_release_s", release, 0.0, MAX_DURATION_S, "s")?;
         }
+        // franka_ros allows 0-30 N m/rad of rotational stiffness.
+        check_range(
+            "orientation_hold_nm_per_rad",
+            self.orientation_hold_nm_per_rad,
+            0.0,
+            30.0,
+            "N m/rad",
+        )?;
         let walk_s = self.corner_path_length_m() / self.speed_m_per_s;
         let total_s = self.hold_s + walk_s + self.settle_s;
         if total_s > MAX_DURATION_S {
@@ -412,6 +425,8 @@ pub struct ScriptedRun<'a> {
     pub out: &'a Path,
     /// The skill for the learned modes (`None`: the stand-ins).
     pub skill: Option<PathBuf>,
+    /// The learned modes' orientation hold, N m/rad (0: none).
+    pub orientation_hold_nm_per_rad: f64,
 }
 
 /// Runs `run` on the shipped Panda and summarises it.
@@ -426,6 +441,10 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
         let arm = RobotArm::for_chain(chain.clone()).map_err(|e| anyhow::anyhow!(e))?;
         app.insert_resource(arm);
     }
+    app.world_mut()
+        .resource_mut::<RobotArm>()
+        .gains
+        .learned_orientation_nm_per_rad = run.orientation_hold_nm_per_rad;
     app.insert_resource(Recorder::new(run.out.to_owned(), 100.0))
         .insert_resource(SkillSource(run.skill.clone()))
         .insert_resource(RunTracker {
@@ -583,6 +602,7 @@ fn run_mode(
         duration_s: script_s + scenario.settle_s,
         out,
         skill,
+        orientation_hold_nm_per_rad: scenario.orientation_hold_nm_per_rad,
     };
     run_scripted_on(run, arm)
 }

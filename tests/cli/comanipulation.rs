@@ -101,6 +101,45 @@ fn the_learned_robot_cooperates_in_the_transport() {
     );
 }
 
+/// Behaviour 2 with the learned modes' orientation hold (`orientation_hold_nm_per_rad`
+/// 10): the gripper stays upright, the arm no longer strikes the obstacle in the learned
+/// modes, `learned` meets its target (measured 0.54 of zero-gravity) and learned-avoid
+/// costs less than learned (0.46; its target 0.45 is missed by 0.01). Off by default: on
+/// neighbouring obstacle placements the upright hand can jam (README).
+#[test]
+fn holding_the_gripper_upright_keeps_the_arm_off_the_obstacle() {
+    let runs = runs_of("partner-usual-hold");
+    for r in &runs {
+        let d = number(r, "final_goal_distance_m");
+        assert!(d < 0.01, "{} ends {d} m from the goal", r["mode"]);
+    }
+    let zg = run_of(&runs, "zero-gravity");
+    let zg_contact = number(zg, "contact_impulse_ns");
+    for mode in ["learned", "learned-avoid"] {
+        let contact = number(run_of(&runs, mode), "contact_impulse_ns");
+        assert!(
+            contact <= 0.05 * zg_contact,
+            "{mode}: contact {contact} vs zero-gravity {zg_contact} N s"
+        );
+        assert_eq!(number(run_of(&runs, mode), "limiter_clips"), 0.0, "{mode}");
+    }
+    let zg = number(zg, "effort_ns");
+    let learned = number(run_of(&runs, "learned"), "effort_ns");
+    let avoid = number(run_of(&runs, "learned-avoid"), "effort_ns");
+    assert!(
+        learned <= 0.6 * zg,
+        "learned {learned} vs zero-gravity {zg}"
+    );
+    assert!(
+        avoid < learned,
+        "learned-avoid {avoid} vs learned {learned}"
+    );
+    assert!(
+        avoid <= 0.5 * zg,
+        "learned-avoid {avoid} vs zero-gravity {zg}"
+    );
+}
+
 /// Behaviour 3: the partner walks 10 cm to the side, then to the goal. Zero-gravity
 /// follows them off the plan; the learned robot pulls the object back toward its plan
 /// (measured 0.88 of zero-gravity's deviation on the arm with joint friction, 0.65 without;

@@ -73,32 +73,34 @@ fn bad_scenarios_fail_with_the_file_line_and_field() {
     std::fs::write(&broken, "{\n  \"name\": \"x\",\n  \"scene\": 3\n}").unwrap();
     let stderr = run_failing(&["sim", "--headless", "--scenario", broken.to_str().unwrap()]);
     assert!(stderr.contains("broken.json: line 3"), "{stderr}");
-    let bad_mode = dir.join("bad_mode.json");
-    std::fs::write(
-        &bad_mode,
-        r#"{"name": "x", "scene": {"start_m": [0.4, -0.2, 0.2], "goal_m": [0.4, 0.2, 0.2]}, "modes": ["hover"]}"#,
-    )
-    .unwrap();
-    let stderr = run_failing(&[
-        "sim",
-        "--headless",
-        "--scenario",
-        bad_mode.to_str().unwrap(),
-    ]);
-    assert!(
-        stderr.contains("bad_mode.json") && stderr.contains("field `modes`"),
-        "{stderr}"
-    );
+    // A scenario over the same scene with `extra` fields, refused naming its file.
+    let refused = |file: &str, extra: &str| {
+        let path = dir.join(file);
+        std::fs::write(
+            &path,
+            format!(
+                r#"{{"name": "x", "scene": {{"start_m": [0.4, -0.2, 0.2], "goal_m": [0.4, 0.2, 0.2]}}, {extra}}}"#
+            ),
+        )
+        .unwrap();
+        let stderr = run_failing(&["sim", "--headless", "--scenario", path.to_str().unwrap()]);
+        assert!(stderr.contains(file), "{stderr}");
+        stderr
+    };
+    let stderr = refused("bad_mode.json", r#""modes": ["hover"]"#);
+    assert!(stderr.contains("field `modes`"), "{stderr}");
     let stderr = run_failing(&["sim", "--headless", "--mode", "hover"]);
     assert!(stderr.contains("--mode"), "{stderr}");
-    let early = dir.join("early_release.json");
-    std::fs::write(
-        &early,
-        r#"{"name": "x", "scene": {"start_m": [0.4, -0.2, 0.2], "goal_m": [0.4, 0.2, 0.2]}, "modes": ["fixed"], "human_release_s": -1}"#,
-    )
-    .unwrap();
-    let stderr = run_failing(&["sim", "--headless", "--scenario", early.to_str().unwrap()]);
+    let stderr = refused(
+        "early_release.json",
+        r#""modes": ["fixed"], "human_release_s": -1"#,
+    );
     assert!(stderr.contains("human_release_s"), "{stderr}");
+    let stderr = refused(
+        "rigid_hold.json",
+        r#""modes": ["learned"], "orientation_hold_nm_per_rad": 1e9"#,
+    );
+    assert!(stderr.contains("orientation_hold_nm_per_rad"), "{stderr}");
 }
 
 /// A partner of stiffness 0 has hands off: a legitimate scenario, with no force and no

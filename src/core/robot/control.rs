@@ -362,12 +362,25 @@ pub struct CartesianGains {
     pub translational_n_per_m: f64,
     /// Rotational stiffness (N m/rad), per axis, of `fixed`.
     pub rotational_nm_per_rad: f64,
-    /// Orientation hold of `learned` / `learned-avoid` (N m/rad; 0 = none). The paper
-    /// controls the position only, and so does the default: with the gripper's
-    /// orientation held, the wrist must be turned against the hold as the arm reaches,
-    /// and in the free transport (no obstacle) a hold of only 0.5 N m/rad raised the
-    /// partner's effort from 2.2 to 3.8 N s (zero-gravity: 3.3 N s), measured with
-    /// `sim --headless`. The rotation is left free as in zero-gravity.
+    /// Orientation hold of `learned` / `learned-avoid` (N m/rad; 0 = none, the default),
+    /// applied in the dynamically consistent null space of the translational task
+    /// ([`LearnedImpedance`]): the gripper keeps the orientation it had at the start
+    /// while the tip's translational dynamics, which the person feels and the skill was
+    /// learned on, stay those of the free arm. The plain `J_w^T m` hold is no use: its
+    /// moment also accelerates the tip against the person (at 10 N m/rad `learned` cost
+    /// 1.03 x zero-gravity's effort with 203 limiter clips in the shipped transport).
+    ///
+    /// Off by default because it trades one whole-arm contact for another (measured with
+    /// `sim --headless`, README "Co-manipulation"). With the rotation free, the gripper
+    /// tilts 34-39 deg by mid-walk and the hand strikes the obstacle that the tip clears;
+    /// at 10 N m/rad (franka_ros's rotational stiffness; 3 gave the same within 0.01) the
+    /// shipped transport has no contact and costs 0.54 / 0.46 of zero-gravity (0.72 /
+    /// 0.73 without), and learned-avoid < learned for all five partner styles (0/5
+    /// without). But over 15 obstacle placements around it (the centre 2 cm toward the
+    /// base from the path to 6 cm beyond it, at the path's height or 2 cm lower or
+    /// higher) the held, upright hand jammed on the obstacle in 3 of 30 learned runs,
+    /// which then ended 34-36 cm short
+    /// of the goal; with the rotation free none did.
     pub learned_orientation_nm_per_rad: f64,
     /// Null-space posture stiffness (N m/rad); damping `2 sqrt(k)`.
     pub nullspace_nm_per_rad: f64,
@@ -395,6 +408,12 @@ struct CartesianState {
     bias: Vec<f64>,
     posture_error: Vec<f64>,
     zeros: Vec<f64>,
+    /// Scratch of the null-space moment: `M(q)` factorised, the columns of `M^-1 J_v^T` and two
+    /// joint vectors.
+    mass_factor: DMatrix<f64>,
+    minv_jvt: [Vec<f64>; 3],
+    moment_tau: Vec<f64>,
+    minv_moment_tau: Vec<f64>,
     /// Tip position (m), orientation, linear and angular velocity.
     x: Vector3<f64>,
     rot: UnitQuaternion<f64>,
@@ -411,6 +430,10 @@ impl CartesianState {
             bias: vec![0.0; n],
             posture_error: vec![0.0; n],
             zeros: vec![0.0; n],
+            mass_factor: DMatrix::zeros(n, n),
+            minv_jvt: [vec![0.0; n], vec![0.0; n], vec![0.0; n]],
+            moment_tau: vec![0.0; n],
+            minv_moment_tau: vec![0.0; n],
             x: Vector3::zeros(),
             rot: UnitQuaternion::identity(),
             xd: Vector3::zeros(),
@@ -448,6 +471,48 @@ impl CartesianState {
         for (i, t) in tau.iter_mut().enumerate() {
             *t += self.jac[(3, i)] * m.x + self.jac[(4, i)] * m.y + self.jac[(5, i)] * m.z;
         }
+    }
+
+    /// Adds the moment `m` in the dynamically consistent null space of the translational
+    /// task (Khatib 1987): `N_v^T J_w^T m` with `N_v^T = I - J_v^T Lambda_v J_v M^-1` and
+    /// `Lambda_v = (J_v M^-1 J_v^T)^-1`, so that `J_v M^-1 tau = 0`: the torques turn the
+    /// hand without accelerating the tip. Needs the kinematics at `q` in `ws`
+    /// ([`CartesianState::update`]); adds nothing if `M` or `Lambda_v` is singular.
+    /// Allocation-free.
+    fn add_moment_without_tip_force(&mut self, chain: &Chain, m: &Vector3<f64>, tau: &mut [f64]) {
+        chain.mass_matrix_after_kinematics(&mut self.ws, &mut self.mass_factor);
+        if super::dynamics::cholesky_in_place(&mut self.mass_factor).is_err() {
+            return;
+        }
+        let n = tau.len();
+        self.moment_tau.fill(0.0);
+        let mut moment_tau = std::mem::take(&mut self.moment_tau);
+        self.add_jt_moment(m, &mut moment_tau);
+        self.minv_moment_tau.copy_from_slice(&moment_tau);
+        super::dynamics::cholesky_solve_in_place(&self.mass_factor, &mut self.minv_moment_tau);
+        for (a, column) in self.minv_jvt.iter_mut().enumerate() {
+            for (i, c) in column.iter_mut().enumerate() {
+                *c = self.jac[(a, i)];
+            }
+            super::dynamics::cholesky_solve_in_place(&self.mass_factor, column);
+        }
+        let mut lambda_inv = Matrix3::zeros();
+        let mut tip_acceleration = Vector3::zeros();
+        for a in 0..3 {
+            for i in 0..n {
+                tip_acceleration[a] += self.jac[(a, i)] * self.minv_moment_tau[i];
+                for (b, column) in self.minv_jvt.iter().enumerate() {
+                    lambda_inv[(a, b)] += self.jac[(a, i)] * column[i];
+                }
+            }
+        }
+        if let Some(lambda) = lambda_inv.try_inverse() {
+            for (t, mt) in tau.iter_mut().zip(&moment_tau) {
+                *t += mt;
+            }
+            self.add_jt_force(&(-(lambda * tip_acceleration)), tau);
+        }
+        self.moment_tau = moment_tau;
     }
 
     /// Adds the null-space posture torque
@@ -606,8 +671,10 @@ impl Controller for FixedImpedance {
 /// `learned` and `learned-avoid`: `x_r` from the motion model (modulated around
 /// obstacles in `learned-avoid`), `K_p, K_v` from the impedance policy, eq. (2):
 /// `tau = J_v^T f_c + J_w^T (orientation hold) + null-space + C qd + g`.
-/// An orientation hold ([`CartesianGains::learned_orientation_nm_per_rad`]) is available
-/// and off by default: the paper controls the 3-D position only.
+/// The paper controls the 3-D position only; the orientation hold
+/// ([`CartesianGains::learned_orientation_nm_per_rad`]) acts in the dynamically consistent
+/// null space of that task, so the tip's translational response to the person is the
+/// free arm's.
 pub struct LearnedImpedance {
     pub gains: CartesianGains,
     pub reference: Box<dyn ReferenceSource>,
@@ -679,7 +746,7 @@ impl Controller for LearnedImpedance {
         if kr > 0.0 {
             let moment = orientation_error(&self.target_orientation, &c.rot) * kr
                 - c.omega * (2.0 * kr.sqrt());
-            c.add_jt_moment(&moment, &mut out.tau_rest);
+            c.add_moment_without_tip_force(chain, &moment, &mut out.tau_rest);
         }
         c.add_nullspace(&self.gains, &self.q_nullspace, input, &mut out.tau_rest);
         for (t, b) in out.tau_rest.iter_mut().zip(&c.bias) {
@@ -827,4 +894,79 @@ pub fn build_controller(
             Box::new(controller)
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng, rngs::StdRng};
+
+    use super::*;
+    use crate::robot::{PANDA_READY, panda};
+
+    /// The tip's linear and angular acceleration from rest when `tau` is commanded on top
+    /// of the controller's bias torques (gravity cancelled), by forward dynamics.
+    fn tip_accelerations(
+        chain: &Chain,
+        q: &[f64],
+        state: &CartesianState,
+        tau: &[f64],
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let n = q.len();
+        let commanded: Vec<f64> = tau.iter().zip(&state.bias).map(|(t, b)| t + b).collect();
+        let (mut ws, mut mass, mut qdd) = (chain.workspace(), DMatrix::zeros(n, n), vec![0.0; n]);
+        chain
+            .forward_dynamics(q, &vec![0.0; n], &commanded, &mut ws, &mut mass, &mut qdd)
+            .unwrap();
+        let mut linear = Vector3::zeros();
+        let mut angular = Vector3::zeros();
+        for (i, a) in qdd.iter().enumerate() {
+            linear += state.jac.fixed_view::<3, 1>(0, i) * *a;
+            angular += state.jac.fixed_view::<3, 1>(3, i) * *a;
+        }
+        (linear, angular)
+    }
+
+    /// The orientation hold's torques, run through forward dynamics (the Cholesky solve of
+    /// CRBA's `M`), give the tip no linear acceleration and turn the hand along the
+    /// commanded moment, at random poses around the ready pose and random moments; the
+    /// plain `J_w^T m` of the same moments accelerates the tip by metres per second squared.
+    #[test]
+    fn the_orientation_hold_turns_the_hand_without_accelerating_the_tip() {
+        let chain = panda();
+        let mut rng = StdRng::seed_from_u64(11);
+        let mut state = CartesianState::new(&chain);
+        let zeros = vec![0.0; 7];
+        let mut plain_tip_linear_max: f64 = 0.0;
+        for _ in 0..50 {
+            let q: Vec<f64> = PANDA_READY
+                .iter()
+                .map(|v| v + rng.random_range(-0.6..0.6))
+                .collect();
+            let m = Vector3::from_fn(|_, _| rng.random_range(-5.0..5.0));
+            let input = ControlInput {
+                time_s: 0.0,
+                dt_s: 1e-3,
+                q: &q,
+                qd: &zeros,
+                f_ext_n: Vector3::zeros(),
+            };
+            state.update(&chain, &input, true);
+            let mut plain = vec![0.0; 7];
+            state.add_jt_moment(&m, &mut plain);
+            let plain_linear = tip_accelerations(&chain, &q, &state, &plain).0;
+            plain_tip_linear_max = plain_tip_linear_max.max(plain_linear.norm());
+            let mut tau = vec![0.0; 7];
+            state.add_moment_without_tip_force(&chain, &m, &mut tau);
+            let (tip_linear, tip_angular) = tip_accelerations(&chain, &q, &state, &tau);
+            assert!(tip_linear.norm() < 1e-9, "tip acceleration {tip_linear}");
+            assert!(
+                tip_angular.dot(&m) > 0.0,
+                "angular {tip_angular} moment {m}"
+            );
+        }
+        assert!(
+            plain_tip_linear_max > 1.0,
+            "plain hold: {plain_tip_linear_max} m/s^2"
+        );
+    }
 }
