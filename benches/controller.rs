@@ -230,6 +230,7 @@ fn app_sim_speed() -> (f64, usize, Vec<f64>) {
     *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
         kind: ControllerKind::Fixed,
         target_world: Some(Vec3::new(start_tip.x, -0.03, start_tip.z)),
+        ..RobotControl::default()
     };
     let updates = 100;
     let mut contact_steps = 0;

@@ -270,6 +270,7 @@ mod robot {
         *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
             kind: ControllerKind::Fixed,
             target_world: Some(target),
+            ..RobotControl::default()
         };
         run_seconds(&mut app, 3);
         let end = tip(&mut app);
@@ -296,6 +297,7 @@ mod robot {
         *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
             kind: ControllerKind::Fixed,
             target_world: Some(target),
+            ..RobotControl::default()
         };
         run_seconds(&mut app, 4);
         let end = tip(&mut app);
@@ -354,6 +356,7 @@ mod robot {
             *app.world_mut().resource_mut::<RobotControl>() = RobotControl {
                 kind: ControllerKind::Fixed,
                 target_world: Some(Vec3::new(x, -0.03, start.z)),
+                ..RobotControl::default()
             };
             run_seconds(app, seconds);
             let end = tip(app);

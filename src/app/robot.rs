@@ -125,13 +125,22 @@ pub struct RobotControl {
     /// switch. `learned` / `learned-avoid`: the goal handed to the
     /// [`LearnedPartsFactory`]; `None` is the TCP position at the switch.
     pub target_world: Option<Vec3>,
+    /// `learned` / `learned-avoid`: the gripper's orientation hold, N m/rad (0: none,
+    /// the paper's position-only control; see
+    /// `CartesianGains::learned_orientation_nm_per_rad`).
+    pub orientation_hold_nm_per_rad: f64,
 }
+
+/// The orientation hold the panel's "hold the gripper upright" switches on, N m/rad
+/// (franka_ros's rotational stiffness, FACTS.md).
+pub const ORIENTATION_HOLD_NM_PER_RAD: f64 = 10.0;
 
 impl Default for RobotControl {
     fn default() -> Self {
         Self {
             kind: ControllerKind::ZeroGravity,
             target_world: None,
+            orientation_hold_nm_per_rad: 0.0,
         }
     }
 }
@@ -199,8 +208,6 @@ pub struct RobotArm {
     planned_revision: Option<u64>,
     /// The rest pose: where the arm starts and the seed of the start IK.
     pub ready_q: Vec<f64>,
-    /// The Cartesian controllers' gains, taken when a controller is (re)built.
-    pub gains: CartesianGains,
 }
 
 impl RobotArm {
@@ -278,7 +285,6 @@ impl RobotArm {
             active: RobotControl::default(),
             planned_revision: None,
             ready_q: ready_q.to_vec(),
-            gains: CartesianGains::default(),
         })
     }
 
@@ -333,6 +339,8 @@ impl RobotArm {
         let rebuild = control.kind != self.active.kind
             || (learned
                 && (control.target_world != self.active.target_world
+                    || control.orientation_hold_nm_per_rad
+                        != self.active.orientation_hold_nm_per_rad
                     || self.planned_revision != Some(layout.revision)));
         let chain = &self.sim.chain;
         let controller = self.controller.get();
@@ -359,8 +367,12 @@ impl RobotArm {
             } else {
                 None
             };
-            let built = build_controller(control.kind, chain, self.gains, parts)
-                .map_err(|e| e.to_string())?;
+            let gains = CartesianGains {
+                learned_orientation_nm_per_rad: control.orientation_hold_nm_per_rad,
+                ..CartesianGains::default()
+            };
+            let built =
+                build_controller(control.kind, chain, gains, parts).map_err(|e| e.to_string())?;
             controller.switch(chain, built, &self.sim.state.q);
             controller
                 .set_max_force(max_force_n)

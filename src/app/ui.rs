@@ -14,7 +14,7 @@ use nalgebra::Matrix3;
 
 use super::human::{KeyboardHand, VirtualHuman, VirtualTeacher, toggle_virtual_companion};
 use super::recording::{Recorder, RecordingSystems, Replay, toggle_recording, toggle_replay};
-use super::robot::RobotArm;
+use super::robot::{ORIENTATION_HOLD_NM_PER_RAD, RobotArm, RobotControl};
 use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
 use super::skill::{
     ActiveSkill, PlannedPath, SkillTraining, TrainingProgress, start_training_on_recordings,
@@ -186,8 +186,10 @@ fn show_problems(ui: &mut egui::Ui, problems: impl IntoIterator<Item = Option<St
     }
 }
 
-/// A fixed live plot of `height` points: legend, no drag, zoom or scroll, y from 0.
-fn live_plot(id: &str, height: f32) -> Plot<'_> {
+/// A fixed live plot of `height` points: legend, no drag, zoom or scroll, y from 0 to at
+/// least `y_top` (an arm at rest reads forces of 1e-14 N, which would otherwise label the
+/// axis with fourteen zeros).
+fn live_plot(id: &str, height: f32, y_top: f64) -> Plot<'_> {
     Plot::new(id)
         .height(height)
         .legend(Legend::default())
@@ -195,6 +197,7 @@ fn live_plot(id: &str, height: f32) -> Plot<'_> {
         .allow_zoom(false)
         .allow_scroll(false)
         .include_y(0.0)
+        .include_y(y_top)
 }
 
 fn vector_label(v: Vec3) -> String {
@@ -210,7 +213,7 @@ fn vector_label(v: Vec3) -> String {
 #[allow(clippy::too_many_arguments)]
 fn panel(
     mut contexts: EguiContexts,
-    mut mode: ResMut<ControlMode>,
+    (mut mode, mut control): (ResMut<ControlMode>, ResMut<RobotControl>),
     mut intent: ResMut<HumanIntent>,
     mut keyboard: ResMut<KeyboardHand>,
     (mut human, mut teacher): (ResMut<VirtualHuman>, ResMut<VirtualTeacher>),
@@ -243,6 +246,20 @@ fn panel(
                         ui.selectable_value(&mut mode.0, kind, kind.name());
                     }
                 });
+            let mut upright = control.orientation_hold_nm_per_rad > 0.0;
+            if ui
+                .checkbox(&mut upright, "hold the gripper upright (learned modes)")
+                .on_hover_text(
+                    "Holds the start orientation without pushing the tip; off: position only, as in the paper (README, Co-manipulation)",
+                )
+                .changed()
+            {
+                control.orientation_hold_nm_per_rad = if upright {
+                    ORIENTATION_HOLD_NM_PER_RAD
+                } else {
+                    0.0
+                };
+            }
 
             match (&skill.skill, &skill.source) {
                 (Some(s), Some(source)) => ui.label(format!(
@@ -437,13 +454,13 @@ fn panel(
                 .default_open(true)
                 .show(ui, |ui| {
                     ui.label("force (N)");
-                    live_plot("force plot", 70.0).show(ui, |plot| {
+                    live_plot("force plot", 70.0, 1.0).show(ui, |plot| {
                         plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
                         plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
                         plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
                     });
                     ui.label("principal stiffness (N/m)");
-                    live_plot("stiffness plot", 70.0).show(ui, |plot| {
+                    live_plot("stiffness plot", 70.0, 10.0).show(ui, |plot| {
                         for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
                             plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
                         }
@@ -455,6 +472,7 @@ fn panel(
                         .allow_zoom(false)
                         .allow_scroll(false)
                         .include_y(0.0)
+                        .include_y(0.1)
                         .show(ui, |plot| {
                             plot.line(Line::new("effort", series(&|s| s.effort_ns)));
                         });

@@ -9,7 +9,7 @@ use anyhow::Context;
 use bevy::prelude::*;
 use impedance_lfd::app::human::{VirtualHuman, VirtualTeacher};
 use impedance_lfd::app::recording::Recorder;
-use impedance_lfd::app::robot::{LearnedPartsFactory, RobotArm, RobotSystems};
+use impedance_lfd::app::robot::{LearnedPartsFactory, RobotArm, RobotControl, RobotSystems};
 use impedance_lfd::app::scene_edit::transport_scene;
 use impedance_lfd::app::skill::{ActiveSkill, SkillSource, default_skill_dir};
 use impedance_lfd::app::state::{
@@ -442,9 +442,8 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
         app.insert_resource(arm);
     }
     app.world_mut()
-        .resource_mut::<RobotArm>()
-        .gains
-        .learned_orientation_nm_per_rad = run.orientation_hold_nm_per_rad;
+        .resource_mut::<RobotControl>()
+        .orientation_hold_nm_per_rad = run.orientation_hold_nm_per_rad;
     app.insert_resource(Recorder::new(run.out.to_owned(), 100.0))
         .insert_resource(SkillSource(run.skill.clone()))
         .insert_resource(RunTracker {
