@@ -67,6 +67,7 @@ fn controller(
     chain: &Chain,
     x0: &Vector3<f64>,
     skill: Option<&Arc<Skill>>,
+    gains: CartesianGains,
 ) -> SafeController {
     let goal = x0 + Vector3::new(0.0, 0.15, -0.05);
     let parts = match skill {
@@ -95,8 +96,7 @@ fn controller(
             max_force_n: None,
         },
     };
-    let built =
-        build_controller(kind, chain, CartesianGains::default(), Some(parts)).expect("controller");
+    let built = build_controller(kind, chain, gains, Some(parts)).expect("controller");
     let mut limits = SafetyLimits::from_chain(chain);
     limits.max_force_n = 30.0;
     SafeController::new(chain, built, limits, &PANDA_READY).expect("limiter")
@@ -106,7 +106,13 @@ fn controller(
 fn recorded_states(chain: &Chain) -> Vec<(Vec<f64>, Vec<f64>, Vector3<f64>)> {
     let mut sim = ArmSim::new(chain.clone(), &PANDA_READY, 1e-3).expect("sim");
     let x0 = sim.tip_pose().translation.vector;
-    let mut c = controller(ControllerKind::Learned, chain, &x0, None);
+    let mut c = controller(
+        ControllerKind::Learned,
+        chain,
+        &x0,
+        None,
+        CartesianGains::default(),
+    );
     (0..2000)
         .map(|k| {
             let t = k as f64 * 1e-3;
@@ -130,10 +136,11 @@ fn bench_tick(
     chain: &Chain,
     states: &[(Vec<f64>, Vec<f64>, Vector3<f64>)],
     skill: Option<&Arc<Skill>>,
+    gains: CartesianGains,
 ) -> TickFigures {
     let mut ws = chain.workspace();
     let x0 = chain.kinematics(&PANDA_READY, &mut ws).translation.vector;
-    let mut c = controller(kind, chain, &x0, skill);
+    let mut c = controller(kind, chain, &x0, skill, gains);
     let ticks = 50_000usize;
     let mut times = Vec::with_capacity(ticks);
     let tick = |c: &mut SafeController, k: usize| {
@@ -278,15 +285,40 @@ fn main() {
         Skill::load(&impedance_lfd::assets_dir().join("skills").join("transport"))
             .expect("the shipped skill"),
     );
+    // The orientation hold (`orientation_hold_nm_per_rad`, off by default) adds a CRBA,
+    // a Cholesky factorisation and four solves per tick.
+    let hold = CartesianGains {
+        learned_orientation_nm_per_rad: 10.0,
+        ..CartesianGains::default()
+    };
     let runs = ControllerKind::ALL
         .into_iter()
-        .map(|kind| (kind.name().to_owned(), kind, None))
+        .map(|kind| {
+            (
+                kind.name().to_owned(),
+                kind,
+                None,
+                CartesianGains::default(),
+            )
+        })
         .chain(
-            [ControllerKind::Learned, ControllerKind::LearnedAvoid]
-                .map(|kind| (format!("{} (skill)", kind.name()), kind, Some(&skill))),
-        );
-    for (name, kind, skill) in runs {
-        let f = bench_tick(kind, &chain, &states, skill);
+            [ControllerKind::Learned, ControllerKind::LearnedAvoid].map(|kind| {
+                (
+                    format!("{} (skill)", kind.name()),
+                    kind,
+                    Some(&skill),
+                    CartesianGains::default(),
+                )
+            }),
+        )
+        .chain([(
+            "learned (skill, hold)".to_owned(),
+            ControllerKind::Learned,
+            Some(&skill),
+            hold,
+        )]);
+    for (name, kind, skill, gains) in runs {
+        let f = bench_tick(kind, &chain, &states, skill, gains);
         println!(
             "{:<22} {:>11.3} {:>9.3} {:>9.2} {:>13.4} {:>8}",
             name, f.median_us, f.p99_us, f.max_us, f.allocations_per_tick, f.clips
