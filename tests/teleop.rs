@@ -1368,3 +1368,32 @@ fn h_starts_a_virtual_partner_for_the_teacher_and_a_following_teacher_for_the_pa
     );
     keys(&mut app).release_all();
 }
+
+/// A scripted person's detour keeps every sample out of every sphere it bends around, and
+/// never goes under one (world Y up: the arm is above what it carries), for segments and
+/// spheres drawn at random, the segment through, beside, above and below the centre.
+#[test]
+fn a_detour_keeps_out_of_the_spheres_and_never_goes_under_one() {
+    use impedance_lfd::app::human::detour_path;
+    use rand::{Rng, SeedableRng, rngs::StdRng};
+    let mut rng = StdRng::seed_from_u64(7);
+    for _ in 0..200 {
+        let a = Vec3::new(rng.random_range(-0.1..0.1), 0.2, -0.3);
+        let b = Vec3::new(rng.random_range(-0.1..0.1), 0.2, 0.3);
+        let r = rng.random_range(0.03..0.1);
+        let centre = Vec3::new(
+            rng.random_range(-0.1..0.1),
+            0.2 + rng.random_range(-0.06..0.06),
+            rng.random_range(-0.1..0.1),
+        );
+        let path = detour_path(&[a, b], &[(centre, r)]);
+        for p in &path {
+            assert!(
+                p.distance(centre) >= r * 0.999,
+                "{p} is {} m from the centre {centre}, radius {r}",
+                p.distance(centre)
+            );
+            assert!(p.y >= 0.2 - 1e-5, "{p} went under (segment at y 0.2)");
+        }
+    }
+}

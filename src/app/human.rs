@@ -266,8 +266,9 @@ pub const FOLLOW_DT_S: f64 = 0.01;
 /// The straight segments through `corners` (world, m), resampled every 5 mm and bent
 /// around each sphere `(centre, radius)` they come closer to than its radius: a
 /// raised-cosine sideways bump of half-width 2.5 r, in the direction from the centre to
-/// the segment's closest point (horizontal if the segment goes through the centre), of
-/// height 1.1 times the missing clearance, which keeps every sample out of the sphere.
+/// the segment's closest point (horizontal if the segment goes through or below the
+/// centre), of
+/// height 1.1 times the push that reaches the sphere, which keeps every sample out of it.
 pub fn detour_path(corners: &[Vec3], spheres: &[(Vec3, f32)]) -> Vec<Vec3> {
     let mut out: Vec<Vec3> = Vec::new();
     for pair in corners.windows(2) {
@@ -284,12 +285,17 @@ pub fn detour_path(corners: &[Vec3], spheres: &[(Vec3, f32)]) -> Vec<Vec3> {
             if d0 >= r {
                 continue;
             }
-            let side = if d0 > 1e-4 {
-                offset / d0
-            } else {
-                m.cross(Vec3::Y).try_normalize().unwrap_or(Vec3::X)
-            };
-            let height = 1.1 * (r - d0);
+            // Never under an obstacle (world Y up): the arm is above the object it
+            // carries, so a person taking it below the sphere would drive the arm
+            // through it; they go round at the side.
+            let side = Vec3::new(offset.x, offset.y.max(0.0), offset.z)
+                .try_normalize()
+                .filter(|_| d0 > 1e-4)
+                .unwrap_or_else(|| m.cross(Vec3::Y).try_normalize().unwrap_or(Vec3::X));
+            // The push along `side` that reaches the sphere, `|offset + side h| = r`
+            // (r - d0 when `side` is the offset's own direction), with a 10 % margin.
+            let along_side = offset.dot(side);
+            let height = 1.1 * ((along_side * along_side + r * r - d0 * d0).sqrt() - along_side);
             let half = 2.5 * r;
             for p in &mut points {
                 let along = (*p - centre).dot(m);

@@ -120,7 +120,8 @@ fn closest_time(plan: &ModulatedMotion, p: &Vector3<f64>) -> f64 {
 /// (our 3-D reading of Algorithm 1, with the tangent points found in task space): in the
 /// plane spanned by the nominal direction `m` at its deepest point and the deviation `n`
 /// of that point from the centre (the side the motion is deflected least to), the points
-/// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`]; the outer two are where
+/// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`] (`n` never points down:
+/// a plan below the centre is deflected sideways); the outer two are where
 /// the wrap meets the nominal path's direction at 60 degrees, the middle one is the
 /// point of least deflection. Each comes with the nominal time at which it is passed, so
 /// the wrap keeps the plan's timing. Empty if the plan stays outside.
@@ -146,9 +147,16 @@ fn wrap_points(
     let m = (after - before)
         .try_normalize(1e-9)
         .unwrap_or_else(|| (centre - plan_point(nominal, 0)).normalize());
-    let deviation = (p - centre) - m * (p - centre).dot(&m);
+    let mut deviation = (p - centre) - m * (p - centre).dot(&m);
+    // Never under an obstacle: the arm is above its tip, so a wrap below the sphere takes
+    // the hand and wrist through it (the shipped Panda's jammed there with its hand held
+    // upright). A plan passing below the centre goes round it at the side instead.
+    if deviation.z < 0.0 {
+        deviation.z = 0.0;
+    }
     let n = deviation.try_normalize(1e-6).unwrap_or_else(|| {
-        // Through the centre: deflect horizontally (base z up), else any normal.
+        // Through the centre (or straight below it): deflect horizontally (base z up),
+        // else any normal.
         m.cross(&Vector3::z())
             .try_normalize(1e-6)
             .unwrap_or_else(|| m.cross(&Vector3::x()).normalize())
@@ -1277,6 +1285,22 @@ mod tests {
             avoid.min_clearance
         );
         assert_eq!(avoid.obstacles[0].wrap_points.len(), WRAP_ANGLES_DEG.len());
+        // An obstacle 2 cm above the path: the plan passes below its centre, and the wrap
+        // goes round at the side, never under (the arm is above its tip).
+        let mut raised = scene.clone();
+        raised.obstacles[0].center_m[2] += 0.02;
+        let raised_centre = Vector3::from(raised.obstacles[0].center_m);
+        let around = skill
+            .plan(&PlanRequest::from_scene(&raised, start, true))
+            .unwrap();
+        let wraps = &around.obstacles[0].wrap_points;
+        assert_eq!(wraps.len(), WRAP_ANGLES_DEG.len());
+        for w in wraps {
+            assert!(
+                w[2] >= raised_centre.z - 0.2 * obstacle.safety_radius_m,
+                "wrap point {w:?} under the centre {raised_centre}"
+            );
+        }
         for plan in [&nominal, &avoid] {
             let end = plan_point(plan, plan.trajectory.len() - 1);
             assert!(

@@ -378,9 +378,10 @@ pub struct CartesianGains {
     /// 0.73 without), and learned-avoid < learned for all five partner styles (0/5
     /// without). But over 15 obstacle placements around it (the centre 2 cm toward the
     /// base from the path to 6 cm beyond it, at the path's height or 2 cm lower or
-    /// higher) the held, upright hand jammed on the obstacle in 3 of 30 learned runs,
-    /// which then ended 34-36 cm short
-    /// of the goal; with the rotation free none did.
+    /// higher) the held, upright hand jammed in 1 of 30 learned runs (`learned`, which
+    /// plans no detour, the obstacle centred on its path: 34 cm short of the goal) and
+    /// cost 1.04 x zero-gravity with 244 clips where the obstacle sat 2 cm low (0.64
+    /// without); with the rotation free no run jammed.
     pub learned_orientation_nm_per_rad: f64,
     /// Null-space posture stiffness (N m/rad); damping `2 sqrt(k)`.
     pub nullspace_nm_per_rad: f64,
