@@ -18,6 +18,7 @@ use impedance_lfd::core_lib::motion::modulation::{
     self, ModulationOptions, RegionPolicy, ReproduceReport, ReproduceRequest, RolloutOptions,
 };
 use impedance_lfd::core_lib::motion::train::{self, Demos, LossKind, TrainConfig};
+use impedance_lfd::core_lib::protocol::{self, ProtocolMean, ProtocolScores, SplitScores};
 
 use super::output::{Table, print_json};
 
@@ -42,10 +43,18 @@ pub enum MotionCommand {
         json: bool,
     },
     /// Train and score one method on several shapes: every metric and the training time.
+    /// With `--protocol v1`, the frozen benchmark protocol `lasa-protocol v1`: train on
+    /// demos 1-4, score on them and on the held-out demos 5-7 (DTW as a sum, per point and
+    /// per matched pair; SEA; position RMSE; velocity RMSE on demo states and along the
+    /// reproduction; discrete Fréchet; final error), count spurious attractors on a 16x16
+    /// start grid; mm, mm/s, mm^2 (README: "Benchmark protocol").
     Bench {
         /// `all` or a comma-separated list of shape names.
         #[arg(long, default_value = "all")]
         shapes: String,
+        /// Score under a frozen benchmark protocol instead: `v1` (the only version).
+        #[arg(long, value_name = "VERSION")]
+        protocol: Option<String>,
         #[command(flatten)]
         model: ModelArgs,
         /// Print JSON: {"method", "shapes": [{"name", "dtw_mm", ...}], "mean": {...}}.
@@ -173,7 +182,7 @@ pub(super) fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>
 /// Method and model options shared by `train` and `bench`; unset options take the method's
 /// defaults (sdsef: 8 layers x 128 features, length scale 0.8, 1500 steps of 128 samples, lr 1e-3;
 /// sdsef-velocity: 10 x 200, 2000 full-batch epochs, lr 1e-4).
-#[derive(Debug, Clone, Args)]
+#[derive(Debug, Clone, Args, Serialize)]
 pub struct ModelArgs {
     /// sdsef (this project's modified SDS-EF), sdsef-velocity (the original's velocity
     /// loss, baseline) or kmp.
@@ -442,6 +451,171 @@ fn kmp_unavailable() -> anyhow::Error {
     )
 }
 
+/// The shapes of a bench, loaded, after the method's options were checked (before the first
+/// long training run).
+fn bench_shapes(list: &str, method: Method, model: &ModelArgs) -> anyhow::Result<Vec<LasaShape>> {
+    let names = parse_shapes(list)?;
+    match method {
+        Method::Sdsef => drop(model.train_config()?),
+        Method::SdsefVelocity => drop(model.baseline_config()?),
+        Method::Kmp => {}
+    }
+    let dir = impedance_lfd::lasa_dir();
+    Ok(names
+        .iter()
+        .map(|n| lasa::load_shape(n, &dir))
+        .collect::<Result<_, _>>()?)
+}
+
+/// One shape of `lasa bench --protocol v1 --json`.
+#[derive(Debug, Serialize)]
+struct ProtocolRow {
+    name: String,
+    #[serde(flatten)]
+    scores: ProtocolScores,
+    train_seconds: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ProtocolMeanRow {
+    #[serde(flatten)]
+    scores: ProtocolMean,
+    train_seconds: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ProtocolOutput {
+    protocol: protocol::ProtocolSpec,
+    method: String,
+    /// The model options given on the command line (null: the method's default).
+    model_options: ModelArgs,
+    shapes: Vec<ProtocolRow>,
+    mean: ProtocolMeanRow,
+}
+
+/// `lasa bench --protocol VERSION`: every shape trained on its demos 1-4 and scored under
+/// `lasa-protocol v1`.
+fn protocol_bench(version: &str, list: &str, model: &ModelArgs, json: bool) -> anyhow::Result<()> {
+    if !matches!(version, "v1" | "1") {
+        anyhow::bail!(
+            "--protocol {version}: unknown version; the protocol versions are: v1 ({} v{})",
+            protocol::PROTOCOL_NAME,
+            protocol::PROTOCOL_VERSION
+        );
+    }
+    let method = Method::parse(&model.method)?;
+    let shapes = bench_shapes(list, method, model)?;
+    let mut rows = Vec::with_capacity(shapes.len());
+    for shape in &shapes {
+        let training = protocol::training_shape(shape)?;
+        let started = Instant::now();
+        let (scores, seconds) = match method {
+            Method::Kmp => {
+                let fitted = DemoKmp::fit_lasa(&training, &KmpDemoOptions::default())
+                    .with_context(|| format!("fitting KMP to {} (demos 1-4)", shape.name))?;
+                let seconds = started.elapsed().as_secs_f64();
+                (protocol::score_kmp(&fitted, shape)?, seconds)
+            }
+            _ => {
+                let (trained, seconds) = train_shape(&training, method, model)?;
+                (protocol::score_flow(&trained, shape)?, seconds)
+            }
+        };
+        if !json {
+            eprintln!(
+                "{}: held-out dtw {:.3} mm/point, frechet {:.2} mm, spurious {}, {seconds:.2} s",
+                shape.name,
+                scores.test.dtw_per_point_mm,
+                scores.test.frechet_mm,
+                scores.start_grid.spurious
+            );
+        }
+        rows.push(ProtocolRow {
+            name: shape.name.clone(),
+            scores,
+            train_seconds: seconds,
+        });
+    }
+    let all: Vec<ProtocolScores> = rows.iter().map(|r| r.scores).collect();
+    let mean = ProtocolMeanRow {
+        scores: ProtocolMean::of(&all),
+        train_seconds: rows.iter().map(|r| r.train_seconds).sum::<f64>() / rows.len().max(1) as f64,
+    };
+    if json {
+        return print_json(&ProtocolOutput {
+            protocol: protocol::spec(),
+            method: method.name().into(),
+            model_options: model.clone(),
+            shapes: rows,
+            mean,
+        });
+    }
+    println!(
+        "{} v{}, method {}: trained on demos 1-4, scored on 1-4 (train) and 5-7 (held out); mm, mm/s, mm^2",
+        protocol::PROTOCOL_NAME,
+        protocol::PROTOCOL_VERSION,
+        method.name()
+    );
+    let mut table = Table::new([
+        "shape",
+        "split",
+        "dtw_sum",
+        "dtw/point",
+        "dtw/pair",
+        "sea",
+        "pos_rmse",
+        "field_vel_rmse",
+        "rollout_vel_rmse",
+        "frechet",
+        "final",
+        "grid conv/spur/moving",
+        "train_s",
+    ]);
+    let split_cells = |s: &SplitScores| {
+        vec![
+            format!("{:.1}", s.dtw_sum_mm),
+            format!("{:.3}", s.dtw_per_point_mm),
+            format!("{:.3}", s.dtw_per_pair_mm),
+            format!("{:.1}", s.sea_mm2),
+            format!("{:.3}", s.position_rmse_mm),
+            s.field_velocity_rmse_mm_s
+                .map_or_else(|| "n/a".to_owned(), |v| format!("{v:.3}")),
+            format!("{:.3}", s.rollout_velocity_rmse_mm_s),
+            format!("{:.3}", s.frechet_mm),
+            format!("{:.3}", s.final_error_mm),
+        ]
+    };
+    let mut add = |name: &str, train: &SplitScores, test: &SplitScores, grid: String, secs: f64| {
+        for (split, s) in [("train", train), ("held-out", test)] {
+            let mut row = vec![name.to_owned(), split.to_owned()];
+            row.extend(split_cells(s));
+            row.push(grid.clone());
+            row.push(format!("{secs:.2}"));
+            table.row(row);
+        }
+    };
+    for r in &rows {
+        let g = r.scores.start_grid;
+        add(
+            &r.name,
+            &r.scores.train,
+            &r.scores.test,
+            format!("{}/{}/{}", g.converged, g.spurious, g.moving),
+            r.train_seconds,
+        );
+    }
+    let g = mean.scores.start_grid;
+    add(
+        "mean",
+        &mean.scores.train,
+        &mean.scores.test,
+        format!("{:.1}/{:.2}/{:.2}", g.converged, g.spurious, g.moving),
+        mean.train_seconds,
+    );
+    table.print();
+    Ok(())
+}
+
 /// One row of `lasa bench --json`.
 #[derive(Debug, Clone, Serialize)]
 struct BenchRow {
@@ -576,21 +750,18 @@ pub fn run(command: MotionCommand) -> anyhow::Result<()> {
         }
         MotionCommand::Bench {
             shapes,
+            protocol: Some(version),
+            model,
+            json,
+        } => protocol_bench(&version, &shapes, &model, json),
+        MotionCommand::Bench {
+            shapes,
+            protocol: None,
             model,
             json,
         } => {
             let method = Method::parse(&model.method)?;
-            let names = parse_shapes(&shapes)?;
-            // Validate the options once, before the first (long) training run.
-            match method {
-                Method::Sdsef => drop(model.train_config()?),
-                Method::SdsefVelocity => drop(model.baseline_config()?),
-                Method::Kmp => {}
-            }
-            let loaded: Vec<LasaShape> = names
-                .iter()
-                .map(|n| lasa::load_shape(n, &dir))
-                .collect::<Result<_, _>>()?;
+            let loaded = bench_shapes(&shapes, method, &model)?;
             let mut rows = Vec::new();
             for shape in &loaded {
                 let (scores, seconds) = match method {

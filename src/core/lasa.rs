@@ -151,6 +151,20 @@ impl LasaShape {
         }
     }
 
+    /// The same shape with only the demonstrations at `indices` (0-based, in that order);
+    /// `None` if an index is out of range.
+    pub fn with_demos(&self, indices: &[usize]) -> Option<LasaShape> {
+        let demos = indices
+            .iter()
+            .map(|&i| self.demos.get(i).cloned())
+            .collect::<Option<Vec<_>>>()?;
+        Some(LasaShape {
+            name: self.name.clone(),
+            path: self.path.clone(),
+            demos,
+        })
+    }
+
     /// All positions of all demos, mm.
     pub fn all_positions(&self) -> impl Iterator<Item = &Vector2<f64>> {
         self.demos.iter().flat_map(|d| d.pos.iter())

@@ -14,6 +14,7 @@ pub mod motion;
 pub mod mutation;
 pub mod phase_reference;
 pub mod plot;
+pub mod protocol;
 pub mod recording;
 pub mod robot;
 pub mod skill;

@@ -99,8 +99,64 @@ fn dist(a: &[f64], b: &[f64]) -> f64 {
 /// The minimal summed Euclidean cost of a DTW alignment of `a` and `b` (steps (1,0),
 /// (0,1), (1,1), both ends matched). `O(len_a len_b)` time, `O(len_b)` memory.
 pub fn dtw_sum(a: &[f64], b: &[f64], dim: usize) -> Result<f64, MetricError> {
+    Ok(dtw_alignment(a, b, dim)?.sum)
+}
+
+/// The optimal DTW alignment's summed cost and its number of matched pairs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DtwAlignment {
+    /// Minimal summed Euclidean cost over all warping paths (as [`dtw_sum`]).
+    pub sum: f64,
+    /// Matched pairs `(i, j)` on that path, between `max(len_a, len_b)` and
+    /// `len_a + len_b - 1`; among equal-cost paths the one with the fewest pairs.
+    pub pairs: usize,
+}
+
+impl DtwAlignment {
+    /// The mean cost per matched pair, `sum / pairs`.
+    pub fn per_pair(&self) -> f64 {
+        self.sum / self.pairs as f64
+    }
+}
+
+/// [`dtw_sum`] together with the length of its warping path: a lexicographic dynamic
+/// programme over (cost, pairs), so the pair count is that of a minimal-cost path (the
+/// shortest among ties). `O(len_a len_b)` time, `O(len_b)` memory.
+pub fn dtw_alignment(a: &[f64], b: &[f64], dim: usize) -> Result<DtwAlignment, MetricError> {
     let na = samples("dtw reference", a, dim, 1)?;
     let nb = samples("dtw candidate", b, dim, 1)?;
+    let unreachable = (f64::INFINITY, 0usize);
+    let mut prev = vec![unreachable; nb + 1];
+    let mut cur = vec![unreachable; nb + 1];
+    prev[0] = (0.0, 0);
+    let better = |x: (f64, usize), y: (f64, usize)| {
+        if x.0 < y.0 || (x.0 == y.0 && x.1 < y.1) {
+            x
+        } else {
+            y
+        }
+    };
+    for i in 1..=na {
+        cur[0] = unreachable;
+        let ai = &a[(i - 1) * dim..i * dim];
+        for j in 1..=nb {
+            let cost = dist(ai, &b[(j - 1) * dim..j * dim]);
+            let (c, p) = better(better(prev[j - 1], prev[j]), cur[j - 1]);
+            cur[j] = (cost + c, p + 1);
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    let (sum, pairs) = prev[nb];
+    Ok(DtwAlignment { sum, pairs })
+}
+
+/// The discrete Fréchet distance (Eiter and Mannila 1994): the smallest, over all
+/// monotone couplings of the samples of `a` and `b` (steps (1,0), (0,1), (1,1), both
+/// ends matched), of the largest distance between coupled samples. `O(len_a len_b)` time,
+/// `O(len_b)` memory.
+pub fn discrete_frechet(a: &[f64], b: &[f64], dim: usize) -> Result<f64, MetricError> {
+    let na = samples("frechet reference", a, dim, 1)?;
+    let nb = samples("frechet candidate", b, dim, 1)?;
     let mut prev = vec![f64::INFINITY; nb + 1];
     let mut cur = vec![f64::INFINITY; nb + 1];
     prev[0] = 0.0;
@@ -109,11 +165,63 @@ pub fn dtw_sum(a: &[f64], b: &[f64], dim: usize) -> Result<f64, MetricError> {
         let ai = &a[(i - 1) * dim..i * dim];
         for j in 1..=nb {
             let cost = dist(ai, &b[(j - 1) * dim..j * dim]);
-            cur[j] = cost + prev[j].min(cur[j - 1]).min(prev[j - 1]);
+            cur[j] = cost.max(prev[j].min(cur[j - 1]).min(prev[j - 1]));
         }
         std::mem::swap(&mut prev, &mut cur);
     }
     Ok(prev[nb])
+}
+
+/// How the rollouts from a grid of starts end, by [`classify_endings`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct EndingCounts {
+    /// Starts rolled out.
+    pub starts: usize,
+    /// Ended within the goal tolerance.
+    pub converged: usize,
+    /// Ended at rest (speed at most the stall speed) farther than the tolerance from the
+    /// goal: a spurious attractor (or a time-indexed motion that stopped short).
+    pub spurious: usize,
+    /// Ended farther than the tolerance and still moving faster than the stall speed:
+    /// neither converged nor stuck within the rollout cap.
+    pub moving: usize,
+}
+
+/// Classifies rollout endings: `finals` (row-major `n x dim`) are the last points,
+/// `final_speeds` the speeds over the last sample interval. A rollout within `goal_tol`
+/// of `goal` converged; otherwise it is spurious if its speed is at most `stall_speed`,
+/// else still moving.
+pub fn classify_endings(
+    finals: &[f64],
+    final_speeds: &[f64],
+    goal: &[f64],
+    goal_tol: f64,
+    stall_speed: f64,
+) -> Result<EndingCounts, MetricError> {
+    let dim = goal.len();
+    let n = samples("rollout endings", finals, dim, 1)?;
+    samples("rollout final speeds", final_speeds, 1, n)?;
+    if final_speeds.len() != n {
+        return Err(MetricError::LengthMismatch {
+            what: "rollout endings and final speeds",
+            a: n,
+            b: final_speeds.len(),
+        });
+    }
+    let mut counts = EndingCounts {
+        starts: n,
+        ..EndingCounts::default()
+    };
+    for (p, &speed) in finals.chunks_exact(dim).zip(final_speeds) {
+        if dist(p, goal) <= goal_tol {
+            counts.converged += 1;
+        } else if speed <= stall_speed {
+            counts.spurious += 1;
+        } else {
+            counts.moving += 1;
+        }
+    }
+    Ok(counts)
 }
 
 /// DTW distance of a candidate `b` to a reference `a`: [`dtw_sum`] divided by the number of
@@ -432,6 +540,185 @@ mod tests {
             let brute = dtw_brute(&a, &b, na - 1, nb - 1);
             assert!((fast - brute).abs() < 1e-12, "{fast} vs {brute}");
         }
+    }
+
+    /// Every monotone warping path from (0, 0) to (i, j), by exhaustive recursion:
+    /// (summed cost, pairs) of each.
+    fn all_paths(a: &[[f64; 2]], b: &[[f64; 2]], i: usize, j: usize) -> Vec<(f64, usize, f64)> {
+        let c = dist(&a[i], &b[j]);
+        if i == 0 && j == 0 {
+            return vec![(c, 1, c)];
+        }
+        let mut out = Vec::new();
+        let mut extend = |from: Vec<(f64, usize, f64)>| {
+            out.extend(from.into_iter().map(|(s, n, m)| (s + c, n + 1, m.max(c))))
+        };
+        if i > 0 {
+            extend(all_paths(a, b, i - 1, j));
+        }
+        if j > 0 {
+            extend(all_paths(a, b, i, j - 1));
+        }
+        if i > 0 && j > 0 {
+            extend(all_paths(a, b, i - 1, j - 1));
+        }
+        out
+    }
+
+    fn random_curves(rng: &mut impl rand::Rng, max: usize) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
+        let na = rng.random_range(1..max);
+        let nb = rng.random_range(1..max);
+        let mut curve = |n: usize| -> Vec<[f64; 2]> {
+            (0..n)
+                .map(|_| [rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0)])
+                .collect()
+        };
+        (curve(na), curve(nb))
+    }
+
+    fn flat(v: &[[f64; 2]]) -> Vec<f64> {
+        v.iter().flatten().copied().collect()
+    }
+
+    /// The path length of the DTW alignment, and the discrete Fréchet distance, against the
+    /// minimum over every coupling enumerated by brute force.
+    #[test]
+    fn dtw_pairs_and_frechet_match_brute_force_on_random_curves() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        for _ in 0..60 {
+            let (a, b) = random_curves(&mut rng, 7);
+            let paths = all_paths(&a, &b, a.len() - 1, b.len() - 1);
+            let best_sum = paths.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+            let best_pairs = paths
+                .iter()
+                .filter(|p| p.0 <= best_sum + 1e-9)
+                .map(|p| p.1)
+                .min()
+                .unwrap();
+            let frechet = paths.iter().map(|p| p.2).fold(f64::INFINITY, f64::min);
+            let alignment = dtw_alignment(&flat(&a), &flat(&b), 2).unwrap();
+            assert!((alignment.sum - best_sum).abs() < 1e-9);
+            assert_eq!(alignment.pairs, best_pairs);
+            assert!(alignment.pairs >= a.len().max(b.len()));
+            assert!(alignment.pairs < a.len() + b.len());
+            let fast = discrete_frechet(&flat(&a), &flat(&b), 2).unwrap();
+            assert_eq!(fast, frechet, "{a:?} {b:?}");
+        }
+    }
+
+    /// Properties of the discrete Fréchet distance `F`: symmetric; at least both directed
+    /// Hausdorff distances and the start and end gaps; at most the largest time-aligned gap
+    /// (the diagonal is a coupling); and `F <= DTW sum <= F (len_a + len_b - 1)` (the DTW
+    /// path's largest term is at least `F`; `F`'s own coupling has at most `len_a + len_b -
+    /// 1` pairs, each at most `F`).
+    #[test]
+    fn frechet_sits_between_its_lower_and_upper_bounds() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let hausdorff = |x: &[[f64; 2]], y: &[[f64; 2]]| {
+            x.iter()
+                .map(|p| y.iter().map(|q| dist(p, q)).fold(f64::INFINITY, f64::min))
+                .fold(0.0, f64::max)
+        };
+        for _ in 0..200 {
+            let (a, b) = random_curves(&mut rng, 30);
+            let (fa, fb) = (flat(&a), flat(&b));
+            let f = discrete_frechet(&fa, &fb, 2).unwrap();
+            assert_eq!(f, discrete_frechet(&fb, &fa, 2).unwrap());
+            assert!(f >= hausdorff(&a, &b) && f >= hausdorff(&b, &a));
+            assert!(f >= dist(&a[0], &b[0]) && f >= dist(a.last().unwrap(), b.last().unwrap()));
+            let dtw = dtw_sum(&fa, &fb, 2).unwrap();
+            assert!(dtw <= f * (a.len() + b.len() - 1) as f64 + 1e-9);
+            assert!(
+                dtw >= f - 1e-12,
+                "the path's largest term is one of its terms"
+            );
+            if a.len() == b.len() {
+                let aligned = a
+                    .iter()
+                    .zip(&b)
+                    .map(|(p, q)| dist(p, q))
+                    .fold(0.0, f64::max);
+                assert!(f <= aligned);
+            }
+        }
+    }
+
+    #[test]
+    fn frechet_of_parallel_segments_is_their_offset_and_of_a_curve_with_itself_zero() {
+        for d in [0.5, 3.0, 12.0] {
+            // Two parallel segments offset by d, sampled alike: exactly d.
+            let a: Vec<f64> = (0..40).flat_map(|k| [k as f64 * 0.25, 0.0]).collect();
+            let b: Vec<f64> = (0..40).flat_map(|k| [k as f64 * 0.25, d]).collect();
+            assert!((discrete_frechet(&a, &b, 2).unwrap() - d).abs() < 1e-12);
+            // Sampled differently (0.25 and 0.375 mm apart, the same ends): every coupled
+            // pair is at least d apart, and some coupling keeps the x gap within 0.1875.
+            let c: Vec<f64> = (0..27).flat_map(|k| [k as f64 * 0.375, d]).collect();
+            let f = discrete_frechet(&a, &c, 2).unwrap();
+            assert!(
+                f >= d && f <= (d * d + 0.1875f64.powi(2)).sqrt() + 1e-12,
+                "{f}"
+            );
+        }
+        let curve: Vec<f64> = (0..100)
+            .flat_map(|k| {
+                let t = k as f64 * 0.1;
+                [t.cos() * t, t.sin()]
+            })
+            .collect();
+        assert_eq!(discrete_frechet(&curve, &curve, 2).unwrap(), 0.0);
+        // A curve against its reversal: the ends are coupled, so the distance is at least
+        // the distance between start and end.
+        let reversed: Vec<f64> = curve
+            .chunks_exact(2)
+            .rev()
+            .flat_map(|p| p.to_vec())
+            .collect();
+        let ends = dist(&curve[..2], &curve[curve.len() - 2..]);
+        assert!(discrete_frechet(&curve, &reversed, 2).unwrap() >= ends);
+    }
+
+    #[test]
+    fn dtw_conventions_on_a_shift_and_a_resampling() {
+        // Identical curves: every convention 0, the path is the diagonal.
+        let a: Vec<f64> = (0..50).flat_map(|k| [k as f64, 0.0]).collect();
+        let same = dtw_alignment(&a, &a, 2).unwrap();
+        assert_eq!((same.sum, same.pairs), (0.0, 50));
+        // A shift by 3 mm: sum 150, per point and per pair 3.
+        let b: Vec<f64> = (0..50).flat_map(|k| [k as f64, 3.0]).collect();
+        let shifted = dtw_alignment(&a, &b, 2).unwrap();
+        assert!((shifted.sum - 150.0).abs() < 1e-12);
+        assert_eq!(shifted.pairs, 50);
+        assert!((shifted.per_pair() - 3.0).abs() < 1e-12);
+        // Each sample repeated twice: the path matches every copy to its original at zero
+        // cost, 100 pairs; per point (of the 50-sample reference) 0.
+        let doubled: Vec<f64> = a
+            .chunks_exact(2)
+            .flat_map(|p| [p[0], p[1], p[0], p[1]])
+            .collect();
+        let stretched = dtw_alignment(&a, &doubled, 2).unwrap();
+        assert_eq!((stretched.sum, stretched.pairs), (0.0, 100));
+    }
+
+    #[test]
+    fn endings_are_converged_spurious_or_moving() {
+        let finals = [0.5, 0.0, 5.0, 0.0, 5.0, 5.0, 0.0, 0.9];
+        let speeds = [3.0, 0.1, 2.0, 0.0];
+        let c = classify_endings(&finals, &speeds, &[0.0, 0.0], 1.0, 1.0).unwrap();
+        assert_eq!(
+            c,
+            EndingCounts {
+                starts: 4,
+                converged: 2,
+                spurious: 1,
+                moving: 1
+            }
+        );
+        assert!(matches!(
+            classify_endings(&finals, &speeds[..3], &[0.0, 0.0], 1.0, 1.0),
+            Err(MetricError::TooShort { .. } | MetricError::LengthMismatch { .. })
+        ));
     }
 
     #[test]

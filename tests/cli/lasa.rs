@@ -1,4 +1,4 @@
-//! CLI tests of `lasa list` and `lasa show`.
+//! CLI tests of `lasa list`, `lasa show` and the benchmark protocol (`lasa bench --protocol`).
 
 use super::common::{run, run_failing, run_json};
 
@@ -55,6 +55,111 @@ fn bad_shapes_fail_with_a_clear_message() {
     let stderr = run_failing(&["lasa", "show", &not_mat]);
     assert!(
         stderr.contains("Cargo.toml: not a MATLAB 5 MAT-file"),
+        "{stderr}"
+    );
+}
+
+/// The split, metric and grid fields of one `lasa-protocol v1` split.
+const PROTOCOL_SPLIT_KEYS: [&str; 9] = [
+    "dtw_sum_mm",
+    "dtw_per_point_mm",
+    "dtw_per_pair_mm",
+    "sea_mm2",
+    "position_rmse_mm",
+    "field_velocity_rmse_mm_s",
+    "rollout_velocity_rmse_mm_s",
+    "frechet_mm",
+    "final_error_mm",
+];
+
+/// `lasa bench --protocol v1 --method kmp`.
+const KMP_PROTOCOL: [&str; 6] = ["lasa", "bench", "--protocol", "v1", "--method", "kmp"];
+
+/// `lasa bench --protocol v1`: the versioned header, both splits per shape with every
+/// metric, the grid counts and the mean row; KMP has no vector field (null), a flow has.
+#[test]
+fn lasa_bench_protocol_v1_reports_both_splits_in_every_convention() {
+    let kmp = run_json(
+        &[
+            KMP_PROTOCOL.as_slice(),
+            &["--shapes", "Angle,Line", "--json"],
+        ]
+        .concat(),
+    );
+    let protocol = &kmp["protocol"];
+    assert_eq!(protocol["name"], "lasa-protocol");
+    assert_eq!(protocol["version"], 1);
+    assert_eq!(protocol["train_demos"], serde_json::json!([1, 2, 3, 4]));
+    assert_eq!(protocol["test_demos"], serde_json::json!([5, 6, 7]));
+    assert_eq!(protocol["units"]["position"], "mm");
+    assert_eq!(kmp["method"], "kmp");
+    let shapes = kmp["shapes"].as_array().unwrap();
+    assert_eq!(shapes.len(), 2);
+    for shape in shapes.iter().chain([&kmp["mean"]]) {
+        for split in ["train", "test"] {
+            let s = shape[split].as_object().unwrap();
+            assert_eq!(s.len(), PROTOCOL_SPLIT_KEYS.len(), "{shape}");
+            for key in PROTOCOL_SPLIT_KEYS {
+                if key == "field_velocity_rmse_mm_s" {
+                    assert!(s[key].is_null(), "KMP has no vector field");
+                } else {
+                    assert!(s[key].as_f64().unwrap().is_finite(), "{key}");
+                }
+            }
+            let per_point = s["dtw_per_point_mm"].as_f64().unwrap();
+            let sum = s["dtw_sum_mm"].as_f64().unwrap();
+            assert!(
+                (per_point * 1000.0 - sum).abs() < 1e-6 * sum,
+                "1000 samples a demo"
+            );
+        }
+        let grid = &shape["start_grid"];
+        let total = ["converged", "spurious", "moving"]
+            .iter()
+            .map(|k| grid[k].as_f64().unwrap())
+            .sum::<f64>();
+        assert_eq!(total, grid["starts"].as_f64().unwrap());
+        assert!(shape["train_seconds"].as_f64().unwrap() >= 0.0);
+    }
+    let held_out_dtw = |v: &serde_json::Value| v["test"]["dtw_per_point_mm"].as_f64().unwrap();
+    let mean = (held_out_dtw(&shapes[0]) + held_out_dtw(&shapes[1])) / 2.0;
+    assert!((held_out_dtw(&kmp["mean"]) - mean).abs() < 1e-9);
+
+    // A flow (tiny, a few steps) has a vector field; its options are recorded.
+    let flow = run_json(&[
+        "lasa",
+        "bench",
+        "--protocol",
+        "v1",
+        "--shapes",
+        "Line",
+        "--layers",
+        "2",
+        "--features",
+        "16",
+        "--steps",
+        "20",
+        "--json",
+    ]);
+    assert_eq!(flow["model_options"]["steps"], 20);
+    assert!(flow["model_options"]["lr"].is_null());
+    let field = flow["shapes"][0]["test"]["field_velocity_rmse_mm_s"].as_f64();
+    assert!(field.is_some_and(|v| v.is_finite() && v > 0.0), "{flow}");
+
+    // The table form names the protocol and both splits.
+    let out = run(&[KMP_PROTOCOL.as_slice(), &["--shapes", "Line"]].concat());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.starts_with("lasa-protocol v1") && text.contains("held-out"),
+        "{text}"
+    );
+}
+
+#[test]
+fn an_unknown_protocol_version_is_refused() {
+    let stderr = run_failing(&["lasa", "bench", "--protocol", "v2", "--shapes", "Line"]);
+    assert!(
+        stderr.contains("--protocol v2") && stderr.contains("v1"),
         "{stderr}"
     );
 }

@@ -675,6 +675,39 @@ impl MotionModel {
         }
     }
 
+    /// The learned vector field at `x` (data units), written into `v` (data units per s):
+    /// `xd = scale J_G(z)^{-1} yd`, `z = (x - goal) / scale`, `y = G(z)`, with the latent law
+    /// `yd = -alpha (y + eps y / |y|)` (eq. 4 for `eps = 0`) that [`MotionModel::generate`]
+    /// follows along its latent rays, so `generate`'s motions are the integral curves of
+    /// this field. Exact `G` and Jacobian (no inference tables); 0 at the goal.
+    pub fn velocity(&self, x: &[f64], v: &mut [f64]) {
+        let d = self.dim();
+        let mut z = [0.0; MAX_DIM];
+        for a in 0..d {
+            z[a] = (x[a] - self.meta.goal[a]) / self.meta.scale;
+        }
+        let mut jac = [0.0; MAX_DIM * MAX_DIM];
+        self.flow.jacobian(&z[..d], &mut jac);
+        let mut y = z;
+        self.flow.forward_point(&mut y[..d]);
+        let r = y[..d].iter().map(|c| c * c).sum::<f64>().sqrt();
+        if r == 0.0 {
+            v[..d].fill(0.0);
+            return;
+        }
+        let gain = -self.meta.alpha * (1.0 + self.meta.latent_offset.max(0.0) / r);
+        let jacobian = nalgebra::DMatrix::from_row_slice(d, d, &jac[..d * d]);
+        let latent_velocity = nalgebra::DVector::from_iterator(d, y[..d].iter().map(|c| gain * c));
+        // G is a diffeomorphism (every coupling layer scales by exp(s) > 0), so J is regular.
+        let zd = jacobian
+            .lu()
+            .solve(&latent_velocity)
+            .unwrap_or_else(|| nalgebra::DVector::from_element(d, f64::NAN));
+        for a in 0..d {
+            v[a] = self.meta.scale * zd[a];
+        }
+    }
+
     /// Saves `model.safetensors` and `model.json` into `dir` (created if missing).
     pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
         use candle_core::{Device, Tensor};
@@ -988,6 +1021,43 @@ mod tests {
                 duration_s: 3.0,
             },
             training: serde_json::Value::Null,
+        }
+    }
+
+    /// The field is the time derivative of `generate` (central differences of the exact
+    /// rollout, tables off), under eq. (4) and the finite-time law, in 2-D and 3-D.
+    #[test]
+    fn velocity_field_is_the_derivative_of_the_rollout() {
+        for dim in [2, 3] {
+            for eps in [0.0, 0.05] {
+                let flow = random_flow(dim, 6, 32, 10 + dim as u64);
+                let mut meta = meta_for(&flow);
+                meta.goal = (0..dim).map(|a| 1.5 * a as f64 - 2.0).collect();
+                meta.latent_offset = eps;
+                let mut model = MotionModel::new(flow, meta);
+                model.fast = None;
+                let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+                for _ in 0..20 {
+                    let x: Vec<f64> = (0..dim).map(|_| rng.random_range(-40.0..10.0)).collect();
+                    let h = 1e-5;
+                    let mut out = vec![0.0; 2 * dim];
+                    model.generate(&x, &[-h, h], &mut out);
+                    let mut v = vec![0.0; dim];
+                    model.velocity(&x, &mut v);
+                    for a in 0..dim {
+                        let fd = (out[dim + a] - out[a]) / (2.0 * h);
+                        assert!(
+                            (fd - v[a]).abs() <= 1e-5 * (1.0 + fd.abs()),
+                            "dim {dim} eps {eps} axis {a}: {fd} vs {}",
+                            v[a]
+                        );
+                    }
+                }
+                let mut v = vec![1.0; dim];
+                let goal = model.meta.goal.clone();
+                model.velocity(&goal, &mut v);
+                assert!(v.iter().all(|c| *c == 0.0));
+            }
         }
     }
 
