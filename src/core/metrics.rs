@@ -1,4 +1,5 @@
-//! Field-standard trajectory metrics: SEA, DTW, velocity RMSE, smoothness, convergence.
+//! Field-standard trajectory metrics: SEA, DTW, Fréchet, velocity RMSE, smoothness,
+//! convergence and spurious attractors.
 //!
 //! Trajectories are row-major flat slices `len x dim` in data units (mm for LASA), so the
 //! same code scores 2-D LASA reproductions, 3-D robot paths and KMP outputs. Definitions
@@ -7,6 +8,9 @@
 //! | metric | definition | unit |
 //! |---|---|---|
 //! | [`dtw_distance`] | DTW with Euclidean point cost, steps (1,0), (0,1), (1,1); the minimal **summed** cost divided by the number of reference samples (a per-sample mean) | mm |
+//! | [`dtw_sum`], [`dtw_alignment`] | the minimal summed cost itself, and the number of matched pairs on that path (`sum / pairs`: the mean matched distance) | mm |
+//! | [`discrete_frechet`] | the smallest over monotone couplings of the largest coupled distance (Eiter and Mannila 1994) | mm |
+//! | [`classify_endings`] | rollout endings: within the tolerance of the goal, else at rest (spurious) or still moving | counts |
 //! | [`swept_error_area`] | **sum** over k of the area of the quadrilateral `(a_k, a_{k+1}, b_{k+1}, b_k)` between time-aligned samples, split into two triangles along `a_k b_{k+1}` | mm^2 |
 //! | [`rmse`] (velocities) | `sqrt(1/K sum_k |v_k - w_k|^2)` over time-aligned samples, **per sample** | mm/s |
 //! | [`final_distance`] | `|x_K - goal|` of the last sample | mm |

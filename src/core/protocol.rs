@@ -53,8 +53,8 @@ pub const ROLLOUT_CAP_FACTOR: f64 = 5.0;
 pub const ROLLOUT_SAMPLES: usize = 501;
 /// A rollout ending this close to the goal converged, mm.
 pub const GOAL_TOL_MM: f64 = 1.0;
-/// A rollout ending farther than [`GOAL_TOL_MM`] at most this fast is stuck, mm/s (LASA's
-/// demonstrations peak at tens of mm/s).
+/// A rollout ending farther than [`GOAL_TOL_MM`] at most this fast is stuck, mm/s (every
+/// LASA demonstration peaks above 13 mm/s).
 pub const STALL_SPEED_MM_S: f64 = 1.0;
 
 /// An error of the protocol: a shape it cannot split, a metric's input or the method.
@@ -630,6 +630,22 @@ mod tests {
         // 2 mm/s over the 10 s cap: far starts are still moving at the end.
         let slow = run(2.0);
         assert!(slow.moving > 100 && slow.spurious > 0, "{slow:?}");
+    }
+
+    /// The stall speed is small next to LASA's motions: every demonstration of the 30
+    /// shapes peaks at more than 10 x [`STALL_SPEED_MM_S`] (the slowest at 13.4 mm/s).
+    #[test]
+    fn the_stall_speed_is_a_small_share_of_every_demos_peak_speed() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/lasa");
+        let mut slowest = f64::INFINITY;
+        for shape in crate::lasa::load_all_shapes(&dir).unwrap() {
+            for d in &shape.demos {
+                let peak = d.vel.iter().map(|v| v.norm()).fold(0.0, f64::max);
+                slowest = slowest.min(peak);
+            }
+        }
+        eprintln!("slowest demo peak speed {slowest:.1} mm/s");
+        assert!(slowest > 10.0 * STALL_SPEED_MM_S, "{slowest}");
     }
 
     #[test]
