@@ -146,8 +146,8 @@ fn check_demos(shape: &LasaShape) -> Result<(), ProtocolError> {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct SplitScores {
     /// DTW as a sum: the minimal summed Euclidean distance over warping paths
-    /// ([`metrics::dtw_sum`]); the `DTWD` of LPV-DS's evaluation (`Compute_DTWD.m` in
-    /// nbfigueroa/ds-opt returns the accumulated cost unnormalised), mm.
+    /// ([`metrics::dtw_sum`]); the `DTWD` of public LASA evaluation code (a MATLAB
+    /// `Compute_DTWD` returns the accumulated cost unnormalised), mm.
     pub dtw_sum_mm: f64,
     /// DTW per point: the sum divided by the demonstration's number of samples (1000); the
     /// `dtw_mm` of plain `lasa bench`, mm.
