@@ -14,7 +14,10 @@ use impedance_lfd::core_lib::recording::{
 use impedance_lfd::core_lib::{fsutil, plot};
 
 mod common;
-use common::teaching::{TAKE_SWINGS_M, check_key_take, measure_learned_run, take_legs};
+use common::teaching::{
+    TAKE_SWINGS_M, check_key_take, check_taught_skill_in_sim, check_two_person_take,
+    measure_learned_run, take_legs,
+};
 
 /// The X display the tests share, one window at a time: the teaching test's key events go
 /// to the focused window, and another test's window opening meanwhile took the focus (in
@@ -501,14 +504,14 @@ fn assert_panel_leaves_the_arm_free(png: &std::path::Path) {
 }
 
 /// The acceptance test of teaching by hand (issue 12), through the real window and X
-/// key events only: T with no recordings (refused, in red in the panel); Home and three
+/// key events only: T with no recordings (refused, in red in the panel); Tab and H (the
+/// user pushes the object as the partner, the virtual teacher follows), Home and three
 /// takes recorded (R) by holding the arrow keys from the start around the obstacle to
-/// the goal; T until training ends (its progress drawn in the panel meanwhile); 3
-/// (learned) with the virtual partner (H) walking the scene. The recordings must show
-/// the arm moving the keys' way; training must refuse the teacher-only takes by name
-/// (training a working skill from hand takes is not met yet: README) and keep the
-/// shipped skill; the learned mode must run without a safe stop. The scratch demonstrations directory keeps
-/// the shipped data out of reach.
+/// the goal; H and Tab; T until training ends (its progress drawn in the panel
+/// meanwhile); 3 (learned) with the virtual partner (H) walking the scene. The recordings
+/// must show the arm moving the keys' way with both people's forces; training must write
+/// a skill from the takes and install it; the learned mode must run it without a safe
+/// stop. The scratch demonstrations directory keeps the shipped data out of reach.
 #[test]
 fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
     let Some(_display) =
@@ -536,6 +539,10 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
         .count();
     assert!(red_in_panel > 100, "{red_in_panel} red pixels in the panel");
 
+    // The paper's two-person demonstration with one user: the keys push the object as
+    // the partner (Tab) and the virtual teacher follows their push (H).
+    window.tap("Tab");
+    window.tap("h");
     for (take, swing_m) in TAKE_SWINGS_M.into_iter().enumerate() {
         let name = format!("demo-{:03}", take + 1);
         window.tap("Home");
@@ -548,33 +555,37 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
         let recording = window.stop_recording_after(&name, 1.5);
         let summary = check_key_take(&recording, &scene, swing_m);
         eprintln!("{summary} (at {:.0} s)", started.elapsed().as_secs_f64());
+        eprintln!("{}", check_two_person_take(&recording));
     }
+    // H stops the teacher; Tab gives the keys back to the teacher channel.
+    window.tap("h");
+    window.tap("Tab");
 
-    // T: training on the three takes in the background; the app keeps running. Takes
-    // of a teacher alone carry no partner push, so nothing in them opens the person-gated
-    // reference, and training refuses them instead of saving a skill that would not run
-    // (README, "Teaching by hand"): the refusal names the takes and is shown in the
-    // panel; the shipped skill stays installed.
+    // T: training on the three takes in the background; the app keeps running. The
+    // skill is written to the demonstrations' `skill/` and installed.
     window.tap("t");
     window.wait_for_log("skill: training on", Duration::from_secs(60));
     let training_shot = window.screenshot(2);
     window.wait_until("the training ends", Duration::from_secs(900), || {
         let log = window.log();
-        assert!(!log.contains("skill: trained and installed"), "{log}");
-        log.matches("training failed").count() == 2
+        assert_eq!(log.matches("training failed").count(), 1, "{log}");
+        log.contains("skill: trained and installed")
     });
-    let log = window.log();
-    assert!(
-        log.contains("would not run safely") && log.contains("demo-001, demo-002, demo-003"),
-        "{log}"
-    );
-    assert!(!demos.join("skill").join("skill.json").exists());
+    let skill_dir = demos.join("skill");
+    let skill = impedance_lfd::core_lib::skill::Skill::load(&skill_dir)
+        .expect("a skill was written from the takes");
+    assert_eq!(skill.meta.recordings, ["demo-001", "demo-002", "demo-003"]);
     eprintln!(
-        "at {:.0} s, the takes were refused",
-        started.elapsed().as_secs_f64()
+        "at {:.0} s, trained: {}",
+        started.elapsed().as_secs_f64(),
+        skill.meta.training
+    );
+    eprintln!(
+        "sim: {}",
+        check_taught_skill_in_sim(&skill_dir, &demos.join("sim"))
     );
 
-    // 3 (learned, the shipped skill) from the start, the virtual partner walking the
+    // 3 (learned, the skill just taught) from the start, the virtual partner walking the
     // scene (H), recorded.
     window.tap("Home");
     window.tap("3");

@@ -31,7 +31,10 @@ use impedance_lfd::core_lib::recording::{
 };
 
 mod common;
-use common::teaching::{TAKE_SWINGS_M, check_key_take, measure_learned_run, take_legs};
+use common::teaching::{
+    TAKE_SWINGS_M, check_key_take, check_taught_skill_in_sim, check_two_person_take,
+    measure_learned_run, take_legs,
+};
 
 const DT: f64 = 0.001;
 
@@ -1119,14 +1122,17 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
 }
 
 /// A teaching session through the keys alone (`ButtonInput`), as the window test drives
-/// it with X events: T with no takes (refused), `=` twice (a brisker hand), then for each of three takes Home, R, the
-/// arrows held along the legs around the obstacle, R; T trains on them in the background
-/// while the app keeps stepping and reports progress, and refuses the teacher-only takes
-/// by name, keeping the shipped skill; Home, 3 and H then run it with the virtual partner
-/// walking the scene, recorded (R), without a safe stop.
+/// it with X events: T with no takes (refused), `=` twice (a brisker hand), Tab and H
+/// (the user pushes as the partner, the virtual teacher follows), then for each of three
+/// takes Home, R, the arrows held along the legs around the obstacle, R; H and Tab; T
+/// trains on them in the background while the app keeps stepping and reports progress,
+/// writes the skill and installs it; `sim --headless` runs it in every mode within issue
+/// 12's limits and it waits with no push; Home, 3 and H then run it in the app with the
+/// virtual partner walking the scene, recorded (R), without a safe stop.
 #[test]
 fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
-    use impedance_lfd::app::robot::{LearnedPartsFactory, RobotArm};
+    use impedance_lfd::app::human::VirtualTeacher;
+    use impedance_lfd::app::robot::RobotArm;
     use impedance_lfd::app::skill::{ActiveSkill, SkillTraining};
     use impedance_lfd::app::state::{ControlMode, LimiterStatus};
     use impedance_lfd::core_lib::robot::ControllerKind;
@@ -1171,6 +1177,11 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
         "{before} -> {speed}"
     );
 
+    // The paper's two-person demonstration with one user: the user pushes the object as
+    // the partner (Tab), the virtual teacher follows their push (H).
+    tap_key(&mut app, KeyCode::Tab, Key::Tab);
+    tap_key(&mut app, KeyCode::KeyH, Key::Character("h".into()));
+    assert!(app.world().resource::<VirtualTeacher>().0.active);
     for (take, swing_m) in TAKE_SWINGS_M.into_iter().enumerate() {
         tap_key(&mut app, KeyCode::Home, Key::Home);
         r(&mut app);
@@ -1195,39 +1206,42 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
         let csv = dir.join(format!("demo-{:03}.csv", take + 1));
         let recording = load_recording(&csv).unwrap();
         eprintln!("{}", check_key_take(&recording, &scene, swing_m));
+        eprintln!("{}", check_two_person_take(&recording));
     }
+    // H stops the teacher; Tab gives the keys back to the teacher channel.
+    tap_key(&mut app, KeyCode::KeyH, Key::Character("h".into()));
+    tap_key(&mut app, KeyCode::Tab, Key::Tab);
 
-    // Takes of a teacher alone carry no partner push, so nothing in them opens the
-    // person-gated reference: training refuses them by name instead of saving a skill
-    // that would not run (README, "Teaching by hand"), and the shipped skill stays.
+    // T trains on the three takes in the background and installs the skill.
     tap_key(&mut app, KeyCode::KeyT, Key::Character("t".into()));
     let started = std::time::Instant::now();
     let mut saw_progress = false;
-    let refusal = loop {
+    let trained = loop {
         // The app keeps stepping while the thread trains.
         app.update();
         let progress = app.world().resource::<SkillTraining>().progress.clone();
         let p = progress.expect("T started a run").lock().unwrap().clone();
         saw_progress |= p.motion_fraction().is_some_and(|f| f > 0.0);
         if let Some(result) = p.finished {
-            break result.expect_err("teacher-only takes are refused");
+            break result.expect("the two-person takes train into a skill");
         }
         assert!(started.elapsed().as_secs() < 900, "training did not finish");
         std::thread::sleep(std::time::Duration::from_millis(20));
     };
     app.update();
     assert!(saw_progress, "no progress was reported");
-    assert!(
-        refusal.contains("would not run safely")
-            && refusal.contains("demo-001, demo-002, demo-003"),
-        "{refusal}"
-    );
-    assert!(!dir.join("skill").join("skill.json").exists());
+    assert_eq!(trained, dir.join("skill"));
+    let skill = impedance_lfd::core_lib::skill::Skill::load(&trained).unwrap();
+    assert_eq!(skill.meta.recordings, ["demo-001", "demo-002", "demo-003"]);
+    eprintln!("trained: {}", skill.meta.training);
     let active = app.world().resource::<ActiveSkill>();
-    assert_eq!(active.source, shipped);
-    let description = &app.world().resource::<LearnedPartsFactory>().description;
-    assert!(description.contains("transport"), "{description}");
+    assert_eq!(active.source.as_deref(), Some(trained.as_path()));
+    eprintln!(
+        "sim: {}",
+        check_taught_skill_in_sim(&trained, &dir.join("sim"))
+    );
 
+    // 3 runs it from the start with the virtual partner walking the scene (H).
     tap_key(&mut app, KeyCode::Home, Key::Home);
     tap_key(&mut app, KeyCode::Digit3, Key::Character("3".into()));
     tap_key(&mut app, KeyCode::KeyH, Key::Character("h".into()));
@@ -1235,6 +1249,7 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
         app.world().resource::<ControlMode>().0,
         ControllerKind::Learned
     );
+    assert!(app.world().resource::<VirtualHuman>().active);
     let clips_before = app.world().resource::<LimiterStatus>().clips;
     r(&mut app);
     for _ in 0..60 {
@@ -1248,6 +1263,7 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     let clips = app.world().resource::<LimiterStatus>().clips - clips_before;
     let run = measure_learned_run(&learned, &scene);
     eprintln!("learned: {clips} clips, {run:?}");
+    assert!(clips < 50, "{clips} limiter clips");
     assert!(
         run.travel_y_m > 0.3,
         "the partner and the learned arm moved only {:.3} m toward the goal",
@@ -1300,8 +1316,8 @@ fn home_resets_the_arm_at_the_start_and_number_keys_select_the_mode() {
 
 /// H gives a user teaching alone the other person of the paper's demonstration: on the
 /// teacher channel a virtual partner walks the scene; on the partner channel a virtual
-/// teacher follows the user's push, guiding along the path while the user pushes and not
-/// at all while they do not.
+/// teacher follows the user's push, guiding along the way the arm moves while the user
+/// pushes and not at all while they do not.
 #[test]
 fn h_starts_a_virtual_partner_for_the_teacher_and_a_following_teacher_for_the_partner() {
     use impedance_lfd::app::human::VirtualTeacher;
@@ -1334,13 +1350,14 @@ fn h_starts_a_virtual_partner_for_the_teacher_and_a_following_teacher_for_the_pa
     app.update();
     let idle = intent(&app).teacher_force;
     assert!(idle.length() < 0.5, "an idle teacher pulls {idle}");
-    // The user pushes toward the goal (base +y) with the keyboard's hand for 3 s: the arm
+    // The user pushes toward the goal (base +y) with the keyboard's hand for 2 s (short of
+    // the obstacle: this teacher follows the user's way, not the scene's detour): the arm
     // goes with them (the teacher follows, neither holding back nor running ahead)...
     let toward = impedance_lfd::app::state::world_vector_from_base([0.0, 1.0, 0.0]);
     let speed = app.world().resource::<KeyboardHand>().speed_m_per_s;
     keys(&mut app).press(KeyCode::ArrowRight);
     let mut guided = false;
-    for _ in 0..30 {
+    for _ in 0..20 {
         app.update();
         guided |= intent(&app).teacher_force.length() > 0.5;
     }
@@ -1349,8 +1366,8 @@ fn h_starts_a_virtual_partner_for_the_teacher_and_a_following_teacher_for_the_pa
     let pushed = app.world().resource::<EndEffectorState>().position;
     let travelled = (pushed - start).dot(toward);
     assert!(
-        (travelled - 3.0 * speed).abs() < 0.05,
-        "3 s at {speed} m/s moved the arm {travelled} m"
+        (travelled - 2.0 * speed).abs() < 0.05,
+        "2 s at {speed} m/s moved the arm {travelled} m"
     );
     // ... and once the user lets go, the teacher stops guiding: the arm stays.
     for _ in 0..10 {

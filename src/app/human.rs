@@ -224,12 +224,52 @@ pub struct VirtualHuman {
     /// A teacher who stiffens as the partner pushes: the arm impedance is scaled by
     /// `1 + stiffening_per_n |f_partner|` (1/N; 0 keeps it constant).
     pub stiffening_per_n: f32,
-    /// A teacher who follows the partner instead of the clock: the intended position is
-    /// the path (base frame) at the arm's phase on it plus the lead the partner's push
-    /// opens ([`PhaseReference`]), so no push means no guiding. `None`: the timed path.
-    pub follow: Option<PhaseReference>,
+    /// A teacher who follows the partner instead of the clock ([`Following`]), so no push
+    /// means no guiding. `None`: the timed path.
+    pub follow: Option<Following>,
     /// From this script time on the person lets go (no force at all); `None`: never.
     pub release_at_s: Option<f64>,
+}
+
+/// How a following teacher ([`VirtualHuman::follow`]) aims their hand.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Following {
+    /// At their own path (base frame) at the arm's phase on it plus the lead the partner's
+    /// push opens ([`PhaseReference`]): a teacher who knows the way (`demos generate`).
+    Path(PhaseReference),
+    /// Ahead of the arm along its own motion, where the arm will be after the lead the
+    /// partner's push along that motion opens (`x + xd * lead`, the lead by `gate`): a
+    /// teacher who lets the partner choose the way and helps carry along it (the window's
+    /// H for a user on the partner channel, [`following_teacher_of_user`]). Where the arm
+    /// is slower than [`FOLLOW_MOTION_MIN_SPEED_M_PER_S`] the push gives the way and the
+    /// lead is zero: the teacher only damps until the partner has set the arm moving.
+    Motion(PhaseGate),
+}
+
+/// Below this speed the arm has no direction of motion of its own and a
+/// [`Following::Motion`] teacher reads the way from the partner's push, m/s.
+pub const FOLLOW_MOTION_MIN_SPEED_M_PER_S: f64 = 0.01;
+
+impl Following {
+    /// The intended hand position (base frame) for the arm at `x` moving at `xd` with the
+    /// partner pushing `f_e` (base frame, N).
+    pub fn next(
+        &mut self,
+        x: &nalgebra::Vector3<f64>,
+        xd: &nalgebra::Vector3<f64>,
+        f_e: &nalgebra::Vector3<f64>,
+    ) -> nalgebra::Vector3<f64> {
+        match self {
+            Self::Path(reference) => reference.next(x, f_e),
+            Self::Motion(gate) => {
+                let speed = xd.norm();
+                if speed < FOLLOW_MOTION_MIN_SPEED_M_PER_S {
+                    return *x;
+                }
+                x + xd * gate.lead_s(f_e.dot(&(xd / speed)))
+            }
+        }
+    }
 }
 
 /// A second scripted person for demonstration runs: the teacher guiding the arm while
@@ -463,7 +503,11 @@ impl VirtualHuman {
             .filter_map(|k| self.desired_position(k as f64 * FOLLOW_DT_S))
             .map(|p| nalgebra::Vector3::from(base_from_world(p)))
             .collect();
-        self.follow = Some(PhaseReference::new(points, FOLLOW_DT_S, gate));
+        self.follow = Some(Following::Path(PhaseReference::new(
+            points,
+            FOLLOW_DT_S,
+            gate,
+        )));
         self
     }
 
@@ -477,8 +521,9 @@ impl VirtualHuman {
             return self.force(self.elapsed_s, position, velocity);
         };
         let x = nalgebra::Vector3::from(base_from_world(position));
+        let xd = nalgebra::Vector3::from(base_vector_from_world(velocity));
         let f_e = nalgebra::Vector3::from(base_vector_from_world(partner_force));
-        let desired = world_from_base(follow.next(&x, &f_e).into());
+        let desired = world_from_base(follow.next(&x, &xd, &f_e).into());
         self.arm_force(desired, position, velocity)
     }
 
@@ -732,10 +777,43 @@ pub fn following_teacher(scene: &TaskScene) -> VirtualHuman {
     teacher.following_partner(TEACHER_GATE)
 }
 
+/// The teacher of the paper's two-person demonstration for a user who is the partner:
+/// the arm, gate and stiffening of [`following_teacher`], but aiming ahead of the arm
+/// along its own motion ([`Following::Motion`]) instead of at a path of their own, so the
+/// user chooses the way and the teacher helps carry along it, as much as the user pushes
+/// (no push, no guiding).
+///
+/// Why not [`following_teacher`]'s scene path: a user who pushes the object around the
+/// obstacle another way than that path (the three key takes of the teaching tests swing
+/// 7.5-9.5 cm toward the base where that path bulges 6.6 cm) is pulled back by it. In
+/// those takes the scene-path teacher's force was 30 N across the motion and up to 51 N
+/// along it (its stiffening made it about 1000 N/m against the keyboard hand's 300), the
+/// arm stopped 6.6-7 cm short of the goal, and training explained the teacher's force
+/// with an NMSE of 1.83 (the trust check allows 0.1), because the teacher was not
+/// following the push the skill is trained to answer. This teacher's force lies along
+/// the arm's motion, rises with the push and vanishes without it: `K (xd lead) - D xd`
+/// is the decoder's gated spring on a plan that moves at the take's pace, the class the
+/// skill learns. On the same three key takes training then explains it with NMSE 0.046
+/// (0.156 m/s) and 0.041 (0.1 m/s). A lead of a fixed distance instead (the gate's lead at
+/// the scripted teacher's 0.15 m/s path speed) fitted 0.036 at 0.156 m/s but 0.119 at the
+/// keyboard's default 0.1 m/s, where the plan is slower than that distance assumes
+/// (README, "Teaching by hand").
+pub fn following_teacher_of_user() -> VirtualHuman {
+    let mut teacher = VirtualHuman::new(
+        Vec::new(),
+        TEACHER_STIFFNESS_N_PER_M,
+        TEACHER_DAMPING_N_S_PER_M,
+        HumanChannel::Teacher,
+    );
+    teacher.stiffening_per_n = TEACHER_STIFFENING_PER_N;
+    teacher.follow = Some(Following::Motion(TEACHER_GATE));
+    teacher
+}
+
 /// A virtual companion for a user teaching alone (the paper's demonstration takes two
 /// people): a user on the teacher channel gets a virtual partner walking the scene; a
-/// user on the partner channel gets a virtual teacher who follows their push
-/// ([`following_teacher`]). Stops whichever companion is active.
+/// user on the partner channel gets a virtual teacher who follows their push along the
+/// way they take ([`following_teacher_of_user`]). Stops whichever companion is active.
 pub fn toggle_virtual_companion(
     human: &mut VirtualHuman,
     teacher: &mut VirtualTeacher,
@@ -756,7 +834,7 @@ pub fn toggle_virtual_companion(
                 HumanChannel::Partner,
             );
         }
-        HumanChannel::Partner => teacher.0 = following_teacher(scene),
+        HumanChannel::Partner => teacher.0 = following_teacher_of_user(),
     }
 }
 

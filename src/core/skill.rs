@@ -585,6 +585,8 @@ pub fn train_skill(
         );
     let lead_s = gate.lead_s;
     let references = gated_references(gate);
+    let scene = &recordings[0].sidecar.scene;
+    let scene_plan = scene_plan_excursion(&motion, rotation, scene, &demos)?;
     let mut motion_error = 0.0;
     let mut path_error = 0.0;
     let mut per_take_path_error_m = Vec::with_capacity(demos.len());
@@ -701,7 +703,7 @@ pub fn train_skill(
         stiffness_max_n_per_m: k_max,
     };
     if options.refuse_untrusted {
-        check_trained(&names, &report, &per_take_path_error_m)?;
+        check_trained(&names, &report, &per_take_path_error_m, &scene_plan)?;
     }
     let meta = SkillMeta {
         format_version: SKILL_FORMAT_VERSION,
@@ -731,6 +733,64 @@ pub fn train_skill(
     ))
 }
 
+/// How the plan the skill runs for its own scene (the first recording's: start to goal,
+/// the goal moved there by [`GoalShift`]) keeps to the recordings.
+struct ScenePlanExcursion {
+    /// The largest distance of a planned point from the nearest recording's path, m; each
+    /// path is taken from the scene's start through the recording to the scene's goal, so
+    /// a plan that only closes the gap between where the takes end and the goal is not
+    /// counted as straying.
+    largest_m: f64,
+    /// The largest distance between a recording's end and the scene's goal, m.
+    farthest_end_m: f64,
+}
+
+/// See [`ScenePlanExcursion`]. The plan is eq. (5)'s rollout over three demonstration
+/// durations plus the largest lead, as [`Skill::plan`] samples it.
+fn scene_plan_excursion(
+    motion: &MotionModel,
+    rotation: Matrix3<f64>,
+    scene: &TaskScene,
+    demos: &[TrimmedDemo],
+) -> Result<ScenePlanExcursion, SkillError> {
+    let (start, goal) = (Vector3::from(scene.start_m), Vector3::from(scene.goal_m));
+    let shifted = GoalShift::new(motion, (rotation * goal).as_slice())?;
+    let mut y0 = [0.0; 3];
+    shifted.to_latent((rotation * start).as_slice(), &mut y0);
+    let duration_s = demos.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / demos.len() as f64;
+    let samples = ((3.0 * duration_s + MAX_LEAD_S) / PLAN_DT_S).ceil() as usize + 2;
+    let paths: Vec<Vec<Vector3<f64>>> = demos
+        .iter()
+        .map(|d| {
+            let mut path = Vec::with_capacity(d.x.len() + 2);
+            path.push(start);
+            path.extend(&d.x);
+            path.push(goal);
+            path
+        })
+        .collect();
+    let mut largest_m = 0.0f64;
+    for k in 0..samples {
+        let decay = (-shifted.alpha() * k as f64 * PLAN_DT_S).exp();
+        let mut x = [0.0; 3];
+        shifted.from_latent(&[y0[0] * decay, y0[1] * decay, y0[2] * decay], &mut x);
+        let p = rotation.transpose() * Vector3::from(x);
+        let nearest = paths
+            .iter()
+            .map(|path| distance_to_polyline(&p, path))
+            .fold(f64::INFINITY, f64::min);
+        largest_m = largest_m.max(nearest);
+    }
+    let farthest_end_m = demos
+        .iter()
+        .map(|d| (d.x[d.x.len() - 1] - goal).norm())
+        .fold(0.0, f64::max);
+    Ok(ScenePlanExcursion {
+        largest_m,
+        farthest_end_m,
+    })
+}
+
 /// Refuses recordings that do not teach one task ([`crate::take_check`]), naming the
 /// inconsistent one.
 fn check_consistency(recordings: &[Recording], demos: &[TrimmedDemo]) -> Result<(), SkillError> {
@@ -756,6 +816,10 @@ pub const MAX_TRUSTED_FORCE_NMSE: f64 = 0.1;
 /// (the shipped demos' mean is 9.6 mm).
 pub const MAX_TRUSTED_PATH_ERROR_M: f64 = 0.03;
 
+/// The farthest a kept skill's plan for its own scene may stray from the recordings, m
+/// (see `ScenePlanExcursion`).
+pub const MAX_TRUSTED_PLAN_EXCURSION_M: f64 = 0.05;
+
 /// Refuses a trained skill whose training outcome marks it as one that would thrash: a
 /// force fit much worse than the shipped skill's (the four hand takes of
 /// `tests/cli/sim.rs` fitted 0.20-0.25, with the gate at the edge of both its ranges,
@@ -768,11 +832,20 @@ fn check_trained(
     names: &[String],
     report: &SkillReport,
     per_take_path_error_m: &[f64],
+    scene_plan: &ScenePlanExcursion,
 ) -> Result<(), SkillError> {
     let refuse = |reason: String| SkillError::Untrustworthy {
         recordings: names.join(", "),
         reason,
     };
+    if scene_plan.largest_m > MAX_TRUSTED_PLAN_EXCURSION_M {
+        return Err(refuse(format!(
+            "the plan from the scene's start to its goal strays {:.1} cm from every recording (at most {:.1} cm; the recordings end up to {:.1} cm from the goal, and the motion model learned from them does not carry that far): record takes that end at the goal, or from a few starts around the scene's start",
+            scene_plan.largest_m * 100.0,
+            MAX_TRUSTED_PLAN_EXCURSION_M * 100.0,
+            scene_plan.farthest_end_m * 100.0
+        )));
+    }
     if let Some((k, e)) = per_take_path_error_m
         .iter()
         .enumerate()
@@ -1324,6 +1397,42 @@ mod tests {
             "{full} vs {}",
             points[20]
         );
+    }
+
+    /// A plan for the skill's own scene that leaves the recordings is refused, with the
+    /// distance and where the recordings end (the three key takes at the keyboard's 0.1
+    /// m/s ended 3.6-4.4 cm short of the goal, and their plan from the start swung 47 cm
+    /// away before it came back: 3368 limiter clips in `sim --headless`).
+    #[test]
+    fn a_plan_that_strays_from_the_recordings_is_refused() {
+        let report = SkillReport {
+            demos: 3,
+            samples: 300,
+            motion_seconds: 1.0,
+            motion_final_loss: 0.01,
+            motion_mean_error_m: 0.01,
+            path_mean_error_m: 0.006,
+            lead_s: 0.5,
+            full_push_n: 1.0,
+            stiffness_seconds: 1.0,
+            stiffness_nmse: 0.04,
+            stiffness_mean_n_per_m: 45.0,
+            stiffness_min_n_per_m: 25.0,
+            stiffness_max_n_per_m: 300.0,
+        };
+        let names: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
+        let plan = |largest_m| ScenePlanExcursion {
+            largest_m,
+            farthest_end_m: 0.044,
+        };
+        let err = check_trained(&names, &report, &[0.006; 3], &plan(0.47))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("a, b, c") && err.contains("strays 47.0 cm") && err.contains("4.4 cm"),
+            "{err}"
+        );
+        assert!(check_trained(&names, &report, &[0.006; 3], &plan(0.025)).is_ok());
     }
 
     #[test]

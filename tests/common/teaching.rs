@@ -2,7 +2,9 @@
 //! and the headless one (`ButtonInput`, `tests/teleop.rs`): the legs of each take, and
 //! the checks of the takes and of the learned run.
 
-use impedance_lfd::core_lib::recording::{Recording, TaskScene};
+use std::path::Path;
+
+use impedance_lfd::core_lib::recording::{Recording, RecordingSample, TaskScene};
 
 /// An arrow key of the keyboard's hand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -144,4 +146,102 @@ pub fn measure_learned_run(run: &Recording, scene: &TaskScene) -> LearnedRun {
         peak_f_c_n: run.samples.iter().map(|s| norm(s.f_c)).fold(0.0, f64::max),
         peak_k_n_per_m: run.samples.iter().map(|s| s.k[0]).fold(0.0, f64::max),
     }
+}
+
+/// A take of the paper's two-person demonstration made by keys: the user pushes the
+/// object as the partner (Tab) and the virtual teacher follows (H). While the arm moves
+/// (faster than 2 cm/s), the partner pushes along the motion and the teacher helps along
+/// it; at rest, neither does. Returns a one-line summary (mean push and help along the
+/// motion, N).
+pub fn check_two_person_take(take: &Recording) -> String {
+    let name = &take.sidecar.name;
+    let norm = |v: [f64; 3]| v.iter().map(|c| c * c).sum::<f64>().sqrt();
+    let dot = |a: [f64; 3], b: [f64; 3]| (0..3).map(|i| a[i] * b[i]).sum::<f64>();
+    let moving: Vec<_> = take.samples.iter().filter(|s| norm(s.xd) > 0.02).collect();
+    assert!(
+        moving.len() > 100,
+        "{name}: {} moving samples",
+        moving.len()
+    );
+    let along = |f: fn(&RecordingSample) -> [f64; 3]| {
+        moving
+            .iter()
+            .map(|s| dot(f(s), s.xd) / norm(s.xd))
+            .sum::<f64>()
+            / moving.len() as f64
+    };
+    let push = along(|s| s.f_e);
+    let help = along(|s| s.f_teacher);
+    assert!(
+        push > 0.05,
+        "{name}: the partner pushes {push:.2} N along the motion"
+    );
+    assert!(
+        help > 0.05,
+        "{name}: the teacher helps {help:.2} N along the motion"
+    );
+    let last = take.samples.last().unwrap();
+    assert!(
+        norm(last.f_e) < 0.1 && norm(last.f_teacher) < 0.1,
+        "{name}: at rest the partner pushes {:?} and the teacher {:?}",
+        last.f_e,
+        last.f_teacher
+    );
+    format!("{name}: push {push:.2} N and teacher's help {help:.2} N along the motion")
+}
+
+/// `impedance-lfd sim --headless --skill DIR --json` on `scenario` (a built-in name or a
+/// file): the runs' JSON objects.
+pub fn sim_headless(skill: &Path, scenario: &str, out: &Path) -> Vec<serde_json::Value> {
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_impedance-lfd"))
+        .args(["sim", "--headless", "--json", "--force", "--skill"])
+        .arg(skill)
+        .args(["--scenario", scenario, "--out"])
+        .arg(out)
+        .output()
+        .expect("the binary runs");
+    assert!(
+        output.status.success(),
+        "sim on {scenario}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&output.stdout).expect("sim --json prints JSON");
+    summary["runs"].as_array().expect("runs").clone()
+}
+
+/// The skill taught by keys, in `sim --headless` (issue 12's bar and issue 11's first
+/// behaviour): in the transport every mode ends within 2 cm of the goal with no safety
+/// stop and fewer than 50 limiter clips; with a partner who never pushes the learned
+/// modes travel at most 1 cm. Returns the transport's table, one line per mode.
+pub fn check_taught_skill_in_sim(skill: &Path, out: &Path) -> String {
+    let mut lines = Vec::new();
+    for run in sim_headless(skill, "transport", out) {
+        let mode = run["mode"].as_str().unwrap().to_owned();
+        let goal = run["final_goal_distance_m"].as_f64().unwrap();
+        let clips = run["limiter_clips"].as_u64().unwrap();
+        assert!(
+            run["safety_stop"].is_null(),
+            "{mode}: {}",
+            run["safety_stop"]
+        );
+        assert!(clips < 50, "{mode}: {clips} limiter clips");
+        assert!(goal < 0.02, "{mode} ends {goal:.3} m from the goal");
+        lines.push(format!(
+            "{mode}: effort {:.2} N s, goal {:.4} m, {clips} clips",
+            run["effort_ns"].as_f64().unwrap(),
+            goal
+        ));
+    }
+    let waits = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/scenarios/waits.json");
+    for run in sim_headless(skill, waits, out) {
+        let mode = run["mode"].as_str().unwrap().to_owned();
+        let travel = run["travel_m"].as_f64().unwrap();
+        assert!(run["safety_stop"].is_null(), "waits, {mode}");
+        if mode.starts_with("learned") {
+            assert!(travel <= 0.01, "waits, {mode}: travelled {travel:.3} m");
+            lines.push(format!("waits, {mode}: travel {travel:.4} m"));
+        }
+    }
+    lines.join("; ")
 }
