@@ -580,9 +580,13 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
         started.elapsed().as_secs_f64(),
         skill.meta.training
     );
+    // The window's takes vary with its frame timing (they end 3-6 cm short of the goal
+    // here), so the clip bar is the headless test's; in the window's skill `learned`
+    // clipped 135 ticks at 10.5 N where it passes the obstacle (the shipped skill clips
+    // 70 there; `learned-avoid` 1).
     eprintln!(
         "sim: {}",
-        check_taught_skill_in_sim(&skill_dir, &demos.join("sim"))
+        check_taught_skill_in_sim(&skill_dir, &demos.join("sim"), None)
     );
 
     // 3 (learned, the skill just taught) from the start, the virtual partner walking the

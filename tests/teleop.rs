@@ -1238,7 +1238,7 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     assert_eq!(active.source.as_deref(), Some(trained.as_path()));
     eprintln!(
         "sim: {}",
-        check_taught_skill_in_sim(&trained, &dir.join("sim"))
+        check_taught_skill_in_sim(&trained, &dir.join("sim"), Some(50))
     );
 
     // 3 runs it from the start with the virtual partner walking the scene (H).

@@ -227,6 +227,7 @@ fn panel(
     arm: Res<RobotArm>,
 ) -> Result {
     let ctx = contexts.ctx_mut()?;
+    let focused_before = ctx.memory(|m| m.focused());
     let screen = ctx.content_rect();
     let height = (screen.height() - 2.0 * PANEL_MARGIN).max(200.0);
     egui::Window::new("impedance-lfd")
@@ -460,5 +461,20 @@ fn panel(
                         });
                 });
         });
+    keep_tab_for_the_channel(ctx, focused_before);
     Ok(())
+}
+
+/// Tab is the channel key (`human.rs`), but with no widget focused egui gives the panel's
+/// first widget the keyboard focus on Tab, and from then on the panel captures every key
+/// ([`UiCapture::keyboard`]): the arrows would move the focus instead of the keyboard's
+/// hand. So a Tab that finds no widget focused (`focused_before`, read before the panel
+/// is drawn) leaves none focused; a Tab inside a focused text field keeps egui's meaning.
+fn keep_tab_for_the_channel(ctx: &egui::Context, focused_before: Option<egui::Id>) {
+    if focused_before.is_none()
+        && ctx.input(|i| i.key_pressed(egui::Key::Tab))
+        && let Some(id) = ctx.memory(|m| m.focused())
+    {
+        ctx.memory_mut(|m| m.surrender_focus(id));
+    }
 }

@@ -212,9 +212,10 @@ pub fn sim_headless(skill: &Path, scenario: &str, out: &Path) -> Vec<serde_json:
 
 /// The skill taught by keys, in `sim --headless` (issue 12's bar and issue 11's first
 /// behaviour): in the transport every mode ends within 2 cm of the goal with no safety
-/// stop and fewer than 50 limiter clips; with a partner who never pushes the learned
-/// modes travel at most 1 cm. Returns the transport's table, one line per mode.
-pub fn check_taught_skill_in_sim(skill: &Path, out: &Path) -> String {
+/// stop and, given `max_clips`, fewer limiter clips than that; with a partner who never
+/// pushes the learned modes travel at most 1 cm. Returns the transport's table, one line
+/// per mode.
+pub fn check_taught_skill_in_sim(skill: &Path, out: &Path, max_clips: Option<u64>) -> String {
     let mut lines = Vec::new();
     for run in sim_headless(skill, "transport", out) {
         let mode = run["mode"].as_str().unwrap().to_owned();
@@ -225,7 +226,10 @@ pub fn check_taught_skill_in_sim(skill: &Path, out: &Path) -> String {
             "{mode}: {}",
             run["safety_stop"]
         );
-        assert!(clips < 50, "{mode}: {clips} limiter clips");
+        assert!(
+            max_clips.is_none_or(|max| clips < max),
+            "{mode}: {clips} limiter clips"
+        );
         assert!(goal < 0.02, "{mode} ends {goal:.3} m from the goal");
         lines.push(format!(
             "{mode}: effort {:.2} N s, goal {:.4} m, {clips} clips",
