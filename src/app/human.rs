@@ -594,7 +594,8 @@ pub(super) fn plugin(app: &mut App) {
             Update,
             (
                 update_pointer_ray,
-                (toggle_channel, adjust_keyboard_speed, toggle_virtual_human),
+                // Tab before H: both in one frame start the companion of the new channel.
+                (toggle_channel, adjust_keyboard_speed, toggle_virtual_human).chain(),
                 grab_with_mouse,
             )
                 .chain()
