@@ -17,6 +17,7 @@ use impedance_lfd::core_lib::motion::model::MotionModel;
 use impedance_lfd::core_lib::motion::modulation::{
     self, ModulationOptions, RegionPolicy, ReproduceReport, ReproduceRequest, RolloutOptions,
 };
+use impedance_lfd::core_lib::motion::reference_ef::{self, ReferenceConfig};
 use impedance_lfd::core_lib::motion::train::{self, Demos, LossKind, TrainConfig};
 
 use super::output::{Table, print_json};
@@ -172,7 +173,8 @@ pub(super) fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>
 
 /// Method and model options shared by `train` and `bench`; unset options take the method's
 /// defaults (sdsef: 8 layers x 128 features, length scale 0.8, 1500 steps of 128 samples, lr 1e-3;
-/// sdsef-velocity: 10 x 200, 2000 full-batch epochs, lr 1e-4).
+/// sdsef-velocity: 10 x 200, lr 1e-4, full batch; `bench` runs the public reference's
+/// pipeline and model, 5000 epochs, `train` its latent-law variant, 2000 epochs).
 #[derive(Debug, Clone, Args)]
 pub struct ModelArgs {
     /// sdsef (this project's modified SDS-EF), sdsef-velocity (the original's velocity
@@ -209,7 +211,7 @@ pub struct ModelArgs {
     /// alpha is set so that e^(-alpha T) equals this at the mean demo duration T.
     #[arg(long, allow_hyphen_values = true)]
     pub end_ratio: Option<f64>,
-    /// Gradient threads (sdsef).
+    /// Gradient threads (sdsef; sdsef-velocity in `bench`).
     #[arg(long)]
     pub threads: Option<usize>,
     /// Onset trimming (sdsef): each demo's clock starts when its speed reaches this share
@@ -328,6 +330,36 @@ impl ModelArgs {
         Ok(c)
     }
 
+    /// `lasa bench --method sdsef-velocity`: the public SDS-EF's settings
+    /// ([`ReferenceConfig::default`]) with the architecture, seed, epochs, lr and threads
+    /// given.
+    fn reference_config(&self) -> anyhow::Result<ReferenceConfig> {
+        let checked = self.baseline_config()?;
+        if self.end_ratio.is_some() {
+            anyhow::bail!(
+                "--end-ratio does not apply to `lasa bench --method sdsef-velocity` (the reference learns its speed)"
+            );
+        }
+        let mut c = ReferenceConfig {
+            layers: checked.flow.layers,
+            features: checked.flow.features,
+            length_scale: checked.flow.length_scale,
+            seed: checked.flow.seed,
+            ..ReferenceConfig::default()
+        };
+        if let Some(v) = self.steps {
+            c.epochs = v;
+        }
+        if let Some(v) = self.lr {
+            c.lr = v;
+        }
+        if let Some(v) = self.threads {
+            c.threads = v;
+        }
+        c.validate()?;
+        Ok(c)
+    }
+
     fn baseline_config(&self) -> anyhow::Result<BaselineConfig> {
         let mut c = BaselineConfig::default();
         if self.loss.is_some()
@@ -434,6 +466,22 @@ fn kmp_scores(shape: &LasaShape) -> anyhow::Result<(ShapeScores, f64)> {
     let scores =
         kmp::score_lasa(&model, shape).with_context(|| format!("scoring KMP on {}", shape.name))?;
     Ok((scores, seconds))
+}
+
+/// `lasa bench --method sdsef-velocity`: the public SDS-EF rebuilt
+/// ([`reference_ef`]), trained and scored like the flows.
+fn reference_scores(shape: &LasaShape, args: &ModelArgs) -> anyhow::Result<(ShapeScores, f64)> {
+    let config = args.reference_config()?;
+    let bar = progress_bar(config.epochs, &shape.name);
+    let (model, report) = reference_ef::train_reference(shape, &config, |epoch, loss| {
+        bar.set_position(epoch as u64 + 1);
+        bar.set_message(format!("{loss:.3e}"));
+    })
+    .with_context(|| format!("training the SDS-EF reference on {}", shape.name))?;
+    bar.finish_and_clear();
+    let scores = reference_ef::score_lasa(&model, shape)
+        .with_context(|| format!("scoring the SDS-EF reference on {}", shape.name))?;
+    Ok((scores, report.seconds))
 }
 
 fn kmp_unavailable() -> anyhow::Error {
@@ -584,7 +632,7 @@ pub fn run(command: MotionCommand) -> anyhow::Result<()> {
             // Validate the options once, before the first (long) training run.
             match method {
                 Method::Sdsef => drop(model.train_config()?),
-                Method::SdsefVelocity => drop(model.baseline_config()?),
+                Method::SdsefVelocity => drop(model.reference_config()?),
                 Method::Kmp => {}
             }
             let loaded: Vec<LasaShape> = names
@@ -595,6 +643,7 @@ pub fn run(command: MotionCommand) -> anyhow::Result<()> {
             for shape in &loaded {
                 let (scores, seconds) = match method {
                     Method::Kmp => kmp_scores(shape)?,
+                    Method::SdsefVelocity => reference_scores(shape, &model)?,
                     _ => {
                         let (trained, seconds) = train_shape(shape, method, &model)?;
                         (train::score_lasa(&trained, shape)?, seconds)

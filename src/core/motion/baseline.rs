@@ -1,45 +1,26 @@
-//! The original SDS-EF baseline: velocity matching through the Jacobian of G.
+//! The velocity loss of SDS-EF on this project's flow: the model `lasa train / reproduce /
+//! figures --method sdsef-velocity` save and modulate.
 //!
-//! The reference implementation (METHOD.md section 2) fits `xd_hat = J_G(x)^{-1} (-alpha
-//! G(x))` to the demonstrated velocities with a SmoothL1 loss, full batch, data downsampled
-//! x4 and scaled into [-0.5, 0.5], 10 coupling layers x 200 random features, length scale
-//! 0.45, Adam with lr 1e-4, up to 5000 epochs. Here the same network type as the modified
-//! model is used (swish `t` nets, so `G(0) = 0` and the result is a [`MotionModel`] like
-//! any other), with these differences, all forced or chosen for practicality:
+//! The public reference itself (its data pipeline, RFF `t` nets, learned speed network and
+//! Euler rollout) is rebuilt in [`super::reference_ef`], and that is what `lasa bench
+//! --method sdsef-velocity` runs and what the README's baseline figures are. This module
+//! keeps the reference's loss and optimiser settings (SmoothL1 on velocities `J_G(x)^{-1}
+//! (-alpha G(x))`, full batch, data downsampled x4, 10 coupling layers x 200 random
+//! features, length scale 0.45, Adam lr 1e-4, gradient clipped to norm 0.1, the best epoch
+//! kept with patience 250) on the same network type as the modified model (swish `t` nets,
+//! `G(0) = 0`), so that the result is a [`MotionModel`] with a closed-form rollout that the
+//! modulation (via points, obstacles) works on. It is therefore not the reference: its latent
+//! law is eq. (4) with `e^{-alpha T} = 1e-3` instead of a learned speed, its data are neither
+//! smoothed nor trimmed, one scale serves both axes (`x / (2 max |x - goal|)`, keeping the
+//! goal at the origin), and the epochs are capped at 2000 ([`DEFAULT_EPOCHS`]). On GShape it
+//! is 14 x the reference's DTW (issue 15), which is why the bench no longer uses it.
 //!
-//! - scaling: one factor for both axes, `x / (2 max |x - goal|)`, so the goal stays at the
-//!   origin (a per-axis min-max would move it);
-//! - the latent law is eq. (4) with `e^{-alpha T} = 1e-3` (the modified model's
-//!   `--latent-law exponential`; its default finite-time law is not used here);
-//! - epochs capped at 2000 ([`DEFAULT_EPOCHS`]; the reference runs up to 5000). The
-//!   gradient is hand-written ([`VelocityEngine`]: the Jacobian carried forward as two
-//!   tangents through the layers, inverted in closed form, then reverse mode through all
-//!   of it, f64 on two threads, the feature loops vectorised with AVX2 where available):
-//!   30 ms per epoch single-threaded, 20-33 ms on two threads on the 2-core machine while
-//!   a parallel build runs (10 x 200 features, 1750 samples), so 2000 epochs take about
-//!   65 s per shape and the 30-shape bench about 35 min; 5000 epochs would take about
-//!   165 s per shape, 80+ min for the bench, which did not fit the time available. The
-//!   candle autograd graph of the same loss ([`reference::velocity_loss`], about 1 s per
-//!   epoch in f32, [`BaselineGradient::Candle`]) is kept as the reference the tests
-//!   check the analytic gradient against; with it the cap was 300 epochs (280-420 s per
-//!   shape);
-//! - 2-D only (the closed-form 2x2 inverse).
-//!
-//! As the reference: the gradient is clipped to norm 0.1 and the weights of the epoch with
-//! the lowest loss are kept, stopping after 250 epochs without a new lowest
-//! ([`BaselineConfig::clip_grad_norm`], [`BaselineConfig::patience`], analytic gradient
-//! only). Still different from the reference (read from mrana6/euclideanizing_flows, not
-//! run here): its latent dynamics are `yd = -y / |y|` (the normalised potential gradient)
-//! times a learned positive speed `exp(f(x))` (a 2-100-100-1 leaky-ReLU network), where
-//! ours are `yd = -alpha y`, so its speed profile is learned separately from the geometry;
-//! its `t` nets are random Fourier features like its `s` nets (not swish, so `G(0) != 0`
-//! and the goal's image is subtracted); it smooths each demonstration (Savitzky-Golay, 3rd
-//! order) and cuts its first 10 and last 5 downsampled samples and its slow start and end,
-//! shifts every demonstration to end at the origin, scales each axis into [-0.5, 0.5] and
-//! takes velocities as finite differences of the smoothed positions; it rolls out with
-//! explicit Euler at the downsampled time step. The issue-15 measurement (its own code,
-//! 600 s per shape) puts it far ahead of this baseline on GShape (DTW 1.23 vs 16.96 mm);
-//! the learned speed and the trimmed, smoothed data are the likely reasons, not measured.
+//! The gradient is hand-written ([`VelocityEngine`]: the Jacobian carried forward as two
+//! tangents through the layers, inverted in closed form, then reverse mode through all of
+//! it, f64 on two threads, the feature loops vectorised with AVX2 where available), 20-33 ms
+//! per epoch on the 2-core machine (10 x 200 features, 1750 samples); the candle autograd
+//! graph of the same loss ([`reference::velocity_loss`], [`BaselineGradient::Candle`]) is
+//! kept as the reference the tests check it against. 2-D only (the closed-form 2x2 inverse).
 
 use std::time::Instant;
 
@@ -125,18 +106,18 @@ pub const DEFAULT_EPOCHS: usize = 2000;
 /// Per-layer record of one sample's forward pass, for the backward pass (2-D: one `a` and
 /// one `b` coordinate per layer).
 #[derive(Debug, Clone, Copy, Default)]
-struct LayerRec {
-    za: f64,
-    zb: f64,
+pub(super) struct LayerRec {
+    pub(super) za: f64,
+    pub(super) zb: f64,
     /// `a` and `b` components of the two tangents entering the layer.
-    ua: [f64; 2],
-    ub: [f64; 2],
+    pub(super) ua: [f64; 2],
+    pub(super) ub: [f64; 2],
     /// `e^s`, `s'`, `s''`, `t'`, `t''` (derivatives with respect to `z^a`).
-    e: f64,
-    sp: f64,
-    spp: f64,
-    tp: f64,
-    tpp: f64,
+    pub(super) e: f64,
+    pub(super) sp: f64,
+    pub(super) spp: f64,
+    pub(super) tp: f64,
+    pub(super) tpp: f64,
 }
 
 /// Scratch of one worker: gradient accumulator and the per-sample tape.
@@ -238,6 +219,39 @@ impl VelocityEngine {
     }
 }
 
+/// One 2-D coupling layer's reverse step (`z^b <- z^b e^s + t`, tangents `u^b <- u^b e^s +
+/// (z^b e^s s' + t') u^a`), shared by both velocity engines: from the adjoints `gz`, `gu` of
+/// the layer's output point and tangents, those of its input (in place); returns the
+/// adjoints of `s, s', t, t'`.
+#[inline(always)]
+pub(super) fn coupling_backward(
+    r: &LayerRec,
+    p: usize,
+    q: usize,
+    gz: &mut [f64; 2],
+    gu: &mut [[f64; 2]; 2],
+) -> [f64; 4] {
+    let coef = r.zb * r.e * r.sp + r.tp;
+    let gzb = gz[q];
+    let (mut pp, mut qq) = (0.0, 0.0);
+    for e in 0..2 {
+        pp += gu[e][q] * r.ua[e];
+        qq += gu[e][q] * r.ub[e];
+    }
+    let gs = r.e * (gzb * r.zb + qq + pp * r.zb * r.sp);
+    let gt = gzb;
+    let gsp = pp * r.zb * r.e;
+    let gtp = pp;
+    gz[q] = gzb * r.e + pp * r.e * r.sp;
+    gz[p] += gs * r.sp + gt * r.tp + gsp * r.spp + gtp * r.tpp;
+    for ue in gu.iter_mut() {
+        let gb = ue[q];
+        ue[q] = gb * r.e;
+        ue[p] += gb * coef;
+    }
+    [gs, gsp, gt, gtp]
+}
+
 /// [`sample_loss_grad`] compiled for AVX2 (the feature loops run four lanes wide). Rust
 /// never contracts to FMA, so the results are bit-identical to the baseline build.
 ///
@@ -277,7 +291,7 @@ fn sample_dispatch(
 }
 
 /// Whether [`sample_loss_grad_avx2`] may run here.
-fn have_avx2() -> bool {
+pub(super) fn have_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx2")
@@ -421,25 +435,7 @@ fn sample_loss_grad(
     for (k, l) in flow.layers.iter().enumerate().rev() {
         let (p, q) = (l.a_off, l.b_off);
         let r = ws.recs[k];
-        let coef = r.zb * r.e * r.sp + r.tp;
-        let gzb = gz[q];
-        let (mut pp, mut qq) = (0.0, 0.0);
-        for e in 0..2 {
-            pp += gu[e][q] * r.ua[e];
-            qq += gu[e][q] * r.ub[e];
-        }
-        // Adjoints of s, t, s', t'.
-        let gs = r.e * (gzb * r.zb + qq + pp * r.zb * r.sp);
-        let gt = gzb;
-        let gsp = pp * r.zb * r.e;
-        let gtp = pp;
-        gz[q] = gzb * r.e + pp * r.e * r.sp;
-        gz[p] += gs * r.sp + gt * r.tp + gsp * r.spp + gtp * r.tpp;
-        for ue in &mut gu {
-            let gb = ue[q];
-            ue[q] = gb * r.e;
-            ue[p] += gb * coef;
-        }
+        let [gs, gsp, gt, gtp] = coupling_backward(&r, p, q, &mut gz, &mut gu);
         // Parameters: s = c sum cos w_s, s' = -c sum sin f w_s;
         // t = c za sum sig w_t, t' = c sum (sig' gate za + sig) w_t.
         let feats = &ws.feats[4 * m * k..4 * m * (k + 1)];
@@ -466,7 +462,7 @@ fn sample_loss_grad(
 /// polynomials on `[-pi/4, pi/4]`, quadrant by bit operations. Within a few ulp of
 /// `f64::sin_cos` for the feature arguments here (`|x|` below about 1e5; tested).
 #[inline(always)]
-fn sin_cos_fast(x: f64) -> (f64, f64) {
+pub(super) fn sin_cos_fast(x: f64) -> (f64, f64) {
     // 1.5 * 2^52: adding it rounds to an integer, whose low bits the mantissa then holds.
     const MAGIC: f64 = 6_755_399_441_055_744.0;
     const PIO2_1: f64 = 1.570_796_326_734_125_614_17;
@@ -512,7 +508,7 @@ fn sin_cos_fast(x: f64) -> (f64, f64) {
 /// constant), degree-12 Taylor polynomial on `|r| <= ln(2) / 2`, scaling by building
 /// `2^n`. Within a few ulp of `f64::exp` (tested).
 #[inline(always)]
-fn exp_fast(x: f64) -> f64 {
+pub(super) fn exp_fast(x: f64) -> f64 {
     const MAGIC: f64 = 6_755_399_441_055_744.0;
     const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
     const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;

@@ -480,27 +480,13 @@ pub fn score_lasa(
     model: &DemoKmp,
     shape: &crate::lasa::LasaShape,
 ) -> Result<crate::metrics::ShapeScores, KmpError> {
-    let pos: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.pos_row_major()).collect();
-    let vel: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.vel_row_major()).collect();
-    let demos: Vec<crate::metrics::ScoredDemo<'_>> = shape
-        .demos
-        .iter()
-        .enumerate()
-        .map(|(n, d)| crate::metrics::ScoredDemo {
-            pos: &pos[n],
-            vel: &vel[n],
-            t: &d.t,
-        })
-        .collect();
     let mean_duration =
         shape.demos.iter().map(|d| d.duration_s()).sum::<f64>() / shape.demos.len().max(1) as f64;
     let mut failure: Option<KmpError> = None;
-    let scores = crate::metrics::score(
-        &demos,
+    let scores = super::train::score_lasa_rollout(
+        shape,
         &model.goal,
-        super::train::CONVERGENCE_GRID,
         super::train::CONVERGENCE_HORIZON_FACTOR * mean_duration,
-        super::train::CONVERGENCE_TOL,
         |start, times, out| {
             if failure.is_none()
                 && let Err(e) = model.reproduce(start, times, mean_duration, out)

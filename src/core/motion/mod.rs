@@ -10,6 +10,7 @@ pub mod figures;
 pub mod kmp;
 pub mod model;
 pub mod modulation;
+pub mod reference_ef;
 pub mod train;
 
 /// A learned stable point-to-point motion: a diffeomorphism `G` from task space, in the

@@ -1157,6 +1157,21 @@ pub fn score_lasa(
     model: &MotionModel,
     shape: &LasaShape,
 ) -> Result<crate::metrics::ShapeScores, crate::metrics::MetricError> {
+    let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
+    score_lasa_rollout(shape, model.goal(), horizon, |start, times, out| {
+        model.generate(start, times, out)
+    })
+}
+
+/// [`crate::metrics::score`] on the demonstrations of `shape` with any method's
+/// `rollout(start, times, out)` (data units), the grid rolled out to `horizon_s`: the one
+/// scoring every `lasa bench` method shares.
+pub fn score_lasa_rollout(
+    shape: &LasaShape,
+    goal: &[f64],
+    horizon_s: f64,
+    rollout: impl FnMut(&[f64], &[f64], &mut [f64]),
+) -> Result<crate::metrics::ShapeScores, crate::metrics::MetricError> {
     let pos: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.pos_row_major()).collect();
     let vel: Vec<Vec<f64>> = shape.demos.iter().map(|d| d.vel_row_major()).collect();
     let demos: Vec<crate::metrics::ScoredDemo<'_>> = shape
@@ -1169,14 +1184,13 @@ pub fn score_lasa(
             t: &d.t,
         })
         .collect();
-    let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
     crate::metrics::score(
         &demos,
-        model.goal(),
+        goal,
         CONVERGENCE_GRID,
-        horizon,
+        horizon_s,
         CONVERGENCE_TOL,
-        |start, times, out| model.generate(start, times, out),
+        rollout,
     )
 }
 
