@@ -29,8 +29,13 @@
 //!   sample (before the reference's cuts), at the raw samples, sample `k` read at model time
 //!   `k dt / 4` (the reference's clock: one downsampled step per 4 raw samples) by linear
 //!   interpolation between the Euler nodes. The reference's own plots start at the trimmed
-//!   starts; `issue 15`'s side-by-side runs its code through this same protocol;
+//!   starts; the README's side-by-side runs the reference's own code through this same
+//!   protocol (and a Python port of `metrics.rs`);
 //! - 2-D only (the closed-form 2x2 inverse), like the reference's LASA script.
+//!
+//! Side by side at 1000 epochs (README, "The SDS-EF baseline"): DTW / SEA within 8 % of the
+//! reference's own run on Angle and Sshape, +13 % / +24 % on GShape at the same final loss
+//! (a second seed: +7 % / +14 %; the draws of features and initialisation spread that much).
 //!
 //! The model is a velocity field, not a [`super::LatentMotion`] (its speed is learned
 //! apart from `G` and it is integrated numerically), so it serves `lasa bench` only; `lasa
