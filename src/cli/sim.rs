@@ -8,6 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use bevy::prelude::*;
 use impedance_lfd::app::human::{VirtualHuman, VirtualTeacher};
+use impedance_lfd::app::physics::PHYSICS_HZ;
 use impedance_lfd::app::recording::Recorder;
 use impedance_lfd::app::robot::{LearnedPartsFactory, RobotArm, RobotControl, RobotSystems};
 use impedance_lfd::app::scene_edit::transport_scene;
@@ -349,7 +350,7 @@ fn track_run(
     let x = base_from_world(end_effector.position);
     let tracker = &mut *tracker;
     let contact_n = arm.contact_force_world.length() as f64;
-    tracker.contact_impulse_ns += contact_n * 1e-3;
+    tracker.contact_impulse_ns += contact_n / PHYSICS_HZ;
     tracker.peak_contact_force_n = tracker.peak_contact_force_n.max(contact_n);
     let p = nalgebra::Vector3::from(x);
     if let Some(last) = tracker.last_position {
@@ -363,7 +364,7 @@ fn track_run(
             .max_path_deviation_m
             .max(distance_to_polyline(&p, &tracker.nominal));
     }
-    if tracker.steps as f64 * 1e-3 >= CONTROL_FORCE_FROM_S {
+    if tracker.steps as f64 / PHYSICS_HZ >= CONTROL_FORCE_FROM_S {
         tracker.peak_control_force_n = tracker
             .peak_control_force_n
             .max(end_effector.f_c.length() as f64);
@@ -545,10 +546,11 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
         safety_stop: world.resource::<RobotArm>().last_stop.clone(),
         peak_stiffness_n_per_m: tracker.peak_stiffness_n_per_m,
         mean_stiffness_n_per_m: tracker.stiffness_sum / tracker.steps.max(1) as f64,
-        real_time_factor: (updates - 1) as f64 * STEPS_PER_UPDATE as f64 * 1e-3
+        real_time_factor: (updates - 1) as f64 * STEPS_PER_UPDATE as f64
+            / PHYSICS_HZ
             / steady_s.max(1e-9),
         first_update_ms,
-        simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 * 1e-3,
+        simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 / PHYSICS_HZ,
         recording,
         learned_parts: if run.kind.is_learned() {
             world.resource::<LearnedPartsFactory>().description.clone()
