@@ -514,6 +514,7 @@ fn assert_panel_leaves_the_arm_free(png: &std::path::Path) {
 /// stop. The scratch demonstrations directory keeps the shipped data out of reach.
 #[test]
 fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
+    const KEY_SPEED_M_PER_S: f64 = 0.1 * 1.25 * 1.25;
     let Some(_display) =
         display_for("a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run")
     else {
@@ -523,8 +524,8 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
     let scene = impedance_lfd::core_lib::recording::transport_scene();
     let started = Instant::now();
     let window = DrivenWindow::open(&demos);
-    // 0.1 m/s x 1.25^2 (`=` twice): the shipped demonstrations' partners walk at
-    // 0.10-0.20 m/s. Two taps within one frame would count once: T before any take comes
+    // 0.1 m/s x 1.25^2 (`=` twice, KEY_SPEED_M_PER_S): the shipped demonstrations' partners
+    // walk at 0.10-0.20 m/s. Two taps within one frame would count once: T before any take comes
     // between them, refused (the panel says so in red) a frame or more later.
     window.tap("equal");
     window.tap("t");
@@ -547,7 +548,7 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
         let name = format!("demo-{:03}", take + 1);
         window.tap("Home");
         window.start_recording(&name);
-        for leg in take_legs(&scene, swing_m) {
+        for leg in take_legs(&scene, swing_m, KEY_SPEED_M_PER_S) {
             let keys: Vec<&str> = leg.keys.iter().map(|k| k.keysym()).collect();
             window.hold_until(&name, &keys, |s| (leg.until)(s.x));
         }

@@ -1176,6 +1176,12 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
         (speed / before - 1.5625).abs() < 1e-5,
         "{before} -> {speed}"
     );
+    // `-` twice: back to the default 0.1 m/s, at which the takes are made (the window test
+    // makes them at 0.156 m/s).
+    tap_key(&mut app, KeyCode::Minus, Key::Character("-".into()));
+    tap_key(&mut app, KeyCode::Minus, Key::Character("-".into()));
+    let speed = app.world().resource::<KeyboardHand>().speed_m_per_s;
+    assert!((speed - before).abs() < 1e-5, "{before} -> {speed}");
 
     // The paper's two-person demonstration with one user: the user pushes the object as
     // the partner (Tab), the virtual teacher follows their push (H).
@@ -1185,7 +1191,7 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     for (take, swing_m) in TAKE_SWINGS_M.into_iter().enumerate() {
         tap_key(&mut app, KeyCode::Home, Key::Home);
         r(&mut app);
-        for leg in take_legs(&scene, swing_m) {
+        for leg in take_legs(&scene, swing_m, f64::from(speed)) {
             for key in leg.keys {
                 keys(&mut app).press(key.key_code());
             }

@@ -47,29 +47,36 @@ pub struct Leg {
 /// line from start to goal: a person's takes differ.
 pub const TAKE_SWINGS_M: [f64; 3] = [0.085, 0.095, 0.075];
 
-/// How far the keyboard's hand runs ahead of the grip at a brisk walk, plus a frame's
-/// travel in a slow window: each leg lets go of its keys this much early, m.
-const LEAD_M: f64 = 0.035;
+/// How long ahead of the grip the keyboard's hand runs, plus a frame's travel in a slow
+/// window, s: each leg lets go of its keys this long early, as a person who sees the
+/// object trail the hand does (3.5 cm at 0.156 m/s; a fixed 3.5 cm left the takes at the
+/// default 0.1 m/s 3.6-4.4 cm short of the goal, and training refused them).
+const RELEASE_LEAD_S: f64 = 0.224;
 
-/// The legs of a take from the scene's start: Down + Right (diagonal) until the grip has
-/// swung `swing_m` toward the base, Right past the obstacle, Up + Right back onto the
-/// line at the goal.
-pub fn take_legs(scene: &TaskScene, swing_m: f64) -> Vec<Leg> {
+/// How far a take's swing may fall short of `swing_m` (the release lead at the window
+/// test's 0.156 m/s), m.
+const SWING_TOLERANCE_M: f64 = 0.035;
+
+/// The legs of a take from the scene's start at the keyboard hand's `speed_m_per_s`:
+/// Down + Right (diagonal) until the grip has swung `swing_m` toward the base, Right past
+/// the obstacle, Up + Right back onto the line at the goal.
+pub fn take_legs(scene: &TaskScene, swing_m: f64, speed_m_per_s: f64) -> Vec<Leg> {
+    let lead_m = RELEASE_LEAD_S * speed_m_per_s;
     let [start_x, _, _] = scene.start_m;
     let goal_y = scene.goal_m[1];
     let swing_x = start_x - swing_m;
     vec![
         Leg {
             keys: &[Arrow::Down, Arrow::Right],
-            until: Box::new(move |x| x[0] <= swing_x + LEAD_M),
+            until: Box::new(move |x| x[0] <= swing_x + lead_m),
         },
         Leg {
             keys: &[Arrow::Right],
-            until: Box::new(move |x| x[1] >= goal_y - swing_m - LEAD_M),
+            until: Box::new(move |x| x[1] >= goal_y - swing_m - lead_m),
         },
         Leg {
             keys: &[Arrow::Up, Arrow::Right],
-            until: Box::new(move |x| x[0] >= start_x - LEAD_M || x[1] >= goal_y - LEAD_M),
+            until: Box::new(move |x| x[0] >= start_x - lead_m || x[1] >= goal_y - lead_m),
         },
     ]
 }
@@ -98,11 +105,11 @@ pub fn check_key_take(take: &Recording, scene: &TaskScene, swing_m: f64) -> Stri
         .map(|s| s.x[0])
         .fold(f64::INFINITY, f64::min);
     assert!(
-        lowest_x < start_x - swing_m + LEAD_M,
+        lowest_x < start_x - swing_m + SWING_TOLERANCE_M,
         "{name}: swung out only to x = {lowest_x:.3}"
     );
     assert!(
-        lowest_x > start_x - swing_m - 2.0 * LEAD_M,
+        lowest_x > start_x - swing_m - 2.0 * SWING_TOLERANCE_M,
         "{name}: swung out to x = {lowest_x:.3}"
     );
     let drift_z = take
