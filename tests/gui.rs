@@ -514,7 +514,7 @@ fn assert_panel_leaves_the_arm_free(png: &std::path::Path) {
 /// stop. The scratch demonstrations directory keeps the shipped data out of reach.
 #[test]
 fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
-    const KEY_SPEED_M_PER_S: f64 = 0.1 * 1.25 * 1.25;
+    const KEY_SPEED_M_PER_S: f64 = 0.1;
     let Some(_display) =
         display_for("a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run")
     else {
@@ -524,13 +524,10 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
     let scene = impedance_lfd::core_lib::recording::transport_scene();
     let started = Instant::now();
     let window = DrivenWindow::open(&demos);
-    // 0.1 m/s x 1.25^2 (`=` twice, KEY_SPEED_M_PER_S): the shipped demonstrations' partners
-    // walk at 0.10-0.20 m/s. Two taps within one frame would count once: T before any take comes
-    // between them, refused (the panel says so in red) a frame or more later.
-    window.tap("equal");
+    // The takes are made at the keyboard hand's default speed (KEY_SPEED_M_PER_S): T before
+    // any take is refused (the panel says so in red).
     window.tap("t");
     window.wait_for_log("skill: training failed", Duration::from_secs(120));
-    window.tap("equal");
     let refused = window.screenshot(1);
     let (width, _, pixels) = plot::read_png_rgb(&refused).expect("a PNG was written");
     let red_in_panel = pixels

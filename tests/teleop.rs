@@ -1176,8 +1176,8 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
         (speed / before - 1.5625).abs() < 1e-5,
         "{before} -> {speed}"
     );
-    // `-` twice: back to the default 0.1 m/s, at which the takes are made (the window test
-    // makes them at 0.156 m/s).
+    // `-` twice: back to the default 0.1 m/s, at which the takes are made (as in the window
+    // test).
     tap_key(&mut app, KeyCode::Minus, Key::Character("-".into()));
     tap_key(&mut app, KeyCode::Minus, Key::Character("-".into()));
     let speed = app.world().resource::<KeyboardHand>().speed_m_per_s;

@@ -53,8 +53,7 @@ pub const TAKE_SWINGS_M: [f64; 3] = [0.085, 0.095, 0.075];
 /// default 0.1 m/s 3.6-4.4 cm short of the goal, and training refused them).
 const RELEASE_LEAD_S: f64 = 0.224;
 
-/// How far a take's swing may fall short of `swing_m` (the release lead at the window
-/// test's 0.156 m/s), m.
+/// How far a take's swing may fall short of `swing_m` (the release lead at 0.156 m/s), m.
 const SWING_TOLERANCE_M: f64 = 0.035;
 
 /// The legs of a take from the scene's start at the keyboard hand's `speed_m_per_s`:
