@@ -219,6 +219,47 @@ impl VelocityEngine {
     }
 }
 
+/// One 2-D coupling layer's forward step on the point `z` and its two tangents `u`
+/// (`u[e]` is `dz/dx_e`): `z^b <- z^b e^s + t(z^a)`, the tangents by the chain rule, with
+/// `e = e^s`, `sp = s'`, `tp = t'` at `z^a`. [`coupling_backward`] is its adjoint.
+#[inline(always)]
+pub(super) fn coupling_forward(
+    z: &mut [f64; 2],
+    u: &mut [[f64; 2]; 2],
+    p: usize,
+    q: usize,
+    [e, sp, t, tp]: [f64; 4],
+) {
+    let coef = z[q] * e * sp + tp;
+    for ue in u.iter_mut() {
+        ue[q] = ue[q] * e + coef * ue[p];
+    }
+    z[q] = z[q] * e + t;
+}
+
+/// `J^-1 v` for the 2-D flow Jacobian `J` whose columns are the tangents `u`
+/// (`J[r][e] = u[e][r]`).
+#[inline(always)]
+pub(super) fn solve_with_tangents(u: &[[f64; 2]; 2], v: [f64; 2]) -> [f64; 2] {
+    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
+    let det = j00 * j11 - j01 * j10;
+    [
+        (j11 * v[0] - j01 * v[1]) / det,
+        (j00 * v[1] - j10 * v[0]) / det,
+    ]
+}
+
+/// `J^-T v` for the same `J` as [`solve_with_tangents`] (the backward pass's adjoint).
+#[inline(always)]
+pub(super) fn solve_transposed_with_tangents(u: &[[f64; 2]; 2], v: [f64; 2]) -> [f64; 2] {
+    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
+    let det = j00 * j11 - j01 * j10;
+    [
+        (j11 * v[0] - j10 * v[1]) / det,
+        (j00 * v[1] - j01 * v[0]) / det,
+    ]
+}
+
 /// One 2-D coupling layer's reverse step (`z^b <- z^b e^s + t`, tangents `u^b <- u^b e^s +
 /// (z^b e^s s' + t') u^a`), shared by both velocity engines: from the adjoints `gz`, `gu` of
 /// the layer's output point and tangents, those of its input (in place); returns the
@@ -403,17 +444,10 @@ fn sample_loss_grad(
             tp,
             tpp,
         };
-        let coef = zb * e * sp + tp;
-        for ue in &mut u {
-            ue[q] = ue[q] * e + coef * ue[p];
-        }
-        z[q] = zb * e + t;
+        coupling_forward(&mut z, &mut u, p, q, [e, sp, t, tp]);
     }
-    // J[r][e] = u[e][r]; xd = J^{-1} (-alpha z).
-    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
-    let det = j00 * j11 - j01 * j10;
-    let (yd0, yd1) = (-alpha * z[0], -alpha * z[1]);
-    let xd = [(j11 * yd0 - j01 * yd1) / det, (j00 * yd1 - j10 * yd0) / det];
+    // xd = J^{-1} (-alpha z).
+    let xd = solve_with_tangents(&u, [-alpha * z[0], -alpha * z[1]]);
     let mut loss = 0.0;
     let mut g = [0.0; 2];
     for a in 0..2 {
@@ -423,10 +457,7 @@ fn sample_loss_grad(
         g[a] = r.clamp(-1.0, 1.0) * inv;
     }
     // lambda = J^{-T} g; dL/dJ = -lambda xd^T; dL/d(yd) = lambda.
-    let lam = [
-        (j11 * g[0] - j10 * g[1]) / det,
-        (j00 * g[1] - j01 * g[0]) / det,
-    ];
+    let lam = solve_transposed_with_tangents(&u, g);
     let mut gz = [-alpha * lam[0], -alpha * lam[1]];
     let mut gu = [
         [-lam[0] * xd[0], -lam[1] * xd[0]],

@@ -48,7 +48,10 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
-use super::baseline::{LayerRec, coupling_backward, exp_fast, sin_cos_fast};
+use super::baseline::{
+    LayerRec, coupling_backward, coupling_forward, exp_fast, sin_cos_fast,
+    solve_transposed_with_tangents, solve_with_tangents,
+};
 use super::train::{TrainError, TrainReport};
 use crate::lasa::LasaShape;
 
@@ -475,23 +478,12 @@ impl ReferenceEf {
                 t += co * wt[i];
                 tp -= sn * l.t_freq[i] * wt[i];
             }
-            let e = s.exp();
-            let coef = z[q] * e * sp + tp;
-            for ue in &mut u {
-                ue[q] = ue[q] * e + coef * ue[p];
-            }
-            z[q] = z[q] * e + t;
+            coupling_forward(&mut z, &mut u, p, q, [s.exp(), sp, t, tp]);
         }
         let z0 = self.forward(self.translation);
         let y = [z[0] - z0[0], z[1] - z0[1]];
         let r = y[0].hypot(y[1]).max(REF_EPS);
-        let yd = [-y[0] / r, -y[1] / r];
-        let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
-        let det = j00 * j11 - j01 * j10;
-        let xh = [
-            (j11 * yd[0] - j01 * yd[1]) / det,
-            (j00 * yd[1] - j10 * yd[0]) / det,
-        ];
+        let xh = solve_with_tangents(&u, [-y[0] / r, -y[1] / r]);
         let speed = self.speed_parts().value(&self.theta, x).exp() + REF_EPS;
         [speed * xh[0], speed * xh[1]]
     }
@@ -738,22 +730,13 @@ fn sample_loss_grad(
             tp,
             tpp,
         };
-        let coef = zb * e * sp + tp;
-        for ue in &mut u {
-            ue[q] = ue[q] * e + coef * ue[p];
-        }
-        z[q] = zb * e + t;
+        coupling_forward(&mut z, &mut u, p, q, [e, sp, t, tp]);
     }
     let y = [z[0] - z0[0], z[1] - z0[1]];
     let norm = y[0].hypot(y[1]);
     let r = norm.max(REF_EPS);
     let yd = [-y[0] / r, -y[1] / r];
-    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
-    let det = j00 * j11 - j01 * j10;
-    let xh = [
-        (j11 * yd[0] - j01 * yd[1]) / det,
-        (j00 * yd[1] - j10 * yd[0]) / det,
-    ];
+    let xh = solve_with_tangents(&u, yd);
     let sp_parts = model.speed_parts();
     let f = sp_parts.forward(&model.theta, x, &mut ws.h1, &mut ws.h2);
     let ef = f.exp();
@@ -780,10 +763,7 @@ fn sample_loss_grad(
     );
     let gx = [speed * g[0], speed * g[1]];
     // lambda = J^{-T} gx; dL/dJ = -lambda xh^T; dL/d(yd) = lambda.
-    let lam = [
-        (j11 * gx[0] - j10 * gx[1]) / det,
-        (j00 * gx[1] - j01 * gx[0]) / det,
-    ];
+    let lam = solve_transposed_with_tangents(&u, gx);
     let gy = if norm > REF_EPS {
         let d = [y[0] / norm, y[1] / norm];
         let dl = d[0] * lam[0] + d[1] * lam[1];
