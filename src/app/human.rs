@@ -328,10 +328,13 @@ pub fn detour_path(corners: &[Vec3], spheres: &[(Vec3, f32)]) -> Vec<Vec3> {
             // Never under an obstacle (world Y up): the arm is above the object it
             // carries, so a person taking it below the sphere would drive the arm
             // through it; they go round at the side.
-            let side = Vec3::new(offset.x, offset.y.max(0.0), offset.z)
-                .try_normalize()
-                .filter(|_| d0 > 1e-4)
-                .unwrap_or_else(|| m.cross(Vec3::Y).try_normalize().unwrap_or(Vec3::X));
+            let not_down = Vec3::new(offset.x, offset.y.max(0.0), offset.z);
+            let side = if d0 > 1e-4 {
+                not_down.try_normalize()
+            } else {
+                None
+            }
+            .unwrap_or_else(|| m.cross(Vec3::Y).try_normalize().unwrap_or(Vec3::X));
             // The push along `side` that reaches the sphere, `|offset + side h| = r`
             // (r - d0 when `side` is the offset's own direction), with a 10 % margin.
             let along_side = offset.dot(side);

@@ -186,13 +186,12 @@ fn show_problems(ui: &mut egui::Ui, problems: impl IntoIterator<Item = Option<St
     }
 }
 
-/// A fixed live plot of `height` points: legend, no drag, zoom or scroll, y from 0 to at
-/// least `y_top` (an arm at rest reads forces of 1e-14 N, which would otherwise label the
-/// axis with fourteen zeros).
+/// A fixed live plot of `height` points: no drag, zoom or scroll, y from 0 to at least
+/// `y_top` (an arm at rest reads forces of 1e-14 N, which would otherwise label the axis
+/// with fourteen zeros).
 fn live_plot(id: &str, height: f32, y_top: f64) -> Plot<'_> {
     Plot::new(id)
         .height(height)
-        .legend(Legend::default())
         .allow_drag(false)
         .allow_zoom(false)
         .allow_scroll(false)
@@ -455,28 +454,25 @@ fn panel(
                 .default_open(true)
                 .show(ui, |ui| {
                     ui.label("force (N)");
-                    live_plot("force plot", 70.0, 1.0).show(ui, |plot| {
-                        plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
-                        plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
-                        plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
-                    });
-                    ui.label("principal stiffness (N/m)");
-                    live_plot("stiffness plot", 70.0, 10.0).show(ui, |plot| {
-                        for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
-                            plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
-                        }
-                    });
-                    ui.label("effort (N s)");
-                    Plot::new("effort plot")
-                        .height(60.0)
-                        .allow_drag(false)
-                        .allow_zoom(false)
-                        .allow_scroll(false)
-                        .include_y(0.0)
-                        .include_y(0.1)
+                    live_plot("force plot", 70.0, 1.0)
+                        .legend(Legend::default())
                         .show(ui, |plot| {
-                            plot.line(Line::new("effort", series(&|s| s.effort_ns)));
+                            plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
+                            plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
+                            plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
                         });
+                    ui.label("principal stiffness (N/m)");
+                    live_plot("stiffness plot", 70.0, 10.0)
+                        .legend(Legend::default())
+                        .show(ui, |plot| {
+                            for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
+                                plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
+                            }
+                        });
+                    ui.label("effort (N s)");
+                    live_plot("effort plot", 60.0, 0.1).show(ui, |plot| {
+                        plot.line(Line::new("effort", series(&|s| s.effort_ns)));
+                    });
                 });
         });
     keep_tab_for_the_channel(ctx, focused_before);
