@@ -771,20 +771,28 @@ pub const TEACHER_STIFFENING_PER_N: f32 = 0.15;
 /// (no push, no guiding), with the arm above. `demos generate` records with it, and the
 /// window's H gives it to a user who is the partner.
 pub fn following_teacher(scene: &TaskScene) -> VirtualHuman {
+    scripted_teacher_arm()
+        .along_scene(
+            scene,
+            TEACHER_PATH_SPEED_M_PER_S,
+            0.0,
+            HumanChannel::Teacher,
+        )
+        .following_partner(TEACHER_GATE)
+}
+
+/// The scripted teacher's arm, no path yet: [`TEACHER_STIFFNESS_N_PER_M`],
+/// [`TEACHER_DAMPING_N_S_PER_M`], stiffening by [`TEACHER_STIFFENING_PER_N`] (a walk
+/// built on it keeps them).
+fn scripted_teacher_arm() -> VirtualHuman {
     let mut teacher = VirtualHuman::new(
         Vec::new(),
         TEACHER_STIFFNESS_N_PER_M,
         TEACHER_DAMPING_N_S_PER_M,
         HumanChannel::Teacher,
-    )
-    .along_scene(
-        scene,
-        TEACHER_PATH_SPEED_M_PER_S,
-        0.0,
-        HumanChannel::Teacher,
     );
     teacher.stiffening_per_n = TEACHER_STIFFENING_PER_N;
-    teacher.following_partner(TEACHER_GATE)
+    teacher
 }
 
 /// The teacher of the paper's two-person demonstration for a user who is the partner:
@@ -809,13 +817,7 @@ pub fn following_teacher(scene: &TaskScene) -> VirtualHuman {
 /// keyboard's default 0.1 m/s, where the plan is slower than that distance assumes
 /// (README, "Teaching by hand").
 pub fn following_teacher_of_user() -> VirtualHuman {
-    let mut teacher = VirtualHuman::new(
-        Vec::new(),
-        TEACHER_STIFFNESS_N_PER_M,
-        TEACHER_DAMPING_N_S_PER_M,
-        HumanChannel::Teacher,
-    );
-    teacher.stiffening_per_n = TEACHER_STIFFENING_PER_N;
+    let mut teacher = scripted_teacher_arm();
     teacher.follow = Some(Following::Motion(TEACHER_GATE));
     teacher
 }
