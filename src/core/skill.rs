@@ -526,20 +526,9 @@ pub fn train_skill(
     // The planned motion from each demo's start, over its own time stamps plus leads.
     let goal = motion.goal().to_vec();
     let shifted = GoalShift::new(&motion, &goal)?;
-    // The rollout of eq. (5) from a demo's start, `y0 e^(-alpha t)` for each exponent
-    // `-alpha t` given, in the base frame.
+    // The rollout of eq. (5) from a demo's start.
     let rollout = |d: &TrimmedDemo, exponents: &mut dyn Iterator<Item = f64>| {
-        let mut y0 = [0.0; 3];
-        shifted.to_latent((rotation * d.x[0]).as_slice(), &mut y0);
-        exponents
-            .map(|e| {
-                let decay = e.exp();
-                let y = [y0[0] * decay, y0[1] * decay, y0[2] * decay];
-                let mut x = [0.0; 3];
-                shifted.from_latent(&y, &mut x);
-                rotation.transpose() * Vector3::from(x)
-            })
-            .collect::<Vec<Vector3<f64>>>()
+        latent_rollout(&shifted, &rotation, &d.x[0], exponents)
     };
     let alpha = shifted.alpha();
     let plan_at = |d: &TrimmedDemo| rollout(d, &mut d.t.iter().map(|t| -alpha * t));
@@ -753,6 +742,28 @@ struct ScenePlanExcursion {
     farthest_end_m: f64,
 }
 
+/// The rollout of eq. (5) from `x0` (base frame) on `shifted` in the model frame that
+/// `rotation` maps the base frame to: `y0 e^(-alpha t)` for each exponent `-alpha t`
+/// given, back in the base frame.
+fn latent_rollout(
+    shifted: &GoalShift<'_>,
+    rotation: &Matrix3<f64>,
+    x0: &Vector3<f64>,
+    exponents: impl Iterator<Item = f64>,
+) -> Vec<Vector3<f64>> {
+    let mut y0 = [0.0; 3];
+    shifted.to_latent((rotation * x0).as_slice(), &mut y0);
+    exponents
+        .map(|e| {
+            let decay = e.exp();
+            let y = [y0[0] * decay, y0[1] * decay, y0[2] * decay];
+            let mut x = [0.0; 3];
+            shifted.from_latent(&y, &mut x);
+            rotation.transpose() * Vector3::from(x)
+        })
+        .collect()
+}
+
 /// See [`ScenePlanExcursion`]. The plan is eq. (5)'s rollout over three demonstration
 /// durations plus the largest lead, as [`Skill::plan`] samples it.
 fn scene_plan_excursion(
@@ -763,8 +774,6 @@ fn scene_plan_excursion(
 ) -> Result<ScenePlanExcursion, SkillError> {
     let (start, goal) = (Vector3::from(scene.start_m), Vector3::from(scene.goal_m));
     let shifted = GoalShift::new(motion, (rotation * goal).as_slice())?;
-    let mut y0 = [0.0; 3];
-    shifted.to_latent((rotation * start).as_slice(), &mut y0);
     let duration_s = demos.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / demos.len() as f64;
     let samples = ((3.0 * duration_s + MAX_LEAD_S) / PLAN_DT_S).ceil() as usize + 2;
     let paths: Vec<Vec<Vector3<f64>>> = demos
@@ -777,15 +786,18 @@ fn scene_plan_excursion(
             path
         })
         .collect();
+    let alpha = shifted.alpha();
+    let plan = latent_rollout(
+        &shifted,
+        &rotation,
+        &start,
+        (0..samples).map(|k| -alpha * k as f64 * PLAN_DT_S),
+    );
     let mut largest_m = 0.0f64;
-    for k in 0..samples {
-        let decay = (-shifted.alpha() * k as f64 * PLAN_DT_S).exp();
-        let mut x = [0.0; 3];
-        shifted.from_latent(&[y0[0] * decay, y0[1] * decay, y0[2] * decay], &mut x);
-        let p = rotation.transpose() * Vector3::from(x);
+    for p in &plan {
         let nearest = paths
             .iter()
-            .map(|path| distance_to_polyline(&p, path))
+            .map(|path| distance_to_polyline(p, path))
             .fold(f64::INFINITY, f64::min);
         largest_m = largest_m.max(nearest);
     }
