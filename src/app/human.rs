@@ -237,8 +237,8 @@ pub enum Following {
     /// At their own path (base frame) at the arm's phase on it plus the lead the partner's
     /// push opens ([`PhaseReference`]): a teacher who knows the way (`demos generate`).
     Path(PhaseReference),
-    /// Ahead of the arm along its own motion, where the arm will be after the lead the
-    /// partner's push along that motion opens (`x + xd * lead`, the lead by `gate`): a
+    /// Ahead of the arm along its own motion, by the lead the partner's push along that
+    /// motion opens (`x + lead xd/|xd|`, the lead by `gate`): a
     /// teacher who lets the partner choose the way and helps carry along it (the window's
     /// H for a user on the partner channel, [`following_teacher_of_user`]). Where the arm
     /// is slower than [`FOLLOW_MOTION_MIN_SPEED_M_PER_S`] the push gives the way and the
@@ -266,7 +266,8 @@ impl Following {
                 if speed < FOLLOW_MOTION_MIN_SPEED_M_PER_S {
                     return *x;
                 }
-                x + xd * gate.lead_s(f_e.dot(&(xd / speed)))
+                let along = xd / speed;
+                x + along * gate.lead_m(f_e.dot(&along))
             }
         }
     }
@@ -508,15 +509,11 @@ impl VirtualHuman {
     pub fn following_partner(mut self, gate: PhaseGate) -> Self {
         let end = self.path.last().map_or(0.0, |w| w.t_s);
         let samples = (end / FOLLOW_DT_S).ceil() as usize + 1;
-        let points = (0..samples)
+        let points: Vec<nalgebra::Vector3<f64>> = (0..samples)
             .filter_map(|k| self.desired_position(k as f64 * FOLLOW_DT_S))
             .map(|p| nalgebra::Vector3::from(base_from_world(p)))
             .collect();
-        self.follow = Some(Following::Path(PhaseReference::new(
-            points,
-            FOLLOW_DT_S,
-            gate,
-        )));
+        self.follow = Some(Following::Path(PhaseReference::new(&points, gate)));
         self
     }
 
@@ -747,12 +744,13 @@ pub fn toggle_virtual_human_along(
     }
 }
 
-/// How the scripted teacher follows the partner: up to 0.4 s of their path ahead of the
-/// arm, the whole lead from a push of 0.7 N along the path (a light push: the paper's
-/// partners spend 0.15-0.4 N s over a whole transport, sec. 4.3). Neighbouring values
-/// (0.5 and 1.4 N, a teacher of 150 N/m) were measured too: README, "Co-manipulation".
+/// How the scripted teacher follows the partner: up to 6 cm of their path ahead of the
+/// arm (0.4 s of it at [`TEACHER_PATH_SPEED_M_PER_S`]), the whole lead from a push of
+/// 0.7 N along the path (a light push: the paper's partners spend 0.15-0.4 N s over a
+/// whole transport, sec. 4.3). Neighbouring values (0.5 and 1.4 N, a teacher of 150 N/m)
+/// were measured too: README, "Co-manipulation".
 pub const TEACHER_GATE: PhaseGate = PhaseGate {
-    lead_s: 0.4,
+    lead_m: 0.06,
     full_push_n: 0.7,
 };
 /// The scripted teacher's timing of the path (the phase their lead is measured in), m/s.

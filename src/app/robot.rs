@@ -125,22 +125,23 @@ pub struct RobotControl {
     /// switch. `learned` / `learned-avoid`: the goal handed to the
     /// [`LearnedPartsFactory`]; `None` is the TCP position at the switch.
     pub target_world: Option<Vec3>,
-    /// `learned` / `learned-avoid`: the gripper's orientation hold, N m/rad (0: none,
-    /// the paper's position-only control; see
-    /// `CartesianGains::learned_orientation_nm_per_rad`).
+    /// `learned` / `learned-avoid`: the gripper's orientation hold, N m/rad (on by
+    /// default, [`ORIENTATION_HOLD_NM_PER_RAD`]; 0: none, the paper's position-only
+    /// control; see `CartesianGains::learned_orientation_nm_per_rad`).
     pub orientation_hold_nm_per_rad: f64,
 }
 
 /// The orientation hold the panel's "hold the gripper upright" switches on, N m/rad
-/// (franka_ros's rotational stiffness, FACTS.md).
-pub const ORIENTATION_HOLD_NM_PER_RAD: f64 = 10.0;
+/// (franka_ros's rotational stiffness, FACTS.md), and the default.
+pub const ORIENTATION_HOLD_NM_PER_RAD: f64 =
+    crate::core_lib::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
 
 impl Default for RobotControl {
     fn default() -> Self {
         Self {
             kind: ControllerKind::ZeroGravity,
             target_world: None,
-            orientation_hold_nm_per_rad: 0.0,
+            orientation_hold_nm_per_rad: ORIENTATION_HOLD_NM_PER_RAD,
         }
     }
 }

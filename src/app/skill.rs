@@ -162,10 +162,10 @@ pub fn install_skill(
                 .map_err(|e| e.to_string())
         }),
         description: format!(
-            "skill {} ({} demonstrations, lead {:.2} s from a {:.1} N push)",
+            "skill {} ({} demonstrations, lead {:.1} cm from a {:.1} N push)",
             source.display(),
             skill.meta.recordings.len(),
-            skill.meta.lead_s,
+            skill.meta.lead_m * 100.0,
             skill.meta.full_push_n
         ),
     };

@@ -263,13 +263,13 @@ fn panel(
 
             match (&skill.skill, &skill.source) {
                 (Some(s), Some(source)) => ui.label(format!(
-                    "skill: {} ({} demos, lead {:.2} s from {:.1} N, limit {:.0} N)",
+                    "skill: {} ({} demos, lead {:.1} cm from {:.1} N, limit {:.0} N)",
                     source.file_name().map_or_else(
                         || source.display().to_string(),
                         |n| n.to_string_lossy().into_owned()
                     ),
                     s.meta.recordings.len(),
-                    s.meta.lead_s,
+                    s.meta.lead_m * 100.0,
                     s.meta.full_push_n,
                     s.meta.force_limit_n
                 )),

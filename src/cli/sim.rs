@@ -20,6 +20,7 @@ use impedance_lfd::app::state::{
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
 use impedance_lfd::core_lib::comanipulation_figure::write_comanipulation_figure;
 use impedance_lfd::core_lib::phase_reference::distance_to_polyline;
+use impedance_lfd::core_lib::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
 use impedance_lfd::core_lib::recording::{Recording, TaskScene, load_recording};
 use impedance_lfd::core_lib::robot::{Chain, ControllerKind, position_ik};
 use impedance_lfd::core_lib::skill::{PlanRequest, Skill, plan_points};
@@ -95,9 +96,10 @@ pub struct Scenario {
     /// and applies no force; 0: the partner never pushes.
     #[serde(default)]
     pub human_release_s: Option<f64>,
-    /// Orientation hold of the `learned` modes, N m/rad (0, the default: none, as the
-    /// paper's position-only control). See `CartesianGains::learned_orientation_nm_per_rad`.
-    #[serde(default)]
+    /// Orientation hold of the `learned` modes, N m/rad (default
+    /// `LEARNED_ORIENTATION_HOLD_NM_PER_RAD`, 10; 0: none, the paper's position-only
+    /// control). See `CartesianGains::learned_orientation_nm_per_rad`.
+    #[serde(default = "default_orientation_hold")]
     pub orientation_hold_nm_per_rad: f64,
 }
 
@@ -109,6 +111,9 @@ fn default_speed() -> f64 {
 }
 fn default_hold() -> f64 {
     0.0
+}
+fn default_orientation_hold() -> f64 {
+    LEARNED_ORIENTATION_HOLD_NM_PER_RAD
 }
 fn default_settle() -> f64 {
     1.0
@@ -139,7 +144,7 @@ impl Scenario {
             human_damping_n_s_per_m: default_human_damping(),
             human_waypoints_m: Vec::new(),
             human_release_s: None,
-            orientation_hold_nm_per_rad: 0.0,
+            orientation_hold_nm_per_rad: default_orientation_hold(),
         }
     }
 

@@ -111,12 +111,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         "encoder-decoder".into(),
         format!("{:.1}", report.stiffness_seconds),
         format!(
-            "force NMSE {:.4}, stiffness {:.0} N/m mean ({:.0}-{:.0}), lead {:.2} s from {:.1} N",
+            "force NMSE {:.4}, stiffness {:.0} N/m mean ({:.0}-{:.0}), lead {:.1} cm from {:.1} N",
             report.stiffness_nmse,
             report.stiffness_mean_n_per_m,
             report.stiffness_min_n_per_m,
             report.stiffness_max_n_per_m,
-            report.lead_s,
+            report.lead_m * 100.0,
             report.full_push_n
         ),
     ]);
@@ -197,7 +197,7 @@ pub fn plan(args: PlanArgs) -> anyhow::Result<()> {
         return print_json(&serde_json::json!({
             "skill": dir,
             "dt_s": plan.trajectory.t.get(1).copied().unwrap_or(0.0),
-            "lead_s": skill.meta.lead_s,
+            "lead_m": skill.meta.lead_m,
             "full_push_n": skill.meta.full_push_n,
             "points": points,
             "tangent_points": tangents,

@@ -211,7 +211,7 @@ pub fn check_one_of(field: &str, value: &str, allowed: &[&str]) -> Result<(), Fi
 /// Checks everything in `skill.json` that the planner and the control loop use: finite
 /// values in practical ranges, ordered bounds, a proper rotation.
 pub fn check_skill_meta(meta: &SkillMeta) -> Result<(), FieldError> {
-    check_range("lead_s", meta.lead_s, 0.0, 10.0, "s")?;
+    check_range("lead_m", meta.lead_m, 0.0, 10.0, "m")?;
     check_positive("duration_s", meta.duration_s, MAX_DURATION_S, "s")?;
     check_positive("full_push_n", meta.full_push_n, MAX_FORCE_N, "N")?;
     check_positive("force_limit_n", meta.force_limit_n, MAX_FORCE_N, "N")?;
@@ -249,6 +249,7 @@ pub fn check_skill_meta(meta: &SkillMeta) -> Result<(), FieldError> {
     for (name, bound, limit, unit) in [
         ("xd_box", &meta.xd_box, MAX_SPEED_M_PER_S, "m/s"),
         ("f_e_box", &meta.f_e_box, MAX_FORCE_N, "N"),
+        ("x_box", &meta.x_box, WORKSPACE_RADIUS_M, "m"),
     ] {
         for (axis, (&lo, &hi)) in bound[0].iter().zip(&bound[1]).enumerate() {
             check_range(&format!("{name}[0][{axis}]"), lo, -limit, limit, unit)?;

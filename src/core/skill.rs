@@ -14,7 +14,8 @@
 //!   at the arm's own phase on it plus a lead that the partner's push along the path opens
 //!   ([`crate::phase_reference`]): no push, no guiding, as in the demonstrations, whose
 //!   teacher follows the partner by the same rule. Training fits the gate's largest lead
-//!   `lead_s` (0 to 1 s, steps of 50 ms) and its full-lead push `full_push_n` (0.5 to 8 N)
+//!   `lead_m` (0 to 15 cm along the path, steps of 5 mm) and its full-lead push
+//!   `full_push_n` (0.5 to 8 N)
 //!   as the pair whose best isotropic stiffness explains the recorded teacher forces with
 //!   the least squared error, then trains the encoder-decoder on the references that gate
 //!   gives along the recordings.
@@ -66,10 +67,16 @@ use crate::robot::control::{
 };
 use crate::robot::force_limit_from_demonstrations;
 
-/// Version of `skill.json` (2: the person-gated reference, [`SkillMeta::full_push_n`]).
-pub const SKILL_FORMAT_VERSION: u32 = 2;
-/// The largest lead training considers, s of plan time.
-const MAX_LEAD_S: f64 = 1.0;
+/// Version of `skill.json` (2: the person-gated reference, [`SkillMeta::full_push_n`];
+/// 3: its lead a distance along the path, [`SkillMeta::lead_m`]).
+pub const SKILL_FORMAT_VERSION: u32 = 3;
+/// The largest lead training considers, m along the path.
+const MAX_LEAD_M: f64 = 0.15;
+/// The steps of lead training compares, m.
+const LEAD_STEP_M: f64 = 0.005;
+/// A plan runs this long past three demonstration durations, s (so that it has come to
+/// rest at the goal, test `the_shipped_skill_plans_end_within_half_a_millimetre_of_the_goal`).
+pub const PLAN_TAIL_S: f64 = 1.0;
 /// A recording's motion starts where its speed first exceeds this fraction of its peak.
 pub const ONSET_FRACTION: f64 = 0.2;
 /// ... and never before the speed exceeds this, m/s.
@@ -247,9 +254,9 @@ pub struct SkillMeta {
     pub format_version: u32,
     /// The recordings it was trained on.
     pub recordings: Vec<String>,
-    /// The reference's largest lead over the arm's phase on the plan, s of plan time (see
-    /// [`crate::phase_reference`]).
-    pub lead_s: f64,
+    /// The reference's largest lead over the arm's phase on the plan, m along the plan
+    /// (see [`crate::phase_reference`]).
+    pub lead_m: f64,
     /// The partner's push along the path that opens the full lead, N.
     pub full_push_n: f64,
     /// Mean duration of the trimmed demonstrations, s.
@@ -265,6 +272,10 @@ pub struct SkillMeta {
     /// training data, widened by 20 % of their extent; network inputs are kept inside.
     pub xd_box: [[f64; 3]; 2],
     pub f_e_box: [[f64; 3]; 2],
+    /// The same box of the positions (m, base frame): a start or goal away from the
+    /// demonstrations' asks the network for a stiffness where it has seen no data (a
+    /// start moved 10 cm got 420-650 N/m).
+    pub x_box: [[f64; 3]; 2],
     /// The scene of the first recording (base frame), the skill's default scene.
     pub scene: TaskScene,
     /// Training outcomes (seconds, losses, errors), free-form.
@@ -275,7 +286,7 @@ impl SkillMeta {
     /// The lead of the person-gated reference.
     pub fn gate(&self) -> PhaseGate {
         PhaseGate {
-            lead_s: self.lead_s,
+            lead_m: self.lead_m,
             full_push_n: self.full_push_n,
         }
     }
@@ -455,12 +466,13 @@ fn diagonal_rotation(demos: &[TrimmedDemo]) -> Matrix3<f64> {
 /// The full-lead pushes training compares, N (steps of about x1.4).
 const FULL_PUSH_N: [f64; 9] = [0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0, 5.6, 8.0];
 
-/// The gates training compares: leads of 0 to [`MAX_LEAD_S`] in steps of 50 ms, each with
-/// a full-lead push of 0.5 to 8 N (in steps of about x1.4).
+/// The gates training compares: leads of 0 to [`MAX_LEAD_M`] in steps of
+/// [`LEAD_STEP_M`], each with a full-lead push of 0.5 to 8 N (in steps of about x1.4).
 fn gate_candidates() -> impl Iterator<Item = PhaseGate> {
-    (0..=20).flat_map(|i| {
+    let steps = (MAX_LEAD_M / LEAD_STEP_M).round() as usize;
+    (0..=steps).flat_map(|i| {
         FULL_PUSH_N.iter().map(move |&full_push_n| PhaseGate {
-            lead_s: MAX_LEAD_S * i as f64 / 20.0,
+            lead_m: LEAD_STEP_M * i as f64,
             full_push_n,
         })
     })
@@ -479,7 +491,7 @@ pub struct SkillReport {
     /// Mean distance of the demos' positions from the path planned from their start, m
     /// (the geometry alone, which is what the person-gated reference follows).
     pub path_mean_error_m: f64,
-    pub lead_s: f64,
+    pub lead_m: f64,
     pub full_push_n: f64,
     pub stiffness_seconds: f64,
     /// Control-force MSE on the training recordings over the force variance.
@@ -534,7 +546,7 @@ pub fn train_skill(
     let plan_at = |d: &TrimmedDemo| rollout(d, &mut d.t.iter().map(|t| -alpha * t));
     // Each demo's nominal plan from its start, for the person-gated reference.
     let plan_points_from = |d: &TrimmedDemo| -> Vec<Vector3<f64>> {
-        let horizon = d.t[d.t.len() - 1] * 2.0 + MAX_LEAD_S;
+        let horizon = d.t[d.t.len() - 1] * 2.0 + PLAN_TAIL_S;
         let samples = (horizon / PLAN_DT_S).ceil() as usize + 1;
         rollout(d, &mut (0..samples).map(|k| -alpha * k as f64 * PLAN_DT_S))
     };
@@ -545,7 +557,7 @@ pub fn train_skill(
             .iter()
             .zip(&demo_plans)
             .map(|(d, plan)| {
-                let mut reference = PhaseReference::new(plan.clone(), PLAN_DT_S, gate);
+                let mut reference = PhaseReference::new(plan, gate);
                 d.x.iter()
                     .zip(&d.f_e)
                     .map(|(x, f_e)| reference.next(x, f_e))
@@ -575,12 +587,12 @@ pub fn train_skill(
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map_or(
             PhaseGate {
-                lead_s: 0.0,
+                lead_m: 0.0,
                 full_push_n: 1.0,
             },
             |(gate, _)| gate,
         );
-    let lead_s = gate.lead_s;
+    let lead_m = gate.lead_m;
     let references = gated_references(gate);
     let scene = &recordings[0].sidecar.scene;
     let scene_plan = scene_plan_excursion(&motion, rotation, scene, &demos)?;
@@ -643,6 +655,7 @@ pub fn train_skill(
     mean_f /= samples as f64;
     let (mut k_sum, mut k_min, mut k_max) = (0.0, f64::INFINITY, 0.0f64);
     let mut eig_min = f64::INFINITY;
+    let mut x_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
     let mut xd_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
     let mut f_e_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
     let widen = |b: &mut [[f64; 3]; 2], v: &DVector<f64>| {
@@ -662,6 +675,7 @@ pub fn train_skill(
             let eig = stiff.symmetric_eigenvalues();
             let top = eig.max();
             eig_min = eig_min.min(eig.min());
+            widen(&mut x_box, &d.x[k]);
             widen(&mut xd_box, &d.xd[k]);
             widen(&mut f_e_box, &d.f_e[k]);
             k_sum += top;
@@ -669,7 +683,7 @@ pub fn train_skill(
             k_max = k_max.max(top);
         }
     }
-    for b in [&mut xd_box, &mut f_e_box] {
+    for b in [&mut x_box, &mut xd_box, &mut f_e_box] {
         for i in 0..3 {
             let margin = 0.2 * (b[1][i] - b[0][i]);
             b[0][i] -= margin;
@@ -691,7 +705,7 @@ pub fn train_skill(
         motion_final_loss: motion_report.final_loss,
         motion_mean_error_m: motion_error / samples as f64,
         path_mean_error_m: path_error / samples as f64,
-        lead_s,
+        lead_m,
         full_push_n: gate.full_push_n,
         stiffness_seconds,
         stiffness_nmse: err2 / var.max(1e-12),
@@ -705,7 +719,7 @@ pub fn train_skill(
     let meta = SkillMeta {
         format_version: SKILL_FORMAT_VERSION,
         recordings: names,
-        lead_s,
+        lead_m,
         full_push_n: gate.full_push_n,
         duration_s,
         model_rotation: [
@@ -717,6 +731,7 @@ pub fn train_skill(
         stiffness_range_n_per_m: [0.5 * eig_min, 1.5 * k_max],
         xd_box,
         f_e_box,
+        x_box,
         scene: recordings[0].sidecar.scene.clone(),
         training: serde_json::to_value(&report).unwrap_or_default(),
     };
@@ -765,7 +780,7 @@ fn latent_rollout(
 }
 
 /// See [`ScenePlanExcursion`]. The plan is eq. (5)'s rollout over three demonstration
-/// durations plus the largest lead, as [`Skill::plan`] samples it.
+/// durations plus [`PLAN_TAIL_S`], as [`Skill::plan`] samples it.
 fn scene_plan_excursion(
     motion: &MotionModel,
     rotation: Matrix3<f64>,
@@ -775,7 +790,7 @@ fn scene_plan_excursion(
     let (start, goal) = (Vector3::from(scene.start_m), Vector3::from(scene.goal_m));
     let shifted = GoalShift::new(motion, (rotation * goal).as_slice())?;
     let duration_s = demos.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / demos.len() as f64;
-    let samples = ((3.0 * duration_s + MAX_LEAD_S) / PLAN_DT_S).ceil() as usize + 2;
+    let samples = ((3.0 * duration_s + PLAN_TAIL_S) / PLAN_DT_S).ceil() as usize + 2;
     let paths: Vec<Vec<Vector3<f64>>> = demos
         .iter()
         .map(|d| {
@@ -879,14 +894,14 @@ fn check_trained(
             MAX_TRUSTED_PATH_ERROR_M * 100.0
         )));
     }
-    let at_edge = report.lead_s >= MAX_LEAD_S - 1e-9 || report.lead_s <= 1e-9;
+    let at_edge = report.lead_m >= MAX_LEAD_M - 1e-9 || report.lead_m <= 1e-9;
     let push_at_edge = report.full_push_n <= FULL_PUSH_N[0] + 1e-9
         || report.full_push_n >= FULL_PUSH_N[FULL_PUSH_N.len() - 1] - 1e-9;
     if report.stiffness_nmse > MAX_TRUSTED_FORCE_NMSE {
         return Err(refuse(format!(
-            "the teacher's forces are not explained by the partner's push (force error {:.2} of its variance, at most {MAX_TRUSTED_FORCE_NMSE}; lead {:.2} s from a {:.1} N push{}): record steadier takes, each with the partner pushing the object from the start to the goal",
+            "the teacher's forces are not explained by the partner's push (force error {:.2} of its variance, at most {MAX_TRUSTED_FORCE_NMSE}; lead {:.1} cm from a {:.1} N push{}): record steadier takes, each with the partner pushing the object from the start to the goal",
             report.stiffness_nmse,
-            report.lead_s,
+            report.lead_m * 100.0,
             report.full_push_n,
             if at_edge && push_at_edge {
                 ", both at the edge of their search range"
@@ -1099,7 +1114,7 @@ impl Skill {
         let goal = into(&request.goal);
         let shifted = GoalShift::new(&self.motion, &goal)?;
         let samples =
-            ((3.0 * self.meta.duration_s + self.meta.lead_s) / PLAN_DT_S).ceil() as usize + 2;
+            ((3.0 * self.meta.duration_s + PLAN_TAIL_S) / PLAN_DT_S).ceil() as usize + 2;
         let via: Vec<Vec<f64>> = via_points.iter().map(into).collect();
         let start = into(&request.start);
         let mut plan = modulate(
@@ -1153,6 +1168,7 @@ impl Skill {
             inner: RealtimeStiffness3::from_net(&self.stiffness)?,
             min_n_per_m: self.meta.stiffness_range_n_per_m[0],
             max_n_per_m: self.meta.stiffness_range_n_per_m[1],
+            x_box: (v(self.meta.x_box[0]), v(self.meta.x_box[1])),
             xd_box: (v(self.meta.xd_box[0]), v(self.meta.xd_box[1])),
             f_e_box: (v(self.meta.f_e_box[0]), v(self.meta.f_e_box[1])),
             damping_factor: self.stiffness.zeta,
@@ -1188,19 +1204,20 @@ impl PlannedReference {
             skill,
             scene,
             avoid,
-            phase: PhaseReference::new(Vec::new(), PLAN_DT_S, gate),
+            phase: PhaseReference::new(&[], gate),
             last_error: None,
         }
     }
 
-    /// The planned points (base frame, m, every 10 ms).
+    /// The planned points (base frame, m, every [`crate::phase_reference::ARC_STEP_M`]
+    /// of its length).
     pub fn points(&self) -> &[Vector3<f64>] {
         self.phase.points()
     }
 
-    /// The arm's phase on the plan, s of plan time.
-    pub fn phase_s(&self) -> f64 {
-        self.phase.phase_s()
+    /// The arm's phase on the plan, m along it.
+    pub fn phase_m(&self) -> f64 {
+        self.phase.phase_m()
     }
 }
 
@@ -1217,7 +1234,7 @@ impl ReferenceSource for PlannedReference {
                 vec![*x0]
             }
         };
-        self.phase.restart(Some(points));
+        self.phase.restart(Some(&points));
     }
 
     fn next_reference(
@@ -1237,9 +1254,9 @@ mod tests {
     use crate::recording::{RecordingSample, RecordingSidecar, transport_scene};
 
     const K_TEACHER: f64 = 200.0;
-    /// The synthetic teacher's gate: up to 0.3 s ahead, fully open from a 2 N push.
+    /// The synthetic teacher's gate: up to 4 cm ahead, fully open from a 2 N push.
     const TEACHER_GATE: PhaseGate = PhaseGate {
-        lead_s: 0.3,
+        lead_m: 0.04,
         full_push_n: 2.0,
     };
     /// The partner's push along the path at the reach's peak speed, N.
@@ -1256,7 +1273,7 @@ mod tests {
     /// A straight minimum-jerk reach from `start` to `goal` in `duration` s at 100 Hz,
     /// held 1 s at each end, with a partner whose push along the path grows with the speed
     /// (`PEAK_PUSH_N` at the peak) and a teacher who is a spring of `K_TEACHER`
-    /// (critically damped for a unit mass) towards the path as far ahead as
+    /// (critically damped for a unit mass) towards the path as far ahead along it as
     /// `TEACHER_GATE` opens for that push.
     fn recording(name: &str, start: Vector3<f64>, goal: Vector3<f64>, duration: f64) -> Recording {
         let total = duration + 2.0;
@@ -1269,9 +1286,9 @@ mod tests {
                 let xd = (goal - start) * speed;
                 let push = PEAK_PUSH_N * speed * duration / 1.875;
                 let f_e = (goal - start).normalize() * push;
-                let lead = TEACHER_GATE.lead_s(push);
-                let f_teacher =
-                    (position(t + lead) - x) * K_TEACHER - xd * (2.0 * K_TEACHER.sqrt());
+                let lead = TEACHER_GATE.lead_m(push).min((goal - x).norm());
+                let ahead = x + (goal - start).normalize() * lead;
+                let f_teacher = (ahead - x) * K_TEACHER - xd * (2.0 * K_TEACHER.sqrt());
                 RecordingSample {
                     t_s: t,
                     x: x.into(),
@@ -1326,13 +1343,13 @@ mod tests {
         let (skill, report) = trained();
         assert_eq!(report.demos, 6);
         assert!(report.motion_mean_error_m < 0.02, "{report:?}");
-        // The gate: the reference leads; the lead also absorbs the difference between the
-        // plan's timing (latent exponential) and the minimum-jerk demonstrations, so it
-        // need not be the generating teacher's 0.3 s.
+        // The gate: the reference leads by the order of the generating teacher's 4 cm
+        // (measured 6.5 cm: see the README's "What is not met" on the wrong push for why
+        // the fit trades stiffness for lead).
         assert!(
-            report.lead_s > 0.1 && report.lead_s < 1.0,
-            "lead {}",
-            report.lead_s
+            report.lead_m > 0.02 && report.lead_m < 0.1,
+            "lead {}: {report:?}",
+            report.lead_m
         );
         assert!(
             report.full_push_n >= 0.7 && report.full_push_n <= 5.6,
@@ -1400,7 +1417,7 @@ mod tests {
     #[test]
     fn the_planned_reference_waits_without_a_push_and_leads_with_one() {
         let (mut skill, _) = trained();
-        skill.meta.lead_s = 0.2;
+        skill.meta.lead_m = 0.04;
         skill.meta.full_push_n = 2.0;
         let skill = Arc::new(skill);
         let scene = TaskScene {
@@ -1448,7 +1465,7 @@ mod tests {
             motion_final_loss: 0.01,
             motion_mean_error_m: 0.01,
             path_mean_error_m: 0.006,
-            lead_s: 0.5,
+            lead_m: 0.05,
             full_push_n: 1.0,
             stiffness_seconds: 1.0,
             stiffness_nmse: 0.04,
@@ -1478,7 +1495,7 @@ mod tests {
         assert!(err.contains("skill.json"), "{err}");
         std::fs::write(
             dir.join("skill.json"),
-            "{\"format_version\": 2,\n \"lead_s\": \"x\"}",
+            "{\"format_version\": 3,\n \"lead_m\": \"x\"}",
         )
         .unwrap();
         let err = Skill::load(&dir).unwrap_err().to_string();

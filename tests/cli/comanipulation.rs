@@ -69,11 +69,11 @@ fn without_a_push_the_learned_robot_waits() {
     }
 }
 
-/// Behaviour 2 and 5 (the usual partner): every mode carries the object to within 1 cm
-/// of the goal, and `learned` and `learned-avoid` cost the partner less than 0.8 times
-/// zero-gravity's effort (measured 0.72 and 0.73 since the joints have friction and the
-/// demonstrations were re-recorded on them: the targets 0.6 and 0.45 are not met; 0.52
-/// and 0.57 on the frictionless arm).
+/// Behaviour 2 (the usual partner): every mode carries the object to within 1 cm of the
+/// goal; with the gripper held upright (the default) the arm no longer strikes the
+/// obstacle in the learned modes, and `learned` and `learned-avoid` meet their targets,
+/// 0.6 and 0.45 of zero-gravity's effort (measured 0.42 and 0.39), learned-avoid below
+/// learned.
 #[test]
 fn the_learned_robot_cooperates_in_the_transport() {
     let runs = runs_of("partner-usual");
@@ -81,40 +81,9 @@ fn the_learned_robot_cooperates_in_the_transport() {
         let d = number(r, "final_goal_distance_m");
         assert!(d < 0.01, "{} ends {d} m from the goal", r["mode"]);
     }
-    // The whole arm's contacts: the gripper, tilted by the walk (nothing holds its
-    // orientation), grazes the obstacle in every mode (README, "Co-manipulation").
-    for r in &runs {
-        let contact = number(r, "contact_impulse_ns");
-        assert!(
-            contact > 0.0 && contact.is_finite(),
-            "{}: {contact}",
-            r["mode"]
-        );
-    }
-    let zg = number(run_of(&runs, "zero-gravity"), "effort_ns");
-    let learned = number(run_of(&runs, "learned"), "effort_ns");
-    let avoid = number(run_of(&runs, "learned-avoid"), "effort_ns");
-    assert!(learned < 0.8 * zg, "learned {learned} vs zero-gravity {zg}");
-    assert!(
-        avoid < 0.8 * zg,
-        "learned-avoid {avoid} vs zero-gravity {zg}"
-    );
-}
-
-/// Behaviour 2 with the learned modes' orientation hold (`orientation_hold_nm_per_rad`
-/// 10): the gripper stays upright, the arm no longer strikes the obstacle in the learned
-/// modes, `learned` meets its target (measured 0.54 of zero-gravity) and learned-avoid
-/// costs less than learned (0.46; its target 0.45 is missed by 0.01). Off by default: on
-/// neighbouring obstacle placements the upright hand can jam (README).
-#[test]
-fn holding_the_gripper_upright_keeps_the_arm_off_the_obstacle() {
-    let runs = runs_of("partner-usual-hold");
-    for r in &runs {
-        let d = number(r, "final_goal_distance_m");
-        assert!(d < 0.01, "{} ends {d} m from the goal", r["mode"]);
-    }
     let zg = run_of(&runs, "zero-gravity");
     let zg_contact = number(zg, "contact_impulse_ns");
+    assert!(zg_contact > 1.0, "the free arm grazes the obstacle: {zg_contact}");
     for mode in ["learned", "learned-avoid"] {
         let contact = number(run_of(&runs, mode), "contact_impulse_ns");
         assert!(
@@ -131,19 +100,34 @@ fn holding_the_gripper_upright_keeps_the_arm_off_the_obstacle() {
         "learned {learned} vs zero-gravity {zg}"
     );
     assert!(
+        avoid <= 0.45 * zg,
+        "learned-avoid {avoid} vs zero-gravity {zg}"
+    );
+    assert!(
         avoid < learned,
         "learned-avoid {avoid} vs learned {learned}"
     );
-    assert!(
-        avoid <= 0.5 * zg,
-        "learned-avoid {avoid} vs zero-gravity {zg}"
-    );
+}
+
+/// The same transport with the gripper's rotation free (`orientation_hold_nm_per_rad` 0,
+/// the paper's position-only control): the tilting hand runs into the obstacle in every
+/// mode (README, "Co-manipulation"), and the learned modes still cost the partner less
+/// than zero-gravity (measured 0.93 and 0.84) but miss the targets.
+#[test]
+fn with_the_gripper_free_the_hand_strikes_the_obstacle() {
+    let runs = runs_of("partner-usual-free-hand");
+    let zg = number(run_of(&runs, "zero-gravity"), "effort_ns");
+    for mode in ["learned", "learned-avoid"] {
+        let r = run_of(&runs, mode);
+        assert!(number(r, "contact_impulse_ns") > 1.0, "{r}");
+        assert!(number(r, "effort_ns") < zg, "{r}");
+        assert!(number(r, "final_goal_distance_m") < 0.01, "{r}");
+    }
 }
 
 /// Behaviour 3: the partner walks 10 cm to the side, then to the goal. Zero-gravity
 /// follows them off the plan; the learned robot pulls the object back toward its plan
-/// (measured 0.88 of zero-gravity's deviation on the arm with joint friction, 0.65 without;
-/// the target 0.5 is not met), and every
+/// (measured 0.84 of zero-gravity's deviation; the target 0.5 is not met), and every
 /// mode still ends at the goal.
 #[test]
 fn a_wrong_push_is_pulled_back_toward_the_plan() {
@@ -165,8 +149,8 @@ fn a_wrong_push_is_pulled_back_toward_the_plan() {
     }
 }
 
-/// A partner who lets go 1.5 s into the walk: zero-gravity coasts on (nothing brakes a
-/// frictionless arm), the learned robot stops within a few centimetres, as it waits.
+/// A partner who lets go 1.5 s into the walk: zero-gravity coasts on until the joint
+/// friction stops it, the learned robot stops within a few centimetres, as it waits.
 #[test]
 fn when_the_partner_lets_go_the_learned_robot_stops() {
     let runs = runs_of("let-go");
@@ -191,9 +175,10 @@ fn a_new_start_and_goal_still_end_at_the_goal() {
 }
 
 /// Behaviour 5: five partner styles (0.08-0.25 m/s, 80-300 N/m). The learned robot
-/// helps every one of them: `learned` and `learned-avoid` both cost less than
-/// zero-gravity (the paper's full ordering, learned-avoid below learned, holds for
-/// some styles only: README).
+/// helps every one of them: `learned` and `learned-avoid` both cost less than 0.7 x
+/// zero-gravity (measured 0.32-0.55); the paper's full ordering, learned-avoid below
+/// learned, holds for slow-soft, slow-stiff and brisk (and the usual partner, above),
+/// not for fast-stiff (0.48 against 0.45: README).
 #[test]
 fn every_partner_style_pays_less_with_the_learned_robot() {
     for style in ["slow-soft", "slow-stiff", "brisk", "fast-stiff"] {
@@ -201,9 +186,17 @@ fn every_partner_style_pays_less_with_the_learned_robot() {
         let zg = number(run_of(&runs, "zero-gravity"), "effort_ns");
         for mode in ["learned", "learned-avoid"] {
             let effort = number(run_of(&runs, mode), "effort_ns");
-            assert!(effort < zg, "{style}: {mode} {effort} vs zero-gravity {zg}");
+            assert!(
+                effort < 0.7 * zg,
+                "{style}: {mode} {effort} vs zero-gravity {zg}"
+            );
             let d = number(run_of(&runs, mode), "final_goal_distance_m");
             assert!(d < 0.01, "{style}: {mode} ends {d} m from the goal");
+        }
+        if style != "fast-stiff" {
+            let learned = number(run_of(&runs, "learned"), "effort_ns");
+            let avoid = number(run_of(&runs, "learned-avoid"), "effort_ns");
+            assert!(avoid < learned, "{style}: {avoid} vs learned {learned}");
         }
     }
 }

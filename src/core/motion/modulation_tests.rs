@@ -668,7 +668,8 @@ fn unshaped_plan(
     ));
     let shifted = GoalShift::new(&skill.motion, &goal).unwrap();
     let dt_s = 0.01; // skill.rs plans every 10 ms
-    let samples = ((3.0 * skill.meta.duration_s + skill.meta.lead_s) / dt_s).ceil() as usize + 2;
+    let samples =
+        ((3.0 * skill.meta.duration_s + crate::skill::PLAN_TAIL_S) / dt_s).ceil() as usize + 2;
     let mut options = ModulationOptions {
         rollout: RolloutOptions { dt_s, samples },
         region_policy: RegionPolicy::Warn,

@@ -389,12 +389,17 @@ pub struct CartesianGains {
     pub pinv_damping: f64,
 }
 
+/// The learned modes' orientation hold by default, N m/rad: franka_ros's rotational
+/// stiffness (FACTS.md). See [`CartesianGains::learned_orientation_nm_per_rad`] for why it
+/// is on.
+pub const LEARNED_ORIENTATION_HOLD_NM_PER_RAD: f64 = 10.0;
+
 impl Default for CartesianGains {
     fn default() -> Self {
         Self {
             translational_n_per_m: 200.0,
             rotational_nm_per_rad: 10.0,
-            learned_orientation_nm_per_rad: 0.0,
+            learned_orientation_nm_per_rad: LEARNED_ORIENTATION_HOLD_NM_PER_RAD,
             nullspace_nm_per_rad: 10.0,
             pinv_damping: 1e-3,
         }
@@ -779,7 +784,8 @@ pub struct BoundedPolicy<P> {
     pub inner: P,
     pub min_n_per_m: f64,
     pub max_n_per_m: f64,
-    /// Per-axis boxes for `xd` and `f_e` (min, max), base frame.
+    /// Per-axis boxes for `x`, `xd` and `f_e` (min, max), base frame.
+    pub x_box: (Vector3<f64>, Vector3<f64>),
     pub xd_box: (Vector3<f64>, Vector3<f64>),
     pub f_e_box: (Vector3<f64>, Vector3<f64>),
     /// `K_v = damping_factor sqrtm(K_p)`.
@@ -798,9 +804,12 @@ impl<P: ImpedancePolicy> ImpedancePolicy for BoundedPolicy<P> {
         let clamp = |v: &Vector3<f64>, b: &(Vector3<f64>, Vector3<f64>)| {
             Vector3::from_fn(|i, _| v[i].max(b.0[i]).min(b.1[i]))
         };
-        let raw =
-            self.inner
-                .impedance(x_r, x, &clamp(xd, &self.xd_box), &clamp(f_e, &self.f_e_box));
+        let raw = self.inner.impedance(
+            x_r,
+            &clamp(x, &self.x_box),
+            &clamp(xd, &self.xd_box),
+            &clamp(f_e, &self.f_e_box),
+        );
         let eig = nalgebra::SymmetricEigen::new(raw.stiffness_n_per_m);
         let (lo, hi) = (self.min_n_per_m, self.max_n_per_m);
         if eig.eigenvalues.iter().all(|l| *l >= lo && *l <= hi) {

@@ -381,7 +381,7 @@ fn hostile_skill_values_are_refused_by_field() {
             "f_e_box[1][0]",
         ),
         ("/duration_s", serde_json::json!(1e15), "duration_s"),
-        ("/lead_s", serde_json::json!(-1.0), "lead_s"),
+        ("/lead_m", serde_json::json!(-1.0), "lead_m"),
         (
             "/model_rotation",
             serde_json::json!([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
