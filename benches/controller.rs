@@ -285,10 +285,10 @@ fn main() {
         Skill::load(&impedance_lfd::assets_dir().join("skills").join("transport"))
             .expect("the shipped skill"),
     );
-    // The orientation hold (`orientation_hold_nm_per_rad`, off by default) adds a CRBA,
-    // a Cholesky factorisation and four solves per tick.
-    let hold = CartesianGains {
-        learned_orientation_nm_per_rad: 10.0,
+    // The orientation hold (`orientation_hold_nm_per_rad`, on by default) adds a CRBA, a
+    // Cholesky factorisation and four solves per tick; the last row turns it off.
+    let free_hand = CartesianGains {
+        learned_orientation_nm_per_rad: 0.0,
         ..CartesianGains::default()
     };
     let runs = ControllerKind::ALL
@@ -312,10 +312,10 @@ fn main() {
             }),
         )
         .chain([(
-            "learned (skill, hold)".to_owned(),
+            "learned (skill, free)".to_owned(),
             ControllerKind::Learned,
             Some(&skill),
-            hold,
+            free_hand,
         )]);
     for (name, kind, skill, gains) in runs {
         let f = bench_tick(kind, &chain, &states, skill, gains);

@@ -807,13 +807,13 @@ fn scripted_teacher_arm() -> VirtualHuman {
 /// arm stopped 6.6-7 cm short of the goal, and training explained the teacher's force
 /// with an NMSE of 1.83 (the trust check allows 0.1), because the teacher was not
 /// following the push the skill is trained to answer. This teacher's force lies along
-/// the arm's motion, rises with the push and vanishes without it: `K (xd lead) - D xd`
-/// is the decoder's gated spring on a plan that moves at the take's pace, the class the
-/// skill learns. On the same three key takes training then explains it with NMSE 0.046
-/// (0.156 m/s) and 0.041 (0.1 m/s). A lead of a fixed distance instead (the gate's lead at
-/// the scripted teacher's 0.15 m/s path speed) fitted 0.036 at 0.156 m/s but 0.119 at the
-/// keyboard's default 0.1 m/s, where the plan is slower than that distance assumes
-/// (README, "Teaching by hand").
+/// the arm's motion, rises with the push and vanishes without it: `K lead - D xd`, the
+/// lead a distance along the motion as the controller's is along its plan
+/// ([`PhaseReference`]), is the decoder's gated spring, the class the skill learns. On
+/// the three key takes of the teaching tests training explains it with NMSE 0.013 at the
+/// keyboard's 0.1 m/s. (With the controller's lead in plan time this teacher led in the
+/// arm's own time, `x + xd * 0.4 s`: 0.041, where a fixed distance fitted 0.119; README,
+/// "Teaching by hand".)
 pub fn following_teacher_of_user() -> VirtualHuman {
     let mut teacher = scripted_teacher_arm();
     teacher.follow = Some(Following::Motion(TEACHER_GATE));
