@@ -254,6 +254,50 @@ fn the_figure_is_drawn_and_never_replaced_without_force() {
     run_json(&forced.iter().map(String::as_str).collect::<Vec<_>>());
 }
 
+/// Three hand-like takes (`demos generate --hand --count 3`: speed changes, a pause,
+/// 1-2 cm of wobble) train a skill (force error 0.079 of its variance, at most 0.1) that
+/// keeps every `sim --headless` mode inside issue 12's limits: no safety stop, fewer than
+/// 50 limiter clips, the goal within 2 cm.
+#[test]
+fn three_hand_takes_train_a_skill_that_runs_inside_its_limits() {
+    let demos = scratch_dir("cli-hand3-demos").unwrap();
+    run_json(&[
+        "demos",
+        "generate",
+        "--hand",
+        "--out",
+        demos.to_str().unwrap(),
+        "--count",
+        "3",
+        "--json",
+    ]);
+    let skill = scratch_dir("cli-hand3-skill").unwrap();
+    run_json(&[
+        "train",
+        "--demos",
+        demos.to_str().unwrap(),
+        "--out",
+        skill.to_str().unwrap(),
+        "--force",
+        "--json",
+    ]);
+    let out = scratch_dir("cli-hand3-sim").unwrap();
+    let v = run_json(&[
+        "sim",
+        "--headless",
+        "--skill",
+        skill.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    for r in v["runs"].as_array().unwrap() {
+        assert!(r["safety_stop"].is_null(), "{r}");
+        assert!(r["limiter_clips"].as_u64().unwrap() < 50, "{r}");
+        assert!(r["final_goal_distance_m"].as_f64().unwrap() < 0.02, "{r}");
+    }
+}
+
 /// Issue 12, training that survives hand data: `demos generate --hand --bad-take` makes
 /// five hand-like takes (pace changes, a pause, 1-2 cm wobble, an overshoot, different
 /// speeds and lengths), the last a bad one whose person lets go 40 % of the way.

@@ -362,26 +362,23 @@ pub struct CartesianGains {
     pub translational_n_per_m: f64,
     /// Rotational stiffness (N m/rad), per axis, of `fixed`.
     pub rotational_nm_per_rad: f64,
-    /// Orientation hold of `learned` / `learned-avoid` (N m/rad; 0 = none, the default),
-    /// applied in the dynamically consistent null space of the translational task
-    /// ([`LearnedImpedance`]): the gripper keeps the orientation it had at the start
+    /// Orientation hold of `learned` / `learned-avoid` (N m/rad; default
+    /// [`LEARNED_ORIENTATION_HOLD_NM_PER_RAD`], 0 = none, the paper's position-only
+    /// control), applied in the dynamically consistent null space of the translational
+    /// task ([`LearnedImpedance`]): the gripper keeps the orientation it had at the start
     /// while the tip's translational dynamics, which the person feels and the skill was
     /// learned on, stay those of the free arm. The plain `J_w^T m` hold is no use: its
     /// moment also accelerates the tip against the person (at 10 N m/rad `learned` cost
     /// 1.03 x zero-gravity's effort with 203 limiter clips in the shipped transport).
     ///
-    /// Off by default because it trades one whole-arm contact for another (measured with
-    /// `sim --headless`, README "Co-manipulation"). With the rotation free, the gripper
-    /// tilts 34-39 deg by mid-walk and the hand strikes the obstacle that the tip clears;
-    /// at 10 N m/rad (franka_ros's rotational stiffness; 3 gave the same within 0.01) the
-    /// shipped transport has no contact and costs 0.54 / 0.46 of zero-gravity (0.72 /
-    /// 0.73 without), and learned-avoid < learned for all five partner styles (0/5
-    /// without). But over 15 obstacle placements around it (the centre 2 cm toward the
-    /// base from the path to 6 cm beyond it, at the path's height or 2 cm lower or
-    /// higher) the held, upright hand jammed in 1 of 30 learned runs (`learned`, which
-    /// plans no detour, the obstacle centred on its path: 34 cm short of the goal) and
-    /// cost 1.04 x zero-gravity with 244 clips where the obstacle sat 2 cm low (0.64
-    /// without); with the rotation free no run jammed.
+    /// On by default (measured with `sim --headless`, README "Co-manipulation"): with the
+    /// rotation free the gripper tilts 25-41 deg by mid-walk and the hand strikes the
+    /// obstacle that the tip clears (the shipped transport costs 0.93 / 0.84 of
+    /// zero-gravity, half of it contact); held at 10 N m/rad (franka_ros's rotational
+    /// stiffness; 3 gave the same within 0.01) it has no contact and costs 0.42 / 0.39,
+    /// over 15 obstacle placements around it the medians are 0.58 / 0.51 against 0.88 /
+    /// 0.82, and no run jams. (With the earlier plan-time lead of the reference the upright
+    /// hand jammed in 1 of those 30 learned runs, so the hold was off by default then.)
     pub learned_orientation_nm_per_rad: f64,
     /// Null-space posture stiffness (N m/rad); damping `2 sqrt(k)`.
     pub nullspace_nm_per_rad: f64,
