@@ -20,8 +20,8 @@ use impedance_lfd::app::state::{
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
 use impedance_lfd::core_lib::comanipulation_figure::write_comanipulation_figure;
 use impedance_lfd::core_lib::phase_reference::distance_to_polyline;
-use impedance_lfd::core_lib::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
 use impedance_lfd::core_lib::recording::{Recording, TaskScene, load_recording};
+use impedance_lfd::core_lib::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
 use impedance_lfd::core_lib::robot::{Chain, ControllerKind, position_ik};
 use impedance_lfd::core_lib::skill::{PlanRequest, Skill, plan_points};
 use serde::{Deserialize, Serialize};

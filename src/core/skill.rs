@@ -1113,8 +1113,7 @@ impl Skill {
         let into = |v: &Vector3<f64>| (r * v).as_slice().to_vec();
         let goal = into(&request.goal);
         let shifted = GoalShift::new(&self.motion, &goal)?;
-        let samples =
-            ((3.0 * self.meta.duration_s + PLAN_TAIL_S) / PLAN_DT_S).ceil() as usize + 2;
+        let samples = ((3.0 * self.meta.duration_s + PLAN_TAIL_S) / PLAN_DT_S).ceil() as usize + 2;
         let via: Vec<Vec<f64>> = via_points.iter().map(into).collect();
         let start = into(&request.start);
         let mut plan = modulate(
@@ -1344,8 +1343,10 @@ mod tests {
         assert_eq!(report.demos, 6);
         assert!(report.motion_mean_error_m < 0.02, "{report:?}");
         // The gate: the reference leads by the order of the generating teacher's 4 cm
-        // (measured 6.5 cm: see the README's "What is not met" on the wrong push for why
-        // the fit trades stiffness for lead).
+        // (measured 6.5 cm, with 119 N/m: the references are the learned plan's, which
+        // is off the teacher's line, and the fit trades stiffness for lead; against the
+        // recordings' scene path it gives 4.0 cm and 200 N/m; README, "What is not met",
+        // the wrong push).
         assert!(
             report.lead_m > 0.02 && report.lead_m < 0.1,
             "lead {}: {report:?}",

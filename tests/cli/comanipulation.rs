@@ -83,7 +83,10 @@ fn the_learned_robot_cooperates_in_the_transport() {
     }
     let zg = run_of(&runs, "zero-gravity");
     let zg_contact = number(zg, "contact_impulse_ns");
-    assert!(zg_contact > 1.0, "the free arm grazes the obstacle: {zg_contact}");
+    assert!(
+        zg_contact > 1.0,
+        "the free arm grazes the obstacle: {zg_contact}"
+    );
     for mode in ["learned", "learned-avoid"] {
         let contact = number(run_of(&runs, mode), "contact_impulse_ns");
         assert!(
