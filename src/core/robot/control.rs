@@ -375,7 +375,8 @@ pub struct CartesianGains {
     /// rotation free the gripper tilts 25-41 deg by mid-walk and the hand strikes the
     /// obstacle that the tip clears (the shipped transport costs 0.93 / 0.84 of
     /// zero-gravity, half of it contact); held at 10 N m/rad (franka_ros's rotational
-    /// stiffness; 3 gave the same within 0.01) it has no contact and costs 0.42 / 0.39,
+    /// stiffness; 3 and 30 give 0.42 / 0.36 and 0.41 / 0.38) it has no contact and costs
+    /// 0.42 / 0.39,
     /// over 15 obstacle placements around it the medians are 0.58 / 0.51 against 0.88 /
     /// 0.82, and no run jams. (With the earlier plan-time lead of the reference the upright
     /// hand jammed in 1 of those 30 learned runs, so the hold was off by default then.)
