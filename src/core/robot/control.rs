@@ -934,6 +934,61 @@ mod tests {
         (linear, angular)
     }
 
+    /// A policy that reports the inputs it was asked with, as a stiffness of their sum.
+    struct EchoInputs(Vec<[Vector3<f64>; 3]>);
+
+    impl ImpedancePolicy for EchoInputs {
+        fn impedance(
+            &mut self,
+            _: &Vector3<f64>,
+            x: &Vector3<f64>,
+            xd: &Vector3<f64>,
+            f_e: &Vector3<f64>,
+        ) -> Impedance {
+            self.0.push([*x, *xd, *f_e]);
+            Impedance {
+                stiffness_n_per_m: Matrix3::identity() * 100.0,
+                damping_n_s_per_m: Matrix3::identity() * 20.0,
+            }
+        }
+    }
+
+    /// The bounded policy hands the network its position, velocity and force each kept
+    /// inside the training data's box, axis by axis, and passes values inside unchanged.
+    #[test]
+    fn the_bounded_policy_keeps_every_network_input_inside_its_box() {
+        let unit_box = |lo: f64, hi: f64| (Vector3::repeat(lo), Vector3::repeat(hi));
+        let mut policy = BoundedPolicy {
+            inner: EchoInputs(Vec::new()),
+            min_n_per_m: 1.0,
+            max_n_per_m: 1000.0,
+            x_box: (Vector3::new(0.3, -0.4, 0.1), Vector3::new(0.6, 0.4, 0.3)),
+            xd_box: unit_box(-0.2, 0.2),
+            f_e_box: unit_box(-2.0, 2.0),
+            damping_factor: 2.0,
+        };
+        let x_r = Vector3::zeros();
+        policy.impedance(
+            &x_r,
+            &Vector3::new(0.45, 0.9, 0.0),
+            &Vector3::new(0.1, -0.5, 0.0),
+            &Vector3::new(0.0, 7.0, -1.0),
+        );
+        policy.impedance(
+            &x_r,
+            &Vector3::new(0.4, 0.1, 0.2),
+            &Vector3::new(0.1, 0.0, -0.1),
+            &Vector3::new(1.0, -1.0, 0.5),
+        );
+        let seen = &policy.inner.0;
+        assert_eq!(seen[0][0], Vector3::new(0.45, 0.4, 0.1));
+        assert_eq!(seen[0][1], Vector3::new(0.1, -0.2, 0.0));
+        assert_eq!(seen[0][2], Vector3::new(0.0, 2.0, -1.0));
+        assert_eq!(seen[1][0], Vector3::new(0.4, 0.1, 0.2));
+        assert_eq!(seen[1][1], Vector3::new(0.1, 0.0, -0.1));
+        assert_eq!(seen[1][2], Vector3::new(1.0, -1.0, 0.5));
+    }
+
     /// The orientation hold's torques, run through forward dynamics (the Cholesky solve of
     /// CRBA's `M`), give the tip no linear acceleration and turn the hand along the
     /// commanded moment, at random poses around the ready pose and random moments; the

@@ -364,7 +364,7 @@ fn hostile_skill_values_are_refused_by_field() {
     copy_tree(&shipped_skill(), &dir).unwrap();
     let valid: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("skill.json")).unwrap()).unwrap();
-    let cases: [(&str, serde_json::Value, &str); 9] = [
+    let cases: [(&str, serde_json::Value, &str); 10] = [
         (
             "/stiffness_range_n_per_m",
             serde_json::json!([300.0, 10.0]),
@@ -379,6 +379,11 @@ fn hostile_skill_values_are_refused_by_field() {
             "/f_e_box",
             serde_json::json!([[0.0, 0.0, 0.0], [1e300, 1.0, 1.0]]),
             "f_e_box[1][0]",
+        ),
+        (
+            "/x_box",
+            serde_json::json!([[0.0, 0.0, 0.0], [5.0, 1.0, 1.0]]),
+            "x_box[1][0]",
         ),
         ("/duration_s", serde_json::json!(1e15), "duration_s"),
         ("/lead_m", serde_json::json!(-1.0), "lead_m"),
