@@ -46,6 +46,7 @@ use bevy_rapier3d::prelude::*;
 use bevy_rapier3d::rapier::math::Pose;
 use nalgebra::{Isometry3, Vector3};
 
+use crate::core_lib::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
 use crate::core_lib::robot::model::LinkGeometry;
 use crate::core_lib::robot::{
     ArmSim, CartesianGains, Chain, ClipStats, ConstantImpedance, ControllerKind, ExternalWrench,
@@ -126,22 +127,17 @@ pub struct RobotControl {
     /// [`LearnedPartsFactory`]; `None` is the TCP position at the switch.
     pub target_world: Option<Vec3>,
     /// `learned` / `learned-avoid`: the gripper's orientation hold, N m/rad (on by
-    /// default, [`ORIENTATION_HOLD_NM_PER_RAD`]; 0: none, the paper's position-only
+    /// default, [`LEARNED_ORIENTATION_HOLD_NM_PER_RAD`]; 0: none, the paper's position-only
     /// control; see `CartesianGains::learned_orientation_nm_per_rad`).
     pub orientation_hold_nm_per_rad: f64,
 }
-
-/// The orientation hold the panel's "hold the gripper upright" switches on, N m/rad
-/// (franka_ros's rotational stiffness, FACTS.md), and the default.
-pub const ORIENTATION_HOLD_NM_PER_RAD: f64 =
-    crate::core_lib::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
 
 impl Default for RobotControl {
     fn default() -> Self {
         Self {
             kind: ControllerKind::ZeroGravity,
             target_world: None,
-            orientation_hold_nm_per_rad: ORIENTATION_HOLD_NM_PER_RAD,
+            orientation_hold_nm_per_rad: LEARNED_ORIENTATION_HOLD_NM_PER_RAD,
         }
     }
 }

@@ -9,12 +9,12 @@ use bevy::prelude::*;
 use bevy_egui::input::EguiWantsInput;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 use egui_plot::{Legend, Line, Plot};
-use impedance_lfd_core::robot::control::ControllerKind;
+use impedance_lfd_core::robot::control::{ControllerKind, LEARNED_ORIENTATION_HOLD_NM_PER_RAD};
 use nalgebra::Matrix3;
 
 use super::human::{KeyboardHand, VirtualHuman, VirtualTeacher, toggle_virtual_companion};
 use super::recording::{Recorder, RecordingSystems, Replay, toggle_recording, toggle_replay};
-use super::robot::{ORIENTATION_HOLD_NM_PER_RAD, RobotArm, RobotControl};
+use super::robot::{RobotArm, RobotControl};
 use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
 use super::skill::{
     ActiveSkill, PlannedPath, SkillTraining, TrainingProgress, start_training_on_recordings,
@@ -255,7 +255,7 @@ fn panel(
                 .changed()
             {
                 control.orientation_hold_nm_per_rad = if upright {
-                    ORIENTATION_HOLD_NM_PER_RAD
+                    LEARNED_ORIENTATION_HOLD_NM_PER_RAD
                 } else {
                     0.0
                 };

@@ -76,7 +76,13 @@ const MAX_LEAD_M: f64 = 0.15;
 const LEAD_STEP_M: f64 = 0.005;
 /// A plan runs this long past three demonstration durations, s (so that it has come to
 /// rest at the goal, test `the_shipped_skill_plans_end_within_half_a_millimetre_of_the_goal`).
-pub const PLAN_TAIL_S: f64 = 1.0;
+const PLAN_TAIL_S: f64 = 1.0;
+
+/// How many samples, every [`PLAN_DT_S`], a plan of the skill takes: three demonstration
+/// durations (`duration_s`, [`SkillMeta::duration_s`]) plus [`PLAN_TAIL_S`].
+pub(crate) fn plan_samples(duration_s: f64) -> usize {
+    ((3.0 * duration_s + PLAN_TAIL_S) / PLAN_DT_S).ceil() as usize + 2
+}
 /// A recording's motion starts where its speed first exceeds this fraction of its peak.
 pub const ONSET_FRACTION: f64 = 0.2;
 /// ... and never before the speed exceeds this, m/s.
@@ -84,7 +90,7 @@ const MOTION_ONSET_M_PER_S: f64 = 0.005;
 /// A recording has ended its motion within this distance of its last sample, m.
 const MOTION_END_M: f64 = 1e-3;
 /// Planned rollouts sample every this many seconds.
-const PLAN_DT_S: f64 = 0.01;
+pub(crate) const PLAN_DT_S: f64 = 0.01;
 /// Obstacle wraps run on the safety sphere inflated by this fraction ...
 const WRAP_MARGIN: f64 = 0.05;
 /// ... doubled up to this many times while the plan still enters a sphere.
@@ -780,7 +786,7 @@ fn latent_rollout(
 }
 
 /// See [`ScenePlanExcursion`]. The plan is eq. (5)'s rollout over three demonstration
-/// durations plus [`PLAN_TAIL_S`], as [`Skill::plan`] samples it.
+/// durations plus [`PLAN_TAIL_S`], as [`Skill::plan`] samples it ([`plan_samples`]).
 fn scene_plan_excursion(
     motion: &MotionModel,
     rotation: Matrix3<f64>,
@@ -790,7 +796,7 @@ fn scene_plan_excursion(
     let (start, goal) = (Vector3::from(scene.start_m), Vector3::from(scene.goal_m));
     let shifted = GoalShift::new(motion, (rotation * goal).as_slice())?;
     let duration_s = demos.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / demos.len() as f64;
-    let samples = ((3.0 * duration_s + PLAN_TAIL_S) / PLAN_DT_S).ceil() as usize + 2;
+    let samples = plan_samples(duration_s);
     let paths: Vec<Vec<Vector3<f64>>> = demos
         .iter()
         .map(|d| {
@@ -1113,7 +1119,7 @@ impl Skill {
         let into = |v: &Vector3<f64>| (r * v).as_slice().to_vec();
         let goal = into(&request.goal);
         let shifted = GoalShift::new(&self.motion, &goal)?;
-        let samples = ((3.0 * self.meta.duration_s + PLAN_TAIL_S) / PLAN_DT_S).ceil() as usize + 2;
+        let samples = plan_samples(self.meta.duration_s);
         let via: Vec<Vec<f64>> = via_points.iter().map(into).collect();
         let start = into(&request.start);
         let mut plan = modulate(

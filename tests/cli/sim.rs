@@ -281,21 +281,7 @@ fn three_hand_takes_train_a_skill_that_runs_inside_its_limits() {
         "--force",
         "--json",
     ]);
-    let out = scratch_dir("cli-hand3-sim").unwrap();
-    let v = run_json(&[
-        "sim",
-        "--headless",
-        "--skill",
-        skill.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--json",
-    ]);
-    for r in v["runs"].as_array().unwrap() {
-        assert!(r["safety_stop"].is_null(), "{r}");
-        assert!(r["limiter_clips"].as_u64().unwrap() < 50, "{r}");
-        assert!(r["final_goal_distance_m"].as_f64().unwrap() < 0.02, "{r}");
-    }
+    assert_every_mode_runs_inside_the_hand_data_limits(&skill, "cli-hand3-sim");
 }
 
 /// Issue 12, training that survives hand data: `demos generate --hand --bad-take` makes
@@ -353,7 +339,14 @@ fn hand_takes_train_a_safe_skill_or_are_refused_by_name() {
         );
         return;
     }
-    let out = scratch_dir("cli-hand-sim").unwrap();
+    assert_every_mode_runs_inside_the_hand_data_limits(&skill, "cli-hand-sim");
+}
+
+/// Runs `sim --headless` with `skill` (its recordings in the scratch directory `scratch`)
+/// and checks issue 12's limits in every mode: no safety stop, fewer than 50 limiter
+/// clips, the goal within 2 cm.
+fn assert_every_mode_runs_inside_the_hand_data_limits(skill: &std::path::Path, scratch: &str) {
+    let out = scratch_dir(scratch).unwrap();
     let v = run_json(&[
         "sim",
         "--headless",

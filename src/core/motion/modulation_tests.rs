@@ -667,9 +667,8 @@ fn unshaped_plan(
         crate::recording::transport_scene().goal_m,
     ));
     let shifted = GoalShift::new(&skill.motion, &goal).unwrap();
-    let dt_s = 0.01; // skill.rs plans every 10 ms
-    let samples =
-        ((3.0 * skill.meta.duration_s + crate::skill::PLAN_TAIL_S) / dt_s).ceil() as usize + 2;
+    let dt_s = crate::skill::PLAN_DT_S;
+    let samples = crate::skill::plan_samples(skill.meta.duration_s);
     let mut options = ModulationOptions {
         rollout: RolloutOptions { dt_s, samples },
         region_policy: RegionPolicy::Warn,
