@@ -101,7 +101,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         "motion model".into(),
         format!("{:.1}", report.motion_seconds),
         format!(
-            "loss {:.3e}, mean distance to the demos {:.1} mm on their path ({:.1} mm at their time)",
+            "loss {:.3e}, mean distance to the demos {:.1} mm on their path ({:.1} mm on the plan's clock)",
             report.motion_final_loss,
             report.path_mean_error_m * 1e3,
             report.motion_mean_error_m * 1e3

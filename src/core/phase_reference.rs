@@ -67,6 +67,21 @@ pub fn distance_to_polyline(p: &Vector3<f64>, points: &[Vector3<f64>]) -> f64 {
         .sqrt()
 }
 
+/// The point of the polyline through `points` closest to `p` (`p` itself without points).
+pub fn closest_point_on_polyline(p: &Vector3<f64>, points: &[Vector3<f64>]) -> Vector3<f64> {
+    if let [only] = points {
+        return *only;
+    }
+    points
+        .windows(2)
+        .map(|ab| {
+            let (w, d2) = segment_foot(p, &ab[0], &ab[1]);
+            (ab[0] + (ab[1] - ab[0]) * w, d2)
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(*p, |(foot, _)| foot)
+}
+
 /// The closest point to `p` on the segment `a b`: its fraction `w` along the segment (0 at
 /// `a`) and its squared distance from `p`.
 fn segment_foot(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>) -> (f64, f64) {

@@ -132,14 +132,23 @@ fn closest_time(plan: &ModulatedMotion, p: &Vector3<f64>) -> f64 {
 /// The via points that take a nominal plan around a sphere of radius `radius` it enters
 /// (our 3-D reading of Algorithm 1, with the tangent points found in task space): in the
 /// plane spanned by the nominal direction `m` at its deepest point and the deviation `n`
-/// of that point from the centre (the side the motion is deflected least to), the points
+/// from the centre of the scene's `way` (start, via points, goal: the straight way the
+/// person is asked to go; the side it is deflected least to), the points
 /// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`] (`n` never points down:
 /// a plan below the centre is deflected sideways); the outer two are where
 /// the wrap meets the nominal path's direction at 60 degrees, the middle one is the
 /// point of least deflection. Each comes with the nominal time at which it is passed, so
 /// the wrap keeps the plan's timing. Empty if the plan stays outside.
+///
+/// Why the side comes from the way and not from the plan: the partner judges it from the
+/// way too (the app's `detour_path`), so both go round the same side. Taken from the
+/// plan, which runs a few millimetres off the way, an obstacle centred on the way was
+/// passed on opposite sides by the wrap and the scripted partner, who then fought each
+/// other to a standstill (learned-avoid 25 x zero-gravity's effort, 35 cm short of the
+/// goal, with the shipped skill's 170 N/m stiffness; README, "Co-manipulation").
 fn wrap_points(
     nominal: &ModulatedMotion,
+    way: &[Vector3<f64>],
     centre: &Vector3<f64>,
     radius: f64,
 ) -> Vec<(f64, Vector3<f64>)> {
@@ -160,14 +169,19 @@ fn wrap_points(
     let m = (after - before)
         .try_normalize(1e-9)
         .unwrap_or_else(|| (centre - plan_point(nominal, 0)).normalize());
-    let mut deviation = (p - centre) - m * (p - centre).dot(&m);
+    let off_way = crate::phase_reference::closest_point_on_polyline(centre, way) - centre;
+    let mut deviation = off_way - m * off_way.dot(&m);
     // Never under an obstacle: the arm is above its tip, so a wrap below the sphere takes
     // the hand and wrist through it (the shipped Panda's jammed there with its hand held
     // upright). A plan passing below the centre goes round it at the side instead.
     if deviation.z < 0.0 {
         deviation.z = 0.0;
+        // Across the motion again: with the tangent slightly tilted, the clipped
+        // deviation of a way below the centre keeps a residue along the motion, which
+        // normalised would put the wrap's points on the plan itself.
+        deviation -= m * deviation.dot(&m);
     }
-    let n = deviation.try_normalize(1e-6).unwrap_or_else(|| {
+    let n = deviation.try_normalize(1e-3 * radius).unwrap_or_else(|| {
         // Through the centre (or straight below it): deflect horizontally (base z up),
         // else any normal.
         m.cross(&Vector3::z())
@@ -307,6 +321,7 @@ pub struct Skill {
 }
 
 /// One recording cut to its motion, in the forms the two learners need.
+#[derive(Clone)]
 struct TrimmedDemo {
     t: Vec<f64>,
     x: Vec<Vector3<f64>>,
@@ -394,6 +409,47 @@ fn without_pauses(d: &TrimmedDemo) -> TrimmedDemo {
     out
 }
 
+/// The take re-timed on eq. (5)'s own clock: sample k gets the time `tau_k` at which
+/// `e^(-alpha tau)` equals the share `s_k` of the take's path still ahead of it (arc
+/// length), `tau_k = T ln(max(s_k, end_ratio)) / ln(end_ratio)`, `T` the takes' mean
+/// duration, and the velocity `dx/dtau = alpha L s_k u_k` (`L` the path's length, `u_k`
+/// its direction). Positions are unchanged.
+///
+/// Why: eq. (5) moves fastest at its start, a person starts from rest, pauses and
+/// changes pace. Fitted against the takes' own clock, `G` has to squeeze space where the
+/// take is slow, and the squeeze bends the path: on the shipped demonstrations the plans
+/// from the takes' starts hooked within 2 cm of the start and cut 2-3 cm toward the
+/// middle take (mean distance of the takes from their plans 10.4 mm, largest 33 mm);
+/// on this clock the identity map already has the right pace on a straight take, and the
+/// distance is 1.6 mm (largest 6.4 mm). The skill loses nothing: its reference follows
+/// the plan by distance, gated by the person ([`crate::phase_reference`]), never by the
+/// plan's clock.
+fn on_the_plan_clock(d: &TrimmedDemo, duration_s: f64, end_ratio: f64) -> TrimmedDemo {
+    let n = d.x.len();
+    let mut ahead = vec![0.0; n];
+    for k in (0..n.saturating_sub(1)).rev() {
+        ahead[k] = ahead[k + 1] + (d.x[k + 1] - d.x[k]).norm();
+    }
+    let length = ahead.first().copied().unwrap_or(0.0);
+    let mut out = d.clone();
+    if length <= 0.0 {
+        return out;
+    }
+    let alpha = -end_ratio.ln() / duration_s;
+    for k in 0..n {
+        let share = (ahead[k] / length).max(end_ratio);
+        out.t[k] = duration_s * share.ln() / end_ratio.ln();
+        let (a, b) = (d.x[k.saturating_sub(1)], d.x[(k + 1).min(n - 1)]);
+        let step = b - a;
+        out.xd[k] = if step.norm() > 0.0 {
+            step.normalize() * (alpha * length * share)
+        } else {
+            Vector3::zeros()
+        };
+    }
+    out
+}
+
 #[cfg(test)]
 mod pause_tests {
     use super::*;
@@ -445,6 +501,60 @@ mod pause_tests {
         assert_eq!(kept.t, smooth.t);
         assert_eq!(kept.x, smooth.x);
     }
+
+    /// On the plan's clock a take's time is fixed by where it is along its path, never
+    /// by its pace: `e^(-alpha tau_k)` is the share of the path ahead (closed form), the
+    /// clock never runs back, ends at `T`, and the velocity is `dx/dtau`; two takes of
+    /// one path at different paces (one slowing, one with a slow start and a burst) get
+    /// the same time at the same place.
+    #[test]
+    fn on_the_plan_clock_a_takes_time_is_its_share_of_the_path_whatever_its_pace() {
+        let (duration_s, end_ratio) = (4.0, 1e-3);
+        let alpha = -f64::ln(end_ratio) / duration_s;
+        let slowing = take(400, |t| 0.25 * (1.0 - t / 4.0).powi(2));
+        let length = slowing.x[399].x;
+        let bursty = take(4000, |t| {
+            let v = if t < 1.0 { 0.01 } else { 0.3 };
+            if t * 0.01 + (t - 1.0).max(0.0) * 0.29 >= length {
+                0.0
+            } else {
+                v
+            }
+        });
+        for d in [&slowing, &bursty] {
+            let on = on_the_plan_clock(d, duration_s, end_ratio);
+            let total = d.x[d.x.len() - 1].x - d.x[0].x;
+            assert!(on.t.windows(2).all(|w| w[1] >= w[0]));
+            assert!(on.t[0].abs() < 1e-12);
+            assert!((on.t[on.t.len() - 1] - duration_s).abs() < 1e-9);
+            assert_eq!(on.x, d.x);
+            for k in 0..d.x.len() {
+                let share = ((d.x[d.x.len() - 1].x - d.x[k].x) / total).max(end_ratio);
+                assert!(
+                    ((-alpha * on.t[k]).exp() - share).abs() < 1e-9,
+                    "sample {k}"
+                );
+                if d.x[(k + 1).min(d.x.len() - 1)] != d.x[k.saturating_sub(1)] {
+                    assert!((on.xd[k].x - alpha * total * share).abs() < 1e-9);
+                }
+            }
+        }
+        // The same place gets the same time on both clocks.
+        let (a, b) = (
+            on_the_plan_clock(&slowing, duration_s, end_ratio),
+            on_the_plan_clock(&bursty, duration_s, end_ratio),
+        );
+        let share_time = |on: &TrimmedDemo, d: &TrimmedDemo, x: f64| {
+            let k = d.x.iter().position(|p| p.x >= x).unwrap();
+            on.t[k]
+        };
+        for x in [0.05, 0.2, 0.4, 0.6] {
+            let x = x * length;
+            let (ta, tb) = (share_time(&a, &slowing, x), share_time(&b, &bursty, x));
+            // Within one sample's step of either take along the path.
+            assert!((ta - tb).abs() < 0.05, "at {x} m: {ta} vs {tb}");
+        }
+    }
 }
 
 /// The rotation taking the demonstrations' mean direction (start to end) onto the
@@ -491,8 +601,8 @@ pub struct SkillReport {
     pub samples: usize,
     pub motion_seconds: f64,
     pub motion_final_loss: f64,
-    /// Mean distance between the planned motion from each demo's start and the demo at
-    /// the same time, m (timing included: the partners' paces differ).
+    /// Mean distance between the planned motion from each demo's start and the demo
+    /// re-timed on the plan's clock (`on_the_plan_clock`), m: the fit of eq. (5) itself.
     pub motion_mean_error_m: f64,
     /// Mean distance of the demos' positions from the path planned from their start, m
     /// (the geometry alone, which is what the person-gated reference follows).
@@ -530,6 +640,15 @@ pub fn train_skill(
             .collect::<Vec<_>>()
     };
     let motion_takes: Vec<TrimmedDemo> = demos.iter().map(without_pauses).collect();
+    let mean_duration_s =
+        motion_takes.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / motion_takes.len() as f64;
+    // The flow learns the path only (the person-gated reference ignores the plan's
+    // clock): each take is re-timed so eq. (5) covers its path at the pace it covers any
+    // path, and `G` need not stretch to fit a person's pace (`on_the_plan_clock`).
+    let motion_takes: Vec<TrimmedDemo> = motion_takes
+        .iter()
+        .map(|d| on_the_plan_clock(d, mean_duration_s, options.motion.end_ratio))
+        .collect();
     let pos: Vec<Vec<f64>> = motion_takes.iter().map(|d| flat(&d.x)).collect();
     let vel: Vec<Vec<f64>> = motion_takes.iter().map(|d| flat(&d.xd)).collect();
     let times: Vec<Vec<f64>> = motion_takes.iter().map(|d| d.t.clone()).collect();
@@ -550,6 +669,16 @@ pub fn train_skill(
     };
     let alpha = shifted.alpha();
     let plan_at = |d: &TrimmedDemo| rollout(d, &mut d.t.iter().map(|t| -alpha * t));
+    // The plan from each take's start against the take on the plan's clock.
+    let (mut motion_error, mut motion_samples) = (0.0, 0usize);
+    for d in &motion_takes {
+        motion_error += plan_at(d)
+            .iter()
+            .zip(&d.x)
+            .map(|(p, x)| (p - x).norm())
+            .sum::<f64>();
+        motion_samples += d.x.len();
+    }
     // Each demo's nominal plan from its start, for the person-gated reference.
     let plan_points_from = |d: &TrimmedDemo| -> Vec<Vector3<f64>> {
         let horizon = d.t[d.t.len() - 1] * 2.0 + PLAN_TAIL_S;
@@ -602,7 +731,6 @@ pub fn train_skill(
     let references = gated_references(gate);
     let scene = &recordings[0].sidecar.scene;
     let scene_plan = scene_plan_excursion(&motion, rotation, scene, &demos)?;
-    let mut motion_error = 0.0;
     let mut path_error = 0.0;
     let mut per_take_path_error_m = Vec::with_capacity(demos.len());
     let mut samples = 0usize;
@@ -611,12 +739,6 @@ pub fn train_skill(
         .zip(&references)
         .zip(&demo_plans)
         .map(|((d, x_r), plan)| {
-            let at_zero = plan_at(d);
-            motion_error += at_zero
-                .iter()
-                .zip(&d.x)
-                .map(|(p, x)| (p - x).norm())
-                .sum::<f64>();
             let take_error =
                 d.x.iter()
                     .map(|x| distance_to_polyline(x, plan))
@@ -709,7 +831,7 @@ pub fn train_skill(
         samples,
         motion_seconds: motion_report.seconds,
         motion_final_loss: motion_report.final_loss,
-        motion_mean_error_m: motion_error / samples as f64,
+        motion_mean_error_m: motion_error / motion_samples.max(1) as f64,
         path_mean_error_m: path_error / samples as f64,
         lead_m,
         full_push_n: gate.full_push_n,
@@ -851,10 +973,10 @@ fn check_consistency(recordings: &[Recording], demos: &[TrimmedDemo]) -> Result<
 }
 
 /// The largest force error (over the force variance) a kept skill may have on its own
-/// training data; the shipped skill's is 0.0097.
+/// training data; the shipped skill's is 0.0045.
 pub const MAX_TRUSTED_FORCE_NMSE: f64 = 0.1;
 /// The largest mean distance of a recording from the path planned from its start, m
-/// (the shipped demos' mean is 9.6 mm).
+/// (the shipped demos' mean is 1.6 mm).
 pub const MAX_TRUSTED_PATH_ERROR_M: f64 = 0.03;
 
 /// The farthest a kept skill's plan for its own scene may stray from the recordings, m
@@ -1056,11 +1178,14 @@ impl Skill {
         let mut plan = nominal.clone();
         let mut margin = WRAP_MARGIN;
         let mut outcomes = Vec::new();
+        let mut way = vec![request.start];
+        way.extend(&request.via_points);
+        way.push(request.goal);
         for _ in 0..=WRAP_REFINEMENTS {
             vias.clear();
             outcomes.clear();
             for (centre, radius) in &request.obstacles {
-                let wrap = wrap_points(&nominal, centre, radius * (1.0 + margin));
+                let wrap = wrap_points(&nominal, &way, centre, radius * (1.0 + margin));
                 outcomes.push((
                     *centre,
                     *radius,
@@ -1348,24 +1473,23 @@ mod tests {
         let (skill, report) = trained();
         assert_eq!(report.demos, 6);
         assert!(report.motion_mean_error_m < 0.02, "{report:?}");
-        // The gate: the reference leads by the order of the generating teacher's 4 cm
-        // (measured 6.5 cm, with 119 N/m: the references are the learned plan's, which
-        // is off the teacher's line, and the fit trades stiffness for lead; against the
-        // recordings' scene path it gives 4.0 cm and 200 N/m; README, "What is not met",
-        // the wrong push).
+        // The gate and stiffness are the generating teacher's (measured: lead 4.0 cm,
+        // 204 N/m mean, the recordings 0.02 mm from their plans). Before the takes were
+        // fitted on the plan's clock the plans ran off the teacher's line and the fit
+        // traded stiffness for lead: 6.5 cm and 119 N/m.
         assert!(
-            report.lead_m > 0.02 && report.lead_m < 0.1,
+            (report.lead_m - TEACHER_GATE.lead_m).abs() <= 0.0051,
             "lead {}: {report:?}",
             report.lead_m
         );
+        assert!(report.path_mean_error_m < 1e-3, "{report:?}");
         assert!(
             report.full_push_n >= 0.7 && report.full_push_n <= 5.6,
             "full push {}",
             report.full_push_n
         );
         assert!(
-            report.stiffness_mean_n_per_m > 0.3 * K_TEACHER
-                && report.stiffness_mean_n_per_m < 3.0 * K_TEACHER,
+            (report.stiffness_mean_n_per_m / K_TEACHER - 1.0).abs() < 0.2,
             "{report:?}"
         );
         assert!(report.stiffness_nmse < 0.1, "{report:?}");
