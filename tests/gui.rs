@@ -438,8 +438,10 @@ impl DrivenWindow {
         );
         self.tap("r");
         let csv = self.demos.join(format!("{name}.csv"));
+        // The recorder writes the sidecar first and then renames the CSV into place, so
+        // both must be there.
         self.wait_until(&format!("{name} is saved"), Duration::from_secs(60), || {
-            self.demos.join(format!("{name}.json")).exists()
+            self.demos.join(format!("{name}.json")).exists() && csv.exists()
         });
         load_recording(&csv).unwrap_or_else(|e| panic!("{name}: {e}"))
     }

@@ -1,6 +1,6 @@
 //! `impedance-lfd sim --headless`: scripted co-manipulation runs and their summary.
 
-use super::common::{run, run_failing, run_json};
+use super::common::{run_failing, run_json};
 use impedance_lfd::core_lib::fsutil::scratch_dir;
 use impedance_lfd::core_lib::recording::load_recording;
 
