@@ -1277,6 +1277,69 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     );
 }
 
+/// The paper's other two-person role with one user: the user teaches (keys on the
+/// teacher channel) while H's virtual partner walks the scene. The takes are recorded,
+/// and T refuses them with the reason and the way out: the keyboard's hand keeps its own
+/// pace against the partner (measured: mean push 15.8 N, force error 0.83, no lead),
+/// the opposite of the teacher the skill learns, who follows the partner's push.
+#[test]
+fn teaching_as_the_teacher_with_the_virtual_partner_is_recorded_and_refused_with_the_reason() {
+    use impedance_lfd::app::skill::SkillTraining;
+    let dir = scratch_dir("teleop-user-teacher").unwrap();
+    let mut app = headless_app(100);
+    app.insert_resource(Recorder::new(dir.clone(), 100.0));
+    prime_headless(&mut app);
+    let scene = app.world().resource::<SceneLayout>().scene.clone();
+    let r = |app: &mut App| tap_key(app, KeyCode::KeyR, Key::Character("r".into()));
+    let speed = app.world().resource::<KeyboardHand>().speed_m_per_s;
+    for (take, swing_m) in TAKE_SWINGS_M.into_iter().enumerate() {
+        tap_key(&mut app, KeyCode::Home, Key::Home);
+        // H on the teacher channel: the virtual partner walks the scene.
+        tap_key(&mut app, KeyCode::KeyH, Key::Character("h".into()));
+        assert!(app.world().resource::<VirtualHuman>().active);
+        r(&mut app);
+        for leg in take_legs(&scene, swing_m, f64::from(speed)) {
+            for key in leg.keys {
+                keys(&mut app).press(key.key_code());
+            }
+            // The partner may hold the arm back: each leg gets at most 10 s.
+            for _ in 0..100 {
+                if (leg.until)(base_from_world(
+                    app.world().resource::<EndEffectorState>().position,
+                )) {
+                    break;
+                }
+                app.update();
+            }
+            keys(&mut app).release_all();
+        }
+        for _ in 0..15 {
+            app.update();
+        }
+        r(&mut app);
+        tap_key(&mut app, KeyCode::KeyH, Key::Character("h".into()));
+        let take = load_recording(&dir.join(format!("demo-{:03}.csv", take + 1))).unwrap();
+        assert!(take.samples.len() > 300, "{} samples", take.samples.len());
+    }
+    tap_key(&mut app, KeyCode::KeyT, Key::Character("t".into()));
+    let started = std::time::Instant::now();
+    let refusal = loop {
+        app.update();
+        let progress = app.world().resource::<SkillTraining>().progress.clone();
+        let p = progress.expect("T started a run").lock().unwrap().clone();
+        if let Some(result) = p.finished {
+            break result.expect_err("the teacher-role takes are refused");
+        }
+        assert!(started.elapsed().as_secs() < 900, "training did not finish");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    assert!(
+        refusal.contains("own pace") && refusal.contains("teach as the partner"),
+        "{refusal}"
+    );
+    assert!(!dir.join("skill").join("skill.json").exists());
+}
+
 // ---------------------------------------------------------------------------------------
 // Session keys
 

@@ -616,6 +616,8 @@ pub struct SkillReport {
     pub stiffness_mean_n_per_m: f64,
     pub stiffness_min_n_per_m: f64,
     pub stiffness_max_n_per_m: f64,
+    /// The partner's mean push `|f_e|` over the recordings' samples, N.
+    pub mean_push_n: f64,
 }
 
 /// Trains the motion model on the positions of `recordings` and then the encoder-decoder
@@ -840,6 +842,11 @@ pub fn train_skill(
         stiffness_mean_n_per_m: k_sum / samples as f64,
         stiffness_min_n_per_m: k_min,
         stiffness_max_n_per_m: k_max,
+        mean_push_n: demos
+            .iter()
+            .flat_map(|d| d.f_e.iter().map(|f| f.norm()))
+            .sum::<f64>()
+            / samples.max(1) as f64,
     };
     if options.refuse_untrusted {
         check_trained(&names, &report, &per_take_path_error_m, &scene_plan)?;
@@ -972,6 +979,10 @@ fn check_consistency(recordings: &[Recording], demos: &[TrimmedDemo]) -> Result<
     })
 }
 
+/// A mean partner push below this, N, is no push at all (the shipped demonstrations'
+/// is 0.3 N, the key takes' 0.2 N along the motion).
+const NO_PUSH_N: f64 = 0.05;
+
 /// The largest force error (over the force variance) a kept skill may have on its own
 /// training data; the shipped skill's is 0.0045.
 pub const MAX_TRUSTED_FORCE_NMSE: f64 = 0.1;
@@ -1025,6 +1036,22 @@ fn check_trained(
     let at_edge = report.lead_m >= MAX_LEAD_M - 1e-9 || report.lead_m <= 1e-9;
     let push_at_edge = report.full_push_n <= FULL_PUSH_N[0] + 1e-9
         || report.full_push_n >= FULL_PUSH_N[FULL_PUSH_N.len() - 1] - 1e-9;
+    if report.stiffness_nmse > MAX_TRUSTED_FORCE_NMSE && report.lead_m <= 1e-9 {
+        // No lead explains the teacher at all: say which of the two ways a session
+        // produces that.
+        let why = if report.mean_push_n < NO_PUSH_N {
+            format!(
+                "the recordings show no partner push (mean |f_e| {:.2} N): a skill of this kind opens its reference with the partner's push; record with a partner pushing the object (alone at the window: Tab, then H, and a virtual teacher follows your push)",
+                report.mean_push_n
+            )
+        } else {
+            format!(
+                "the teacher's force does not follow the partner's push (mean push {:.2} N, but no lead explains the teacher: force error {:.2} of its variance, at most {MAX_TRUSTED_FORCE_NMSE}): the teacher kept their own pace instead of following the partner, as the keyboard's hand does when you teach as the teacher with H's virtual partner; teach as the partner instead (Tab, then H: the virtual teacher follows your push)",
+                report.mean_push_n, report.stiffness_nmse
+            )
+        };
+        return Err(refuse(why));
+    }
     if report.stiffness_nmse > MAX_TRUSTED_FORCE_NMSE {
         return Err(refuse(format!(
             "the teacher's forces are not explained by the partner's push (force error {:.2} of its variance, at most {MAX_TRUSTED_FORCE_NMSE}; lead {:.1} cm from a {:.1} N push{}): record steadier takes, each with the partner pushing the object from the start to the goal",
@@ -1603,6 +1630,7 @@ mod tests {
             stiffness_mean_n_per_m: 45.0,
             stiffness_min_n_per_m: 25.0,
             stiffness_max_n_per_m: 300.0,
+            mean_push_n: 0.3,
         };
         let names: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
         let plan = |largest_m| ScenePlanExcursion {
@@ -1617,6 +1645,55 @@ mod tests {
             "{err}"
         );
         assert!(check_trained(&names, &report, &[0.006; 3], &plan(0.025)).is_ok());
+    }
+
+    /// Takes that no lead explains are refused with the session's mistake: no partner
+    /// push at all, or a teacher who kept their own pace against the push (the user
+    /// teaching as the teacher with H's virtual partner: force error 0.83, lead 0,
+    /// measured in the headless app); other poor fits keep the general advice.
+    #[test]
+    fn takes_no_lead_explains_are_refused_with_the_sessions_mistake() {
+        let names: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
+        let plan = ScenePlanExcursion {
+            largest_m: 0.01,
+            farthest_end_m: 0.01,
+        };
+        let refusal = |lead_m: f64, mean_push_n: f64| {
+            let report = SkillReport {
+                demos: 3,
+                samples: 300,
+                motion_seconds: 1.0,
+                motion_final_loss: 0.01,
+                motion_mean_error_m: 0.01,
+                path_mean_error_m: 0.006,
+                lead_m,
+                full_push_n: 0.5,
+                stiffness_seconds: 1.0,
+                stiffness_nmse: 0.83,
+                stiffness_mean_n_per_m: 45.0,
+                stiffness_min_n_per_m: 25.0,
+                stiffness_max_n_per_m: 300.0,
+                mean_push_n,
+            };
+            check_trained(&names, &report, &[0.006; 3], &plan)
+                .unwrap_err()
+                .to_string()
+        };
+        let own_pace = refusal(0.0, 0.4);
+        assert!(
+            own_pace.contains("own pace") && own_pace.contains("Tab, then H"),
+            "{own_pace}"
+        );
+        let no_push = refusal(0.0, 0.0);
+        assert!(
+            no_push.contains("no partner push") && no_push.contains("Tab, then H"),
+            "{no_push}"
+        );
+        let poor = refusal(0.05, 0.4);
+        assert!(
+            poor.contains("not explained by the partner's push") && !poor.contains("own pace"),
+            "{poor}"
+        );
     }
 
     #[test]
