@@ -1483,3 +1483,69 @@ fn a_detour_keeps_out_of_the_spheres_and_never_goes_under_one() {
         }
     }
 }
+
+/// The scripted partner's detour and the learned-avoid wrap go round an obstacle on the
+/// same side, for obstacles on the transport's way (centred, and 2 cm above and below
+/// it), 2 cm to either side of it and diagonally off it: both judge the side from the
+/// scene's way with the same rule. (Judged from the plan, a few millimetres off the way,
+/// the wrap took the other side around an obstacle centred on the way, and the partner
+/// and the robot fought to a standstill.)
+#[test]
+fn the_partner_and_the_wrap_pass_an_obstacle_on_the_same_side() {
+    use impedance_lfd::app::human::detour_path;
+    use impedance_lfd::core_lib::recording::transport_scene;
+    use impedance_lfd::core_lib::skill::{PlanRequest, Skill};
+    use nalgebra::Vector3;
+    let skill = Skill::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/assets/skills/transport"
+    )))
+    .unwrap();
+    let scene = transport_scene();
+    let (start, goal) = (Vector3::from(scene.start_m), Vector3::from(scene.goal_m));
+    let radius = 0.07;
+    for (dx, dz) in [
+        (0.0, 0.0),
+        (0.0, 0.02),
+        (0.0, -0.02),
+        (0.02, 0.0),
+        (-0.02, 0.0),
+        (0.02, 0.02),
+        (-0.02, -0.02),
+    ] {
+        let centre = Vector3::new(0.45 + dx, 0.0, 0.2 + dz);
+        let plan = skill
+            .plan(&PlanRequest {
+                start,
+                goal,
+                via_points: Vec::new(),
+                obstacles: vec![(centre, radius)],
+            })
+            .unwrap();
+        // Where each passes the obstacle's plane y = 0, off the centre.
+        let plan_side = (0..plan.trajectory.len())
+            .map(|k| Vector3::from_column_slice(plan.trajectory.point(k)))
+            .min_by(|a, b| a.y.abs().total_cmp(&b.y.abs()))
+            .unwrap()
+            - centre;
+        let detour = detour_path(
+            &[
+                world_from_base(scene.start_m),
+                world_from_base(scene.goal_m),
+            ],
+            &[(world_from_base(centre.into()), radius as f32)],
+        );
+        let partner_side = detour
+            .iter()
+            .map(|p| Vector3::from(base_from_world(*p)))
+            .min_by(|a, b| a.y.abs().total_cmp(&b.y.abs()))
+            .unwrap()
+            - centre;
+        let across = |v: Vector3<f64>| Vector3::new(v.x, 0.0, v.z);
+        assert!(
+            across(plan_side).dot(&across(partner_side)) > 0.0,
+            "obstacle at {centre:?}: the wrap passes at {plan_side:?}, the partner at \
+             {partner_side:?} from its centre"
+        );
+    }
+}

@@ -329,8 +329,9 @@ pub fn detour_path(corners: &[Vec3], spheres: &[(Vec3, f32)]) -> Vec<Vec3> {
             // Never under an obstacle (world Y up): the arm is above the object it
             // carries, so a person taking it below the sphere would drive the arm
             // through it; they go round at the side.
+            // The wrap of `learned-avoid` judges the side by the same rule and threshold.
             let not_down = Vec3::new(offset.x, offset.y.max(0.0), offset.z);
-            let side = if d0 > 1e-4 {
+            let side = if not_down.length() > impedance_lfd_core::skill::CENTRED_ON_WAY_M as f32 {
                 not_down.try_normalize()
             } else {
                 None

@@ -321,8 +321,9 @@ impl RecordingWriter {
         Ok(())
     }
 
-    /// Finalises the recording: syncs the samples, renames `NAME.csv.part` to `NAME.csv`
-    /// and writes the sidecar atomically. Returns the CSV path.
+    /// Finalises the recording: syncs the samples, writes the sidecar atomically, then
+    /// renames `NAME.csv.part` to `NAME.csv` (in that order, see below). Returns the CSV
+    /// path.
     pub fn finish(mut self) -> Result<PathBuf, RecordingError> {
         self.flush()?;
         let part = self.part.clone();

@@ -95,6 +95,9 @@ pub(crate) const PLAN_DT_S: f64 = 0.01;
 const WRAP_MARGIN: f64 = 0.05;
 /// ... doubled up to this many times while the plan still enters a sphere.
 const WRAP_REFINEMENTS: usize = 3;
+/// A way closer than this to an obstacle's centre, across the motion, goes through it,
+/// m (the scripted partner's `detour_path` uses the same).
+pub const CENTRED_ON_WAY_M: f64 = 1e-4;
 /// Angles of the wrap's via points from the deepest point's direction, degrees.
 const WRAP_ANGLES_DEG: [f64; 5] = [-60.0, -30.0, 0.0, 30.0, 60.0];
 
@@ -131,21 +134,23 @@ fn closest_time(plan: &ModulatedMotion, p: &Vector3<f64>) -> f64 {
 
 /// The via points that take a nominal plan around a sphere of radius `radius` it enters
 /// (our 3-D reading of Algorithm 1, with the tangent points found in task space): in the
-/// plane spanned by the nominal direction `m` at its deepest point and the deviation `n`
-/// from the centre of the scene's `way` (start, via points, goal: the straight way the
-/// person is asked to go; the side it is deflected least to), the points
-/// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`] (`n` never points down:
-/// a plan below the centre is deflected sideways); the outer two are where
-/// the wrap meets the nominal path's direction at 60 degrees, the middle one is the
-/// point of least deflection. Each comes with the nominal time at which it is passed, so
-/// the wrap keeps the plan's timing. Empty if the plan stays outside.
+/// plane spanned by the nominal direction `m` at its deepest point and the side `n` on
+/// which the scene's `way` (the arm's start, the via points, the goal: the straight way
+/// the person is asked to go) passes the centre, across `m`, the points
+/// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`]; `n` never points down (a
+/// way below the centre is passed at the side, horizontally), and a way through the
+/// centre (within [`CENTRED_ON_WAY_M`]) is passed on the horizontal side `m x z`. The
+/// outer two are where the wrap meets the nominal path's direction at 60 degrees, the
+/// middle one is the point of least deflection. Each comes with the nominal time at which
+/// it is passed, so the wrap keeps the plan's timing. Empty if the plan stays outside.
 ///
 /// Why the side comes from the way and not from the plan: the partner judges it from the
-/// way too (the app's `detour_path`), so both go round the same side. Taken from the
-/// plan, which runs a few millimetres off the way, an obstacle centred on the way was
-/// passed on opposite sides by the wrap and the scripted partner, who then fought each
-/// other to a standstill (learned-avoid 25 x zero-gravity's effort, 35 cm short of the
-/// goal, with the shipped skill's 170 N/m stiffness; README, "Co-manipulation").
+/// way too, with the same threshold and fallback (the app's `detour_path`), so both go
+/// round the same side. Taken from the plan, which runs a few millimetres off the way, an
+/// obstacle centred on the way was passed on opposite sides by the wrap and the scripted
+/// partner, who then fought each other to a standstill (learned-avoid 25 x
+/// zero-gravity's effort, 35 cm short of the goal, with the shipped skill's 168 N/m
+/// stiffness; README, "Co-manipulation").
 fn wrap_points(
     nominal: &ModulatedMotion,
     way: &[Vector3<f64>],
@@ -181,13 +186,15 @@ fn wrap_points(
         // normalised would put the wrap's points on the plan itself.
         deviation -= m * deviation.dot(&m);
     }
-    let n = deviation.try_normalize(1e-3 * radius).unwrap_or_else(|| {
-        // Through the centre (or straight below it): deflect horizontally (base z up),
-        // else any normal.
-        m.cross(&Vector3::z())
-            .try_normalize(1e-6)
-            .unwrap_or_else(|| m.cross(&Vector3::x()).normalize())
-    });
+    let n = deviation
+        .try_normalize(CENTRED_ON_WAY_M)
+        .unwrap_or_else(|| {
+            // The way through the centre (or straight below it): deflect horizontally (base
+            // z up), else any normal.
+            m.cross(&Vector3::z())
+                .try_normalize(1e-6)
+                .unwrap_or_else(|| m.cross(&Vector3::x()).normalize())
+        });
     let t_deep = nominal.trajectory.t[deepest];
     let speed = ((after - before).norm()
         / (nominal.trajectory.t[(deepest + 5).min(n_samples - 1)]
@@ -373,9 +380,11 @@ pub const PAUSE_FRACTION: f64 = 0.05;
 /// middle of the motion (a run below [`PAUSE_FRACTION`] of the peak speed that the take
 /// leaves again faster than [`ONSET_FRACTION`] of it) are left out but the first, and the
 /// later time stamps are moved back by the pause's length. The first-order motion of
-/// eq. (5) cannot stop on its way, so a hand's pause would otherwise warp the learned
-/// pace; the stiffness and the gate still see every sample. Takes without a pause (the
-/// scripted demonstrations) pass unchanged.
+/// eq. (5) cannot stop on its way; since the takes are fitted on the plan's clock
+/// ([`on_the_plan_clock`]), where a pause changes no time, what this still does is keep
+/// the pause out of the takes' mean duration (the plan's `T`) and drop the pause's
+/// repeated samples. The stiffness and the gate still see every sample. Takes without a
+/// pause (the scripted demonstrations) pass unchanged.
 fn without_pauses(d: &TrimmedDemo) -> TrimmedDemo {
     let speed: Vec<f64> = d.xd.iter().map(|v| v.norm()).collect();
     let peak = speed.iter().copied().fold(0.0, f64::max);
@@ -616,7 +625,8 @@ pub struct SkillReport {
     pub stiffness_mean_n_per_m: f64,
     pub stiffness_min_n_per_m: f64,
     pub stiffness_max_n_per_m: f64,
-    /// The partner's mean push `|f_e|` over the recordings' samples, N.
+    /// The partner's mean push along the motion over the trimmed recordings' moving
+    /// samples, N ([`mean_push_along_motion_n`]).
     pub mean_push_n: f64,
 }
 
@@ -842,11 +852,7 @@ pub fn train_skill(
         stiffness_mean_n_per_m: k_sum / samples as f64,
         stiffness_min_n_per_m: k_min,
         stiffness_max_n_per_m: k_max,
-        mean_push_n: demos
-            .iter()
-            .flat_map(|d| d.f_e.iter().map(|f| f.norm()))
-            .sum::<f64>()
-            / samples.max(1) as f64,
+        mean_push_n: mean_push_along_motion_n(&demos),
     };
     if options.refuse_untrusted {
         check_trained(&names, &report, &per_take_path_error_m, &scene_plan)?;
@@ -979,9 +985,25 @@ fn check_consistency(recordings: &[Recording], demos: &[TrimmedDemo]) -> Result<
     })
 }
 
-/// A mean partner push below this, N, is no push at all (the shipped demonstrations'
-/// is 0.3 N, the key takes' 0.2 N along the motion).
+/// A mean partner push along the motion below this, N, is no push at all (the key takes'
+/// is 0.2 N).
 const NO_PUSH_N: f64 = 0.05;
+
+/// The partner's mean push along the motion, N: `f_e . xd / |xd|` averaged over the
+/// samples moving faster than [`MOTION_ONSET_M_PER_S`].
+fn mean_push_along_motion_n(demos: &[TrimmedDemo]) -> f64 {
+    let (mut sum, mut count) = (0.0, 0usize);
+    for d in demos {
+        for (f, v) in d.f_e.iter().zip(&d.xd) {
+            let speed = v.norm();
+            if speed > MOTION_ONSET_M_PER_S {
+                sum += f.dot(v) / speed;
+                count += 1;
+            }
+        }
+    }
+    sum / count.max(1) as f64
+}
 
 /// The largest force error (over the force variance) a kept skill may have on its own
 /// training data; the shipped skill's is 0.0045.
@@ -995,13 +1017,15 @@ pub const MAX_TRUSTED_PATH_ERROR_M: f64 = 0.03;
 pub const MAX_TRUSTED_PLAN_EXCURSION_M: f64 = 0.05;
 
 /// Refuses a trained skill whose training outcome marks it as one that would thrash: a
-/// force fit much worse than the shipped skill's (the four hand takes of
-/// `tests/cli/sim.rs` fitted 0.20-0.25, with the gate at the edge of both its ranges,
-/// lead 1.00 s from 0.5 N, and ran into 605 and 2246 limiter clips in `learned` and
-/// `learned-avoid`; the skill of issue 12 that thrashed with 3362 clips had lead 1.00 s),
-/// or a recording the motion model does not follow. A gate at the edges alone is no
-/// reason: three scripted demonstrations trained for 300 steps fit it there with a force
-/// error of 0.04.
+/// plan that strays from the recordings, a recording the motion model does not follow,
+/// or a force fit much worse than the shipped skill's (with the plan-time lead the four
+/// hand takes of `tests/cli/sim.rs` fitted 0.20-0.25 and ran into 605 and 2246 limiter
+/// clips; the skill of issue 12 that thrashed with 3362 clips had its lead at the edge of
+/// the search). A poor fit is refused with the session's likely mistake: no partner push
+/// along the motion, a teacher whom no lead explains (one who kept their own pace, as the
+/// keyboard's hand does), or unsteady takes. A gate at the edges alone is no reason:
+/// three scripted demonstrations trained for 300 steps fit it there with a force error
+/// of 0.04.
 fn check_trained(
     names: &[String],
     report: &SkillReport,
@@ -1033,24 +1057,22 @@ fn check_trained(
             MAX_TRUSTED_PATH_ERROR_M * 100.0
         )));
     }
-    let at_edge = report.lead_m >= MAX_LEAD_M - 1e-9 || report.lead_m <= 1e-9;
+    let at_edge = report.lead_m >= MAX_LEAD_M - 1e-9;
     let push_at_edge = report.full_push_n <= FULL_PUSH_N[0] + 1e-9
         || report.full_push_n >= FULL_PUSH_N[FULL_PUSH_N.len() - 1] - 1e-9;
-    if report.stiffness_nmse > MAX_TRUSTED_FORCE_NMSE && report.lead_m <= 1e-9 {
-        // No lead explains the teacher at all: say which of the two ways a session
-        // produces that.
-        let why = if report.mean_push_n < NO_PUSH_N {
-            format!(
-                "the recordings show no partner push (mean |f_e| {:.2} N): a skill of this kind opens its reference with the partner's push; record with a partner pushing the object (alone at the window: Tab, then H, and a virtual teacher follows your push)",
-                report.mean_push_n
-            )
-        } else {
-            format!(
-                "the teacher's force does not follow the partner's push (mean push {:.2} N, but no lead explains the teacher: force error {:.2} of its variance, at most {MAX_TRUSTED_FORCE_NMSE}): the teacher kept their own pace instead of following the partner, as the keyboard's hand does when you teach as the teacher with H's virtual partner; teach as the partner instead (Tab, then H: the virtual teacher follows your push)",
-                report.mean_push_n, report.stiffness_nmse
-            )
-        };
-        return Err(refuse(why));
+    if report.stiffness_nmse > MAX_TRUSTED_FORCE_NMSE && report.mean_push_n < NO_PUSH_N {
+        return Err(refuse(format!(
+            "the recordings show no partner push along the motion (mean {:.2} N): a skill of this kind opens its reference with the partner's push; record with a partner pushing the object toward the goal (alone at the window: Tab, then H, and a virtual teacher follows your push)",
+            report.mean_push_n
+        )));
+    }
+    // Lead 0 is the first gate candidate, so a fit that no lead improves lands there.
+    if report.stiffness_nmse > MAX_TRUSTED_FORCE_NMSE && report.lead_m < 0.5 * LEAD_STEP_M {
+        // The partner pushed along the motion, yet no lead explains the teacher.
+        return Err(refuse(format!(
+            "the teacher's force does not follow the partner's push (mean push {:.2} N along the motion, but no lead explains the teacher: force error {:.2} of its variance, at most {MAX_TRUSTED_FORCE_NMSE}): the teacher kept their own pace instead of following the partner, as the keyboard's hand does when you teach as the teacher with H's virtual partner; teach as the partner instead (Tab, then H: the virtual teacher follows your push)",
+            report.mean_push_n, report.stiffness_nmse
+        )));
     }
     if report.stiffness_nmse > MAX_TRUSTED_FORCE_NMSE {
         return Err(refuse(format!(
@@ -1647,10 +1669,10 @@ mod tests {
         assert!(check_trained(&names, &report, &[0.006; 3], &plan(0.025)).is_ok());
     }
 
-    /// Takes that no lead explains are refused with the session's mistake: no partner
-    /// push at all, or a teacher who kept their own pace against the push (the user
-    /// teaching as the teacher with H's virtual partner: force error 0.83, lead 0,
-    /// measured in the headless app); other poor fits keep the general advice.
+    /// A poor fit is refused with the session's mistake: no partner push along the
+    /// motion, or a teacher whom no lead explains, who kept their own pace against the
+    /// push (the user teaching as the teacher with H's virtual partner: force error 0.83,
+    /// lead 0, measured in the headless app); other poor fits keep the general advice.
     #[test]
     fn takes_no_lead_explains_are_refused_with_the_sessions_mistake() {
         let names: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
@@ -1684,11 +1706,15 @@ mod tests {
             own_pace.contains("own pace") && own_pace.contains("Tab, then H"),
             "{own_pace}"
         );
-        let no_push = refusal(0.0, 0.0);
-        assert!(
-            no_push.contains("no partner push") && no_push.contains("Tab, then H"),
-            "{no_push}"
-        );
+        // Without a push every gate fits alike; whatever lead the tie gives, the
+        // refusal names the missing push.
+        for lead_m in [0.0, 0.05, MAX_LEAD_M] {
+            let no_push = refusal(lead_m, 0.01);
+            assert!(
+                no_push.contains("no partner push") && no_push.contains("Tab, then H"),
+                "{no_push}"
+            );
+        }
         let poor = refusal(0.05, 0.4);
         assert!(
             poor.contains("not explained by the partner's push") && !poor.contains("own pace"),

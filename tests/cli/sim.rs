@@ -338,7 +338,8 @@ fn hand_takes_train_a_safe_skill_or_are_refused_by_name() {
 /// within 2 cm of the goal; in the transport with the obstacle so do zero-gravity and
 /// learned-avoid, and learned (which does not know the obstacle, and is held against it
 /// by its plan: 112-334 clips measured with hand-take skills) still ends at the goal
-/// without a safety stop.
+/// without a safety stop and with fewer than 500 clips (the skill of issue 12 that
+/// thrashed: 3362).
 fn assert_every_mode_runs_inside_the_hand_data_limits(skill: &std::path::Path, scratch: &str) {
     let out = scratch_dir(scratch).unwrap();
     let free = out.join("transport-without-obstacle.json");
@@ -372,9 +373,12 @@ fn assert_every_mode_runs_inside_the_hand_data_limits(skill: &std::path::Path, s
         for r in &runs {
             assert!(r["safety_stop"].is_null(), "{r}");
             assert!(r["final_goal_distance_m"].as_f64().unwrap() < 0.02, "{r}");
-            if !(obstacle && r["mode"] == "learned") {
-                assert!(r["limiter_clips"].as_u64().unwrap() < 50, "{r}");
-            }
+            let max_clips = if obstacle && r["mode"] == "learned" {
+                500
+            } else {
+                50
+            };
+            assert!(r["limiter_clips"].as_u64().unwrap() < max_clips, "{r}");
         }
     }
 }

@@ -371,15 +371,14 @@ pub struct CartesianGains {
     /// moment also accelerates the tip against the person (at 10 N m/rad `learned` cost
     /// 1.03 x zero-gravity's effort with 203 limiter clips in the shipped transport).
     ///
-    /// On by default (measured with `sim --headless`, README "Co-manipulation"): with the
-    /// rotation free the gripper tilts 25-41 deg by mid-walk and the hand strikes the
-    /// obstacle that the tip clears (the shipped transport costs 0.93 / 0.84 of
-    /// zero-gravity, half of it contact); held at 10 N m/rad (franka_ros's rotational
-    /// stiffness; 3 and 30 give 0.42 / 0.36 and 0.41 / 0.38) it has no contact and costs
-    /// 0.42 / 0.39,
-    /// over 15 obstacle placements around it the medians are 0.58 / 0.51 against 0.88 /
-    /// 0.82, and no run jams. (With the earlier plan-time lead of the reference the upright
-    /// hand jammed in 1 of those 30 learned runs, so the hold was off by default then.)
+    /// On by default (measured with `sim --headless`, README "Co-manipulation", the skill
+    /// of 2026-12-20): with the rotation free the gripper tilts 25-41 deg by mid-walk and
+    /// the hand strikes the obstacle that the tip clears (the shipped transport costs
+    /// 1.06 / 0.67 of zero-gravity, with 10.9 / 6.3 N s of contact); held at 10 N m/rad
+    /// (franka_ros's rotational stiffness; 3 and 30 give 0.45 / 0.34 and 0.44 / 0.33) it
+    /// costs 0.45 / 0.35, learned-avoid without contact. (With the earlier plan-time lead
+    /// of the reference the upright hand jammed in 1 of 30 learned runs over 15 obstacle
+    /// placements, so the hold was off by default then.)
     pub learned_orientation_nm_per_rad: f64,
     /// Null-space posture stiffness (N m/rad); damping `2 sqrt(k)`.
     pub nullspace_nm_per_rad: f64,
