@@ -1133,7 +1133,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
 fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     use impedance_lfd::app::human::VirtualTeacher;
     use impedance_lfd::app::robot::RobotArm;
-    use impedance_lfd::app::skill::{ActiveSkill, SkillTraining};
+    use impedance_lfd::app::skill::ActiveSkill;
     use impedance_lfd::app::state::{ControlMode, LimiterStatus};
     use impedance_lfd::core_lib::robot::ControllerKind;
 
@@ -1146,22 +1146,7 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     // T before any take is refused, naming the directory; the shipped skill stays.
     let shipped = app.world().resource::<ActiveSkill>().source.clone();
     tap_key(&mut app, KeyCode::KeyT, Key::Character("t".into()));
-    let asked = std::time::Instant::now();
-    let refusal = loop {
-        assert!(asked.elapsed().as_secs() < 60, "T on no recordings hangs");
-        app.update();
-        let progress = app.world().resource::<SkillTraining>().progress.clone();
-        let finished = progress
-            .expect("T started a run")
-            .lock()
-            .unwrap()
-            .finished
-            .clone();
-        if let Some(result) = finished {
-            break result.expect_err("no recordings to train on");
-        }
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    };
+    let refusal = await_training(&mut app, 60, |_| {}).expect_err("no recordings to train on");
     assert!(
         refusal.contains("no recordings") && refusal.contains(dir.to_str().unwrap()),
         "{refusal}"
@@ -1220,20 +1205,11 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
 
     // T trains on the three takes in the background and installs the skill.
     tap_key(&mut app, KeyCode::KeyT, Key::Character("t".into()));
-    let started = std::time::Instant::now();
     let mut saw_progress = false;
-    let trained = loop {
-        // The app keeps stepping while the thread trains.
-        app.update();
-        let progress = app.world().resource::<SkillTraining>().progress.clone();
-        let p = progress.expect("T started a run").lock().unwrap().clone();
+    let trained = await_training(&mut app, 900, |p| {
         saw_progress |= p.motion_fraction().is_some_and(|f| f > 0.0);
-        if let Some(result) = p.finished {
-            break result.expect("the two-person takes train into a skill");
-        }
-        assert!(started.elapsed().as_secs() < 900, "training did not finish");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    };
+    })
+    .expect("the two-person takes train into a skill");
     app.update();
     assert!(saw_progress, "no progress was reported");
     assert_eq!(trained, dir.join("skill"));
@@ -1277,6 +1253,32 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     );
 }
 
+/// Steps `app` while the training that T started runs on its thread (the app stays live),
+/// showing `watch` every progress report, until it finishes: its result (the skill's
+/// directory or the refusal). Fails if it takes more than `limit_s` of wall time.
+fn await_training(
+    app: &mut App,
+    limit_s: u64,
+    mut watch: impl FnMut(&impedance_lfd::app::skill::TrainingProgress),
+) -> Result<PathBuf, String> {
+    use impedance_lfd::app::skill::SkillTraining;
+    let started = std::time::Instant::now();
+    loop {
+        app.update();
+        let progress = app.world().resource::<SkillTraining>().progress.clone();
+        let p = progress.expect("T started a run").lock().unwrap().clone();
+        watch(&p);
+        if let Some(result) = p.finished {
+            return result;
+        }
+        assert!(
+            started.elapsed().as_secs() < limit_s,
+            "training did not finish within {limit_s} s"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
 /// The paper's other two-person role with one user: the user teaches (keys on the
 /// teacher channel) while H's virtual partner walks the scene. The takes are recorded,
 /// and T refuses them with the reason and the way out: the keyboard's hand keeps its own
@@ -1284,7 +1286,6 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
 /// the opposite of the teacher the skill learns, who follows the partner's push.
 #[test]
 fn teaching_as_the_teacher_with_the_virtual_partner_is_recorded_and_refused_with_the_reason() {
-    use impedance_lfd::app::skill::SkillTraining;
     let dir = scratch_dir("teleop-user-teacher").unwrap();
     let mut app = headless_app(100);
     app.insert_resource(Recorder::new(dir.clone(), 100.0));
@@ -1322,17 +1323,8 @@ fn teaching_as_the_teacher_with_the_virtual_partner_is_recorded_and_refused_with
         assert!(take.samples.len() > 300, "{} samples", take.samples.len());
     }
     tap_key(&mut app, KeyCode::KeyT, Key::Character("t".into()));
-    let started = std::time::Instant::now();
-    let refusal = loop {
-        app.update();
-        let progress = app.world().resource::<SkillTraining>().progress.clone();
-        let p = progress.expect("T started a run").lock().unwrap().clone();
-        if let Some(result) = p.finished {
-            break result.expect_err("the teacher-role takes are refused");
-        }
-        assert!(started.elapsed().as_secs() < 900, "training did not finish");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    };
+    let refusal =
+        await_training(&mut app, 900, |_| {}).expect_err("the teacher-role takes are refused");
     assert!(
         refusal.contains("own pace") && refusal.contains("teach as the partner"),
         "{refusal}"

@@ -167,6 +167,16 @@ impl PhaseReference {
         reference
     }
 
+    /// The same path, at phase 0, with `gate` (no resampling).
+    pub fn with_gate(&self, gate: PhaseGate) -> Self {
+        Self {
+            points: self.points.clone(),
+            length_m: self.length_m,
+            phase_m: 0.0,
+            gate,
+        }
+    }
+
     /// The path's points, every [`ARC_STEP_M`].
     pub fn points(&self) -> &[Vector3<f64>] {
         &self.points

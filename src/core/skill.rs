@@ -566,6 +566,11 @@ mod pause_tests {
     }
 }
 
+/// The mean of the takes' durations (their last time stamps), s.
+fn mean_duration_s(takes: &[TrimmedDemo]) -> f64 {
+    takes.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / takes.len() as f64
+}
+
 /// The rotation taking the demonstrations' mean direction (start to end) onto the
 /// diagonal `(1, 1, 1)/sqrt 3`.
 fn diagonal_rotation(demos: &[TrimmedDemo]) -> Matrix3<f64> {
@@ -652,14 +657,13 @@ pub fn train_skill(
             .collect::<Vec<_>>()
     };
     let motion_takes: Vec<TrimmedDemo> = demos.iter().map(without_pauses).collect();
-    let mean_duration_s =
-        motion_takes.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / motion_takes.len() as f64;
+    let motion_duration_s = mean_duration_s(&motion_takes);
     // The flow learns the path only (the person-gated reference ignores the plan's
     // clock): each take is re-timed so eq. (5) covers its path at the pace it covers any
     // path, and `G` need not stretch to fit a person's pace (`on_the_plan_clock`).
     let motion_takes: Vec<TrimmedDemo> = motion_takes
         .iter()
-        .map(|d| on_the_plan_clock(d, mean_duration_s, options.motion.end_ratio))
+        .map(|d| on_the_plan_clock(d, motion_duration_s, options.motion.end_ratio))
         .collect();
     let pos: Vec<Vec<f64>> = motion_takes.iter().map(|d| flat(&d.x)).collect();
     let vel: Vec<Vec<f64>> = motion_takes.iter().map(|d| flat(&d.xd)).collect();
@@ -699,12 +703,21 @@ pub fn train_skill(
     };
     let demo_plans: Vec<Vec<Vector3<f64>>> = demos.iter().map(plan_points_from).collect();
     // The references the gate would have given along each recording.
+    // Each plan resampled by arc length once, for every gate the search tries.
+    let no_lead = PhaseGate {
+        lead_m: 0.0,
+        full_push_n: 1.0,
+    };
+    let demo_references: Vec<PhaseReference> = demo_plans
+        .iter()
+        .map(|plan| PhaseReference::new(plan, no_lead))
+        .collect();
     let gated_references = |gate: PhaseGate| -> Vec<Vec<Vector3<f64>>> {
         demos
             .iter()
-            .zip(&demo_plans)
-            .map(|(d, plan)| {
-                let mut reference = PhaseReference::new(plan, gate);
+            .zip(&demo_references)
+            .map(|(d, along_plan)| {
+                let mut reference = along_plan.with_gate(gate);
                 d.x.iter()
                     .zip(&d.f_e)
                     .map(|(x, f_e)| reference.next(x, f_e))
@@ -732,13 +745,7 @@ pub fn train_skill(
     let gate = gate_candidates()
         .map(|gate| (gate, fit(gate)))
         .min_by(|a, b| a.1.total_cmp(&b.1))
-        .map_or(
-            PhaseGate {
-                lead_m: 0.0,
-                full_push_n: 1.0,
-            },
-            |(gate, _)| gate,
-        );
+        .map_or(no_lead, |(gate, _)| gate);
     let lead_m = gate.lead_m;
     let references = gated_references(gate);
     let scene = &recordings[0].sidecar.scene;
@@ -837,7 +844,7 @@ pub fn train_skill(
             reason: e.to_string(),
         })?
         .max(10.0);
-    let duration_s = demos.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / demos.len() as f64;
+    let duration_s = mean_duration_s(&demos);
     let report = SkillReport {
         demos: demos.len(),
         samples,
@@ -930,8 +937,7 @@ fn scene_plan_excursion(
 ) -> Result<ScenePlanExcursion, SkillError> {
     let (start, goal) = (Vector3::from(scene.start_m), Vector3::from(scene.goal_m));
     let shifted = GoalShift::new(motion, (rotation * goal).as_slice())?;
-    let duration_s = demos.iter().map(|d| d.t[d.t.len() - 1]).sum::<f64>() / demos.len() as f64;
-    let samples = plan_samples(duration_s);
+    let samples = plan_samples(mean_duration_s(demos));
     let paths: Vec<Vec<Vector3<f64>>> = demos
         .iter()
         .map(|d| {
@@ -1632,13 +1638,9 @@ mod tests {
         );
     }
 
-    /// A plan for the skill's own scene that leaves the recordings is refused, with the
-    /// distance and where the recordings end (the three key takes at the keyboard's 0.1
-    /// m/s ended 3.6-4.4 cm short of the goal, and their plan from the start swung 47 cm
-    /// away before it came back: 3368 limiter clips in `sim --headless`).
-    #[test]
-    fn a_plan_that_strays_from_the_recordings_is_refused() {
-        let report = SkillReport {
+    /// The training outcome of three takes that `check_trained` keeps.
+    fn trusted_report() -> SkillReport {
+        SkillReport {
             demos: 3,
             samples: 300,
             motion_seconds: 1.0,
@@ -1653,7 +1655,16 @@ mod tests {
             stiffness_min_n_per_m: 25.0,
             stiffness_max_n_per_m: 300.0,
             mean_push_n: 0.3,
-        };
+        }
+    }
+
+    /// A plan for the skill's own scene that leaves the recordings is refused, with the
+    /// distance and where the recordings end (the three key takes at the keyboard's 0.1
+    /// m/s ended 3.6-4.4 cm short of the goal, and their plan from the start swung 47 cm
+    /// away before it came back: 3368 limiter clips in `sim --headless`).
+    #[test]
+    fn a_plan_that_strays_from_the_recordings_is_refused() {
+        let report = trusted_report();
         let names: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
         let plan = |largest_m| ScenePlanExcursion {
             largest_m,
@@ -1682,20 +1693,11 @@ mod tests {
         };
         let refusal = |lead_m: f64, mean_push_n: f64| {
             let report = SkillReport {
-                demos: 3,
-                samples: 300,
-                motion_seconds: 1.0,
-                motion_final_loss: 0.01,
-                motion_mean_error_m: 0.01,
-                path_mean_error_m: 0.006,
                 lead_m,
                 full_push_n: 0.5,
-                stiffness_seconds: 1.0,
                 stiffness_nmse: 0.83,
-                stiffness_mean_n_per_m: 45.0,
-                stiffness_min_n_per_m: 25.0,
-                stiffness_max_n_per_m: 300.0,
                 mean_push_n,
+                ..trusted_report()
             };
             check_trained(&names, &report, &[0.006; 3], &plan)
                 .unwrap_err()
