@@ -16,7 +16,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use bevy::prelude::*;
-use impedance_lfd::app::robot::{RobotArm, RobotControl};
+use impedance_lfd::app::robot::RobotArm;
+use impedance_lfd::app::state::RobotControl;
 use impedance_lfd::app::{headless_app, prime_headless};
 use impedance_lfd::core_lib::recording::{SceneObstacle, TaskScene};
 use impedance_lfd::core_lib::robot::{
@@ -71,9 +72,8 @@ fn controller(
 ) -> SafeController {
     let goal = x0 + Vector3::new(0.0, 0.15, -0.05);
     let parts = match skill {
-        // The shipped skill: its planned reference (re-planned from the arm at the
-        // reset, through an obstacle at the midpoint in learned-avoid) and its bounded
-        // encoder-decoder.
+        // The shipped skill: its plan from the arm (through an obstacle at the midpoint
+        // in learned-avoid) and its bounded encoder-decoder.
         Some(skill) => {
             let scene = TaskScene {
                 start_m: (*x0).into(),
@@ -85,9 +85,10 @@ fn controller(
                 }],
                 via_points_m: Vec::new(),
             };
-            skill
-                .parts(&scene, kind == ControllerKind::LearnedAvoid)
-                .expect("skill parts")
+            let plan = skill
+                .plan_points_from(&scene, *x0, kind == ControllerKind::LearnedAvoid)
+                .expect("skill plan");
+            skill.parts(&plan, *x0).expect("skill parts")
         }
         None => LearnedParts {
             reference: Box::new(StraightLineReference::new(goal, 0.1)),

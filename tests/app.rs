@@ -159,7 +159,9 @@ mod robot {
     //! mirrored as rapier kinematic bodies, contacts fed back as wrenches.
 
     use bevy::prelude::*;
-    use impedance_lfd::app::robot::{ArmLink, RobotArm, RobotControl, frame};
+    use impedance_lfd::app::frame;
+    use impedance_lfd::app::robot::{ArmLink, RobotArm};
+    use impedance_lfd::app::state::RobotControl;
     use impedance_lfd::app::{headless_app, prime_headless};
     use impedance_lfd::core_lib::robot::{ControllerKind, PANDA_READY};
 
@@ -404,4 +406,117 @@ mod robot {
             f.x
         );
     }
+}
+
+/// The fixed-step pipeline leaves no two of the simulator's systems with conflicting data
+/// access in an undetermined order (Bevy's ambiguity check, on the schedule as the
+/// learned mode runs it; rapier's own systems among themselves are rapier's business).
+#[test]
+fn the_fixed_schedule_orders_every_conflicting_pair_of_our_systems() {
+    use bevy::ecs::schedule::ScheduleBuildSettings;
+    use impedance_lfd::app::state::ControlMode;
+    use impedance_lfd::core_lib::robot::ControllerKind;
+
+    let mut app = headless_app(2);
+    app.edit_schedule(FixedUpdate, |schedule| {
+        schedule.set_build_settings(ScheduleBuildSettings {
+            use_shortnames: false,
+            ..default()
+        });
+    });
+    prime_headless(&mut app);
+    app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
+    app.update();
+    let world = app.world();
+    let schedule = world
+        .resource::<Schedules>()
+        .get(FixedUpdate)
+        .expect("the fixed schedule");
+    let ours = |name: &str| name.contains("impedance_lfd");
+    let ambiguous: Vec<String> = schedule
+        .graph()
+        .conflicting_systems()
+        .to_string(schedule.graph(), world.components())
+        .filter(|(a, b, _)| ours(a) || ours(b))
+        .map(|(a, b, on)| format!("{a} and {b} on {on:?}"))
+        .collect();
+    assert!(
+        ambiguous.is_empty(),
+        "{} ambiguous pairs:\n{}",
+        ambiguous.len(),
+        ambiguous.join("\n")
+    );
+}
+
+/// The app's modules are layered: no two of them name each other, directly or through
+/// others (the composition root, `app/mod.rs`, names every plugin and is left out).
+#[test]
+fn no_app_module_names_a_module_that_names_it_back() {
+    use std::collections::{BTreeMap, BTreeSet};
+
+    let app_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/app");
+    let mut names: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(&app_dir).unwrap() {
+        let path = entry.unwrap().path();
+        let module = path.file_stem().unwrap().to_string_lossy().into_owned();
+        if path.is_dir() {
+            for inner in std::fs::read_dir(&path).unwrap() {
+                let inner = inner.unwrap().path();
+                // In `dir/mod.rs`, `super::` is the app; in `dir/x.rs`, the module itself.
+                let nested = inner.file_name().is_some_and(|n| n != "mod.rs");
+                files.push((module.clone(), inner, nested));
+            }
+        } else if module != "mod" {
+            files.push((module, path, false));
+        }
+    }
+    let modules: BTreeSet<String> = files.iter().map(|(m, ..)| m.clone()).collect();
+    for (module, path, nested) in &files {
+        let text = std::fs::read_to_string(path).unwrap();
+        let named = names.entry(module.clone()).or_default();
+        // `super::x` in a top-level file and `crate::app::x` anywhere name module x.
+        let mut prefixes = vec!["crate::app::"];
+        if !nested {
+            prefixes.push("super::");
+        }
+        for prefix in prefixes {
+            for (at, _) in text.match_indices(prefix) {
+                let rest = &text[at + prefix.len()..];
+                let mut words = vec![rest];
+                if let Some(group) = rest.strip_prefix('{') {
+                    let end = group.find('}').unwrap_or(group.len());
+                    words = group[..end].split(',').map(str::trim).collect();
+                }
+                for word in words {
+                    let name: String = word
+                        .chars()
+                        .take_while(|c| c.is_ascii_lowercase() || *c == '_')
+                        .collect();
+                    if name != *module && modules.contains(&name) {
+                        named.insert(name);
+                    }
+                }
+            }
+        }
+    }
+    // Depth-first search for a cycle.
+    fn reaches(
+        from: &str,
+        target: &str,
+        names: &BTreeMap<String, BTreeSet<String>>,
+        seen: &mut BTreeSet<String>,
+    ) -> bool {
+        names.get(from).into_iter().flatten().any(|next| {
+            next == target || (seen.insert(next.clone()) && reaches(next, target, names, seen))
+        })
+    }
+    let cycles: Vec<&String> = names
+        .keys()
+        .filter(|m| reaches(m, m, &names, &mut BTreeSet::new()))
+        .collect();
+    assert!(
+        cycles.is_empty(),
+        "modules in a naming cycle: {cycles:?}; {names:#?}"
+    );
 }

@@ -12,17 +12,18 @@ use bevy::input::ButtonState;
 use bevy::input::keyboard::{Key, KeyboardInput};
 use bevy::input::mouse::MouseButtonInput;
 use bevy::prelude::*;
+use impedance_lfd::app::frame::{base_from_world, base_vector_from_world, world_from_base};
+use impedance_lfd::app::human::Replay;
 use impedance_lfd::app::human::{
     KeyboardHand, MouseDrag, MouseSpring, TimedWaypoint, VirtualHuman, spring_force,
 };
-use impedance_lfd::app::recording::{Recorder, RecordingSystems, Replay, recover_stale_recordings};
-use impedance_lfd::app::robot::RobotSystems;
+use impedance_lfd::app::recording::{Recorder, RecordingSystems, recover_stale_recordings};
 use impedance_lfd::app::scene_edit::{
     SceneEditor, SceneItem, SceneTool, load_scene, save_scene, transport_scene,
 };
 use impedance_lfd::app::state::{
     EndEffectorState, ForceSource, HumanChannel, HumanEffort, HumanIntent, JointState, PointerRay,
-    SceneLayout, base_from_world, base_vector_from_world, world_from_base,
+    SceneLayout,
 };
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
 use impedance_lfd::core_lib::fsutil::scratch_dir;
@@ -107,7 +108,7 @@ fn held_keys_move_the_hand_at_the_set_speed_along_the_base_axes() {
     prime_headless(&mut app);
     let speed = app.world().resource::<KeyboardHand>().speed_m_per_s;
     let start = app.world().resource::<EndEffectorState>().position;
-    let base = |v: [f64; 3]| impedance_lfd::app::state::world_vector_from_base(v);
+    let base = |v: [f64; 3]| impedance_lfd::app::frame::world_vector_from_base(v);
     keys(&mut app).press(KeyCode::ArrowRight);
     let steps = 20;
     for _ in 0..steps - 1 {
@@ -190,7 +191,7 @@ fn a_held_key_moves_the_zero_gravity_arm_steadily_and_it_settles_after_release()
     let speed = app.world().resource::<KeyboardHand>().speed_m_per_s;
     let start = app.world().resource::<EndEffectorState>().position;
     keys(&mut app).press(KeyCode::ArrowRight);
-    let along = impedance_lfd::app::state::world_vector_from_base([0.0, 1.0, 0.0]);
+    let along = impedance_lfd::app::frame::world_vector_from_base([0.0, 1.0, 0.0]);
     let mut peak_speed = 0.0f32;
     for _ in 0..30 {
         app.update();
@@ -263,7 +264,7 @@ fn an_absurd_keyboard_spring_is_clipped_once_per_step_and_counted() {
         .stiffness_n_per_m = 1e5;
     app.world_mut().resource_mut::<KeyboardHand>().target = Some(
         app.world().resource::<EndEffectorState>().position
-            + impedance_lfd::app::state::world_vector_from_base([0.0, -0.1, 0.0]),
+            + impedance_lfd::app::frame::world_vector_from_base([0.0, -0.1, 0.0]),
     );
     let before = intent(&app).clipped_count;
     app.update();
@@ -494,7 +495,6 @@ fn recording_app(dir: PathBuf, steps_per_update: u32) -> App {
             (
                 drive_end_effector
                     .in_set(SimSystems::Record)
-                    .after(RobotSystems::Publish)
                     .before(RecordingSystems::Sample),
                 log_what_the_recorder_saw
                     .in_set(SimSystems::Record)
@@ -605,12 +605,12 @@ fn a_recording_started_and_stopped_with_r_round_trips_and_replays_its_forces() {
         let teacher = [0, 1, 2].map(|k| a.f_teacher[k] + (b.f_teacher[k] - a.f_teacher[k]) * u);
         assert_close(
             intent.teacher_force,
-            impedance_lfd::app::state::world_vector_from_base(teacher),
+            impedance_lfd::app::frame::world_vector_from_base(teacher),
             1e-3,
             "replayed teacher",
         );
         let f_e = [0, 1, 2].map(|k| a.f_e[k] + (b.f_e[k] - a.f_e[k]) * u);
-        let world = impedance_lfd::app::state::world_vector_from_base(f_e);
+        let world = impedance_lfd::app::frame::world_vector_from_base(f_e);
         assert_close(intent.partner_force, world, 1e-4, "replayed f_e");
     }
 }
@@ -816,7 +816,7 @@ fn learned_avoid_app(plan_in_background: bool) -> App {
 
 /// The mean base-frame y of the drawn plan's wrap points: where the wrap is centred
 /// along the transport (NaN without wrap points).
-fn mean_wrap_y(path: &impedance_lfd::app::skill::PlannedPath) -> f64 {
+fn mean_wrap_y(path: &impedance_lfd::app::state::PlannedReference) -> f64 {
     path.tangent_points.iter().map(|p| p.y).sum::<f64>() / path.tangent_points.len() as f64
 }
 
@@ -826,7 +826,7 @@ fn mean_wrap_y(path: &impedance_lfd::app::skill::PlannedPath) -> f64 {
 #[test]
 fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
     use impedance_lfd::app::robot::RobotArm;
-    use impedance_lfd::app::skill::PlannedPath;
+    use impedance_lfd::app::state::PlannedReference;
 
     let mut app = learned_avoid_app(false);
     let before = app.world().resource::<SceneLayout>().revision;
@@ -851,7 +851,7 @@ fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
         assert!(layout.editing, "dragging");
         assert!(layout.revision > before);
         assert!((layout.scene.obstacles[0].center_m[1] - (centre[1] + dy)).abs() < 1e-4);
-        let mean_y = mean_wrap_y(app.world().resource::<PlannedPath>());
+        let mean_y = mean_wrap_y(app.world().resource::<PlannedReference>());
         assert!(
             (mean_y - (centre[1] + dy)).abs() < 0.05,
             "the drawn wrap follows the drag: y {mean_y}"
@@ -879,17 +879,17 @@ fn a_dragged_obstacle_re_plans_the_controller_once_when_let_go() {
 /// newest is the one drawn in the end.
 #[test]
 fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() {
-    use impedance_lfd::app::skill::PlannedPath;
+    use impedance_lfd::app::state::PlannedReference;
 
     let on_frame = learned_avoid_app(false);
-    let expected = on_frame.world().resource::<PlannedPath>().clone();
+    let expected = on_frame.world().resource::<PlannedReference>().clone();
     assert_eq!(expected.tangent_points.len(), 5);
 
     let mut app = learned_avoid_app(true);
-    let settle = |app: &mut App, until: &dyn Fn(&PlannedPath) -> bool| {
+    let settle = |app: &mut App, until: &dyn Fn(&PlannedReference) -> bool| {
         for _ in 0..500 {
             app.update();
-            if until(app.world().resource::<PlannedPath>()) {
+            if until(app.world().resource::<PlannedReference>()) {
                 return;
             }
             std::thread::sleep(std::time::Duration::from_millis(10));
@@ -897,7 +897,7 @@ fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() 
         panic!("no background plan within 5 s");
     };
     settle(&mut app, &|p| !p.tangent_points.is_empty());
-    let drawn = app.world().resource::<PlannedPath>().clone();
+    let drawn = app.world().resource::<PlannedReference>().clone();
     assert_eq!(drawn.points, expected.points);
     assert_eq!(drawn.tangent_points, expected.tangent_points);
     assert_eq!(drawn.min_clearance_m, expected.min_clearance_m);
@@ -911,14 +911,14 @@ fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() 
         drop(layout);
         app.update();
     }
-    let near_last = |p: &PlannedPath| (mean_wrap_y(p) - (y0 + 0.1)).abs() < 0.03;
+    let near_last = |p: &PlannedReference| (mean_wrap_y(p) - (y0 + 0.1)).abs() < 0.03;
     settle(&mut app, &near_last);
     // And it stays: nothing older arrives afterwards.
     for _ in 0..20 {
         app.update();
         std::thread::sleep(std::time::Duration::from_millis(10));
     }
-    assert!(near_last(app.world().resource::<PlannedPath>()));
+    assert!(near_last(app.world().resource::<PlannedReference>()));
 }
 
 #[test]
@@ -948,8 +948,8 @@ fn the_virtual_human_walks_the_scene_from_start_to_goal_at_its_speed() {
     scene.obstacles.clear();
     let speed = 0.15;
     let human = VirtualHuman::default().along_scene(&scene, speed, 1.0, HumanChannel::Teacher);
-    let start = impedance_lfd::app::state::world_from_base(scene.start_m);
-    let goal = impedance_lfd::app::state::world_from_base(scene.goal_m);
+    let start = impedance_lfd::app::frame::world_from_base(scene.start_m);
+    let goal = impedance_lfd::app::frame::world_from_base(scene.goal_m);
     let travel = start.distance(goal) as f64 / speed;
     assert!(human.active && human.channel == HumanChannel::Teacher);
     assert_close(human.desired_position(0.5).unwrap(), start, 1e-6, "holding");
@@ -980,7 +980,7 @@ fn the_virtual_human_walks_the_scene_from_start_to_goal_at_its_speed() {
 fn the_virtual_human_walks_around_the_obstacle() {
     let scene = transport_scene();
     let o = &scene.obstacles[0];
-    let centre = impedance_lfd::app::state::world_from_base(o.center_m);
+    let centre = impedance_lfd::app::frame::world_from_base(o.center_m);
     let human = VirtualHuman::default().along_scene(&scene, 0.15, 0.0, HumanChannel::Partner);
     let closest = human
         .path
@@ -1000,7 +1000,7 @@ fn the_virtual_human_walks_around_the_obstacle() {
         .map(|w| w.position.x)
         .fold(f32::INFINITY, f32::min);
     assert!(min_x < 0.45 - 0.02, "detour reaches world x {min_x}");
-    let goal = impedance_lfd::app::state::world_from_base(scene.goal_m);
+    let goal = impedance_lfd::app::frame::world_from_base(scene.goal_m);
     assert_close(human.path.last().unwrap().position, goal, 1e-6, "arrives");
 }
 
@@ -1048,8 +1048,8 @@ fn the_stiffness_ellipsoid_axes_are_the_principal_directions_in_the_world() {
 fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
     use impedance_lfd::app::robot::RobotArm;
     use impedance_lfd::app::scene_edit::ObstacleBody;
-    use impedance_lfd::app::skill::{ActiveSkill, PlannedPath};
     use impedance_lfd::app::state::ControlMode;
+    use impedance_lfd::app::state::{ActiveSkill, PlannedReference};
     use impedance_lfd::core_lib::robot::ControllerKind;
 
     let mut app = headless_app(10);
@@ -1061,7 +1061,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
     );
     app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
     app.update();
-    let planned = app.world().resource::<PlannedPath>().clone();
+    let planned = app.world().resource::<PlannedReference>().clone();
     assert!(planned.error.is_none(), "{:?}", planned.error);
     assert_eq!(planned.tangent_points.len(), 5);
     assert!(planned.min_clearance_m.unwrap() >= 0.0);
@@ -1087,7 +1087,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
         layout.scene.obstacles[0].center_m
     };
     app.update();
-    let replanned = app.world().resource::<PlannedPath>().clone();
+    let replanned = app.world().resource::<PlannedReference>().clone();
     assert_eq!(replanned.tangent_points.len(), 5);
     let mean_y = mean_wrap_y(&replanned);
     assert!(
@@ -1110,7 +1110,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
         layout.revision += 1;
     }
     app.update();
-    let free = app.world().resource::<PlannedPath>().clone();
+    let free = app.world().resource::<PlannedReference>().clone();
     assert!(free.tangent_points.is_empty() && free.min_clearance_m.is_none());
     assert_ne!(free.points, replanned.points);
     let bodies = app
@@ -1133,7 +1133,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
 fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     use impedance_lfd::app::human::VirtualTeacher;
     use impedance_lfd::app::robot::RobotArm;
-    use impedance_lfd::app::skill::ActiveSkill;
+    use impedance_lfd::app::state::ActiveSkill;
     use impedance_lfd::app::state::{ControlMode, LimiterStatus};
     use impedance_lfd::core_lib::robot::ControllerKind;
 
@@ -1414,7 +1414,7 @@ fn h_starts_a_virtual_partner_for_the_teacher_and_a_following_teacher_for_the_pa
     // The user pushes toward the goal (base +y) with the keyboard's hand for 2 s (short of
     // the obstacle: this teacher follows the user's way, not the scene's detour): the arm
     // goes with them (the teacher follows, neither holding back nor running ahead)...
-    let toward = impedance_lfd::app::state::world_vector_from_base([0.0, 1.0, 0.0]);
+    let toward = impedance_lfd::app::frame::world_vector_from_base([0.0, 1.0, 0.0]);
     let speed = app.world().resource::<KeyboardHand>().speed_m_per_s;
     keys(&mut app).press(KeyCode::ArrowRight);
     let mut guided = false;

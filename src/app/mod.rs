@@ -2,12 +2,21 @@
 //! pipeline. The same plugins run in a window or headless; only the window and render
 //! plugins differ.
 //!
-//! Per physics step (`FixedUpdate`, 1 kHz): [`SimSystems::ReadInput`] ->
-//! [`SimSystems::Plan`] -> [`SimSystems::Control`] -> rapier's step ->
-//! [`SimSystems::Record`]. Per rendered frame (`Update`): [`FrameSystems::Input`] ->
-//! [`FrameSystems::Camera`] -> [`FrameSystems::Ui`].
+//! Per physics step (`FixedUpdate`, 1 kHz), configured once, here, in bevy_rapier's
+//! shape: [`SimSystems::ReadInput`] -> [`SimSystems::Plan`] -> [`SimSystems::Control`] ->
+//! [`SimSystems::Integrate`] -> [`SimSystems::Physics`] (rapier's own sets inside) ->
+//! [`SimSystems::Writeback`] -> [`SimSystems::Record`]. Per rendered frame (`Update`):
+//! [`FrameSystems::Input`] -> [`FrameSystems::Camera`] -> [`FrameSystems::Ui`].
+//!
+//! The modules are layered, and a module only names those below it: [`frame`] (the frame
+//! conversions), then [`physics`] and [`scene`], then [`state`] (the resources the
+//! plugins share), then the plugins that write it ([`human`], [`recording`], [`robot`],
+//! [`scene_edit`], [`skill`]), then those that only show and switch ([`ui`],
+//! [`session_keys`], [`screenshot`], [`camera`]). `tests/app.rs` checks that no two app
+//! modules name each other.
 
 pub mod camera;
+pub mod frame;
 pub mod human;
 pub mod physics;
 pub mod recording;
@@ -27,16 +36,25 @@ use bevy::ecs::schedule::{InternedScheduleLabel, ScheduleLabel, SingleThreadedEx
 use bevy::prelude::*;
 use bevy::time::TimeUpdateStrategy;
 
-/// The time-critical pipeline, run once per physics step in `FixedUpdate`.
+/// The time-critical pipeline, run once per physics step in `FixedUpdate`, in this order.
 #[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum SimSystems {
-    /// Human force sources (mouse, keyboard, script, replay) write the intent.
+    /// The inputs are read: the human's force sources (keyboard, mouse, script, replay)
+    /// write the intent, the selected mode becomes the controller selection.
     ReadInput,
-    /// The reference trajectory is planned or re-planned.
+    /// The learned reference is planned (once, for the controller and the drawn path).
     Plan,
-    /// Controllers compute torques and forces and apply them to the bodies.
+    /// The controller is (re)built on the plan when its selection changed, and computes
+    /// this step's torque behind the safety limiter.
     Control,
-    /// After the physics step: recording and readouts of the new state.
+    /// The core integrates the arm one step under that torque and the external forces.
+    Integrate,
+    /// rapier: its bodies are synced, its solver steps (only while a dynamic body
+    /// exists), its results are written back.
+    Physics,
+    /// The arm's contacts are read back and its new state is published.
+    Writeback,
+    /// The new state is recorded and traced.
     Record,
 }
 
@@ -54,6 +72,19 @@ pub enum FrameSystems {
 /// The composition root: every plugin of the simulator, in a window or headless.
 pub fn plugin(app: &mut App) {
     app.configure_sets(
+        FixedUpdate,
+        (
+            SimSystems::ReadInput,
+            SimSystems::Plan,
+            SimSystems::Control,
+            SimSystems::Integrate,
+            SimSystems::Physics,
+            SimSystems::Writeback,
+            SimSystems::Record,
+        )
+            .chain(),
+    )
+    .configure_sets(
         Update,
         (FrameSystems::Input, FrameSystems::Camera, FrameSystems::Ui).chain(),
     );

@@ -1,5 +1,5 @@
-//! Physics: rapier stepping in `FixedUpdate` at 1 kHz, with the simulator's system sets
-//! ordered around the step.
+//! Physics: rapier stepping in `FixedUpdate` at 1 kHz, its sets inside
+//! [`SimSystems::Physics`], and only while it has work.
 
 use bevy::prelude::*;
 use bevy_rapier3d::prelude::*;
@@ -23,32 +23,23 @@ pub(super) fn plugin(app: &mut App) {
         .add_plugins(RapierPhysicsPlugin::<NoUserData>::default().in_fixed_schedule())
         .configure_sets(
             FixedUpdate,
-            (SimSystems::ReadInput, SimSystems::Plan, SimSystems::Control)
-                .chain()
-                .before(PhysicsSet::SyncBackend),
-        )
-        .configure_sets(
-            FixedUpdate,
             (
                 PhysicsSet::SyncBackend,
                 PhysicsSet::StepSimulation,
                 PhysicsSet::Writeback,
             )
+                .in_set(SimSystems::Physics)
                 .run_if(rapier_has_work),
         )
-        .configure_sets(FixedUpdate, SimSystems::Record.after(PhysicsSet::Writeback))
         .add_systems(Startup, set_gravity)
         .add_systems(First, sync_rapier_once_this_frame)
         .add_systems(
             FixedUpdate,
             (
-                decide_rapier_work
-                    .after(SimSystems::Control)
-                    .before(PhysicsSet::SyncBackend),
-                rapier_synced
-                    .after(PhysicsSet::Writeback)
-                    .before(SimSystems::Record),
-            ),
+                decide_rapier_work.before(PhysicsSet::SyncBackend),
+                rapier_synced.after(PhysicsSet::Writeback),
+            )
+                .in_set(SimSystems::Physics),
         );
 }
 

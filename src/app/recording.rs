@@ -10,19 +10,17 @@
 
 use std::path::{Path, PathBuf};
 
-use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
 use impedance_lfd_core::recording::{
-    RECORDING_FORMAT_VERSION, Recording, RecordingError, RecordingSample, RecordingSidecar,
-    RecordingWriter, columns, load_recording,
+    RECORDING_FORMAT_VERSION, RecordingError, RecordingSample, RecordingSidecar, RecordingWriter,
+    columns,
 };
 
-use super::human::{HumanInputSystems, add_to_channel};
+use super::frame::{base_from_world, base_vector_from_world};
 use super::physics::PHYSICS_HZ;
 use super::state::{
-    ControlMode, EndEffectorState, ForceSource, HumanChannel, HumanEffort, HumanIntent, JointState,
-    SceneLayout, UiCapture, base_from_world, base_vector_from_world, world_from_base,
-    world_vector_from_base,
+    ControlMode, EndEffectorState, ForceSource, HumanEffort, HumanIntent, JointState, SceneLayout,
+    UiCapture,
 };
 use super::{FrameSystems, SimSystems};
 
@@ -225,72 +223,12 @@ impl Recorder {
     }
 }
 
-/// A recording played back as a human force source: its teacher force on the teacher
-/// channel and its measured `f_e` as the partner's push, interpolated linearly between
-/// samples.
-#[derive(Resource, Default)]
-pub struct Replay {
-    pub recording: Option<Recording>,
-    pub path: Option<PathBuf>,
-    pub playing: bool,
-    /// Replay time, s.
-    pub elapsed_s: f64,
-    pub last_error: Option<String>,
-}
-
-/// What a recording says at one instant (world frame).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ReplayFrame {
-    pub position: Vec3,
-    pub teacher_force: Vec3,
-    pub partner_force: Vec3,
-}
-
 /// The eigenvalues of a symmetric stiffness (row-major), largest first, N/m.
 pub fn stiffness_eigenvalues(stiffness: &[[f64; 3]; 3]) -> [f64; 3] {
     let k = nalgebra::Matrix3::from_fn(|r, c| stiffness[r][c]);
     let mut eig: [f64; 3] = k.symmetric_eigenvalues().into();
     eig.sort_by(|a, b| b.total_cmp(a));
     eig
-}
-
-fn lerp3(a: [f64; 3], b: [f64; 3], u: f64) -> [f64; 3] {
-    [0, 1, 2].map(|i| a[i] + (b[i] - a[i]) * u)
-}
-
-/// The recording's state at `t_s`, linearly interpolated; `None` past its end or for an
-/// empty recording.
-pub fn replay_frame(recording: &Recording, t_s: f64) -> Option<ReplayFrame> {
-    let samples = &recording.samples;
-    let last = samples.last()?;
-    if t_s > last.t_s {
-        return None;
-    }
-    let next = samples.partition_point(|s| s.t_s < t_s);
-    let (a, b, u) = if next == 0 {
-        (&samples[0], &samples[0], 0.0)
-    } else {
-        let (a, b) = (&samples[next - 1], &samples[next]);
-        (a, b, (t_s - a.t_s) / (b.t_s - a.t_s))
-    };
-    Some(ReplayFrame {
-        position: world_from_base(lerp3(a.x, b.x, u)),
-        teacher_force: world_vector_from_base(lerp3(a.f_teacher, b.f_teacher, u)),
-        partner_force: world_vector_from_base(lerp3(a.f_e, b.f_e, u)),
-    })
-}
-
-impl Replay {
-    /// Loads the recording at `csv` and starts playing it.
-    pub fn play(&mut self, csv: &Path) -> Result<(), RecordingError> {
-        let recording = load_recording(csv)?;
-        self.recording = Some(recording);
-        self.path = Some(csv.to_owned());
-        self.playing = true;
-        self.elapsed_s = 0.0;
-        self.last_error = None;
-        Ok(())
-    }
 }
 
 /// Turns every `NAME.csv.part` left in `dir` by a killed recording into a complete
@@ -388,7 +326,6 @@ fn recover_at_startup(mut recorder: ResMut<Recorder>, layout: Res<SceneLayout>) 
 
 pub(super) fn plugin(app: &mut App) {
     app.init_resource::<Recorder>()
-        .init_resource::<Replay>()
         .add_systems(PostStartup, recover_at_startup)
         .configure_sets(
             FixedUpdate,
@@ -396,47 +333,11 @@ pub(super) fn plugin(app: &mut App) {
         )
         .add_systems(
             FixedUpdate,
-            (
-                replay_force.in_set(HumanInputSystems::Sources),
-                (accumulate_effort, sample_recording)
-                    .chain()
-                    .in_set(RecordingSystems::Sample),
-            ),
+            (accumulate_effort, sample_recording)
+                .chain()
+                .in_set(RecordingSystems::Sample),
         )
-        .add_systems(Update, recording_keys.in_set(FrameSystems::Input))
-        .add_systems(
-            Update,
-            draw_replay
-                .in_set(FrameSystems::Ui)
-                .run_if(resource_exists::<GizmoConfigStore>),
-        );
-}
-
-fn replay_force(time: Res<Time>, mut replay: ResMut<Replay>, mut intent: ResMut<HumanIntent>) {
-    if !replay.playing {
-        return;
-    }
-    let frame = replay
-        .recording
-        .as_ref()
-        .and_then(|r| replay_frame(r, replay.elapsed_s));
-    let Some(frame) = frame else {
-        replay.playing = false;
-        return;
-    };
-    add_to_channel(
-        &mut intent,
-        HumanChannel::Teacher,
-        frame.teacher_force,
-        ForceSource::Replay,
-    );
-    add_to_channel(
-        &mut intent,
-        HumanChannel::Partner,
-        frame.partner_force,
-        ForceSource::Replay,
-    );
-    replay.elapsed_s += time.delta_secs_f64();
+        .add_systems(Update, recording_key.in_set(FrameSystems::Input));
 }
 
 fn accumulate_effort(
@@ -459,13 +360,11 @@ fn sample_recording(
     }
 }
 
-/// R toggles recording, P replays the last recording (or stops a replay).
-#[allow(clippy::too_many_arguments)]
-fn recording_keys(
+/// R toggles recording.
+fn recording_key(
     keys: Res<ButtonInput<KeyCode>>,
     capture: Res<UiCapture>,
     mut recorder: ResMut<Recorder>,
-    mut replay: ResMut<Replay>,
     intent: Res<HumanIntent>,
     joints: Res<JointState>,
     mode: Res<ControlMode>,
@@ -476,9 +375,6 @@ fn recording_keys(
     }
     if keys.just_pressed(KeyCode::KeyR) {
         toggle_recording(&mut recorder, &intent, &joints, &mode, &layout);
-    }
-    if keys.just_pressed(KeyCode::KeyP) {
-        toggle_replay(&mut replay, &recorder);
     }
 }
 
@@ -503,49 +399,5 @@ pub fn toggle_recording(
     };
     if let Err(e) = recorder.start(&name, joints.q.len(), mode.0.name(), source, &layout.scene) {
         recorder.last_error = Some(e.to_string());
-    }
-}
-
-/// Replays the last finished recording, or stops the replay in progress.
-pub fn toggle_replay(replay: &mut Replay, recorder: &Recorder) {
-    if replay.playing {
-        replay.playing = false;
-        return;
-    }
-    let newest_in_dir = || {
-        std::fs::read_dir(&recorder.dir)
-            .ok()?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "csv"))
-            .max()
-    };
-    let Some(path) = recorder
-        .last_saved
-        .clone()
-        .or_else(|| replay.path.clone())
-        .or_else(newest_in_dir)
-    else {
-        replay.last_error = Some(format!("no recording in {}", recorder.dir.display()));
-        return;
-    };
-    if let Err(e) = replay.play(&path) {
-        replay.last_error = Some(e.to_string());
-    }
-}
-
-fn draw_replay(mut gizmos: Gizmos, replay: Res<Replay>) {
-    if !replay.playing {
-        return;
-    }
-    let Some(recording) = replay.recording.as_ref() else {
-        return;
-    };
-    let ghost = Color::srgba(0.2, 0.2, 0.9, 0.6);
-    gizmos.linestrip(
-        recording.samples.iter().map(|s| world_from_base(s.x)),
-        ghost,
-    );
-    if let Some(frame) = replay_frame(recording, replay.elapsed_s) {
-        gizmos.sphere(frame.position, 0.02, ghost);
     }
 }

@@ -18,9 +18,10 @@ pub use impedance_lfd_core::recording::transport_scene;
 use impedance_lfd_core::recording::{SceneObstacle, TaskScene};
 
 use super::FrameSystems;
+use super::frame::{base_from_world, world_from_base};
 use super::human::{MouseDrag, grab_with_mouse, ray_plane_intersection, ray_point_distance};
 use super::scene::{TABLE_SIZE, TableTop};
-use super::state::{PointerRay, SceneLayout, UiCapture, base_from_world, world_from_base};
+use super::state::{PointerRay, SceneLayout, UiCapture};
 
 /// What a click on the table places.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]

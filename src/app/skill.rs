@@ -1,8 +1,8 @@
-//! The learned skill in the app: loads the shipped (or a given) skill at start-up and
-//! makes it the `learned` / `learned-avoid` controllers' parts, re-plans and draws the
-//! learned reference when the scene or the mode changes (on a worker thread in the
-//! window), and trains a new skill from the recordings in the background (T),
-//! hot-swapping the controller when it is done.
+//! The learned skill in the app: loads the shipped (or a given) skill at start-up into
+//! [`ActiveSkill`], plans the learned reference in `SimSystems::Plan` whenever what it
+//! depends on changes (on a worker thread in the window) into [`PlannedReference`], which
+//! the robot's controller and the drawn path both consume, draws it, and trains a new
+//! skill from the recordings in the background (T), hot-swapping it when it is done.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -12,15 +12,19 @@ use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
 use nalgebra::Vector3;
 
-use crate::core_lib::recording::load_recordings;
+use crate::core_lib::recording::{TaskScene, load_recordings};
 use crate::core_lib::robot::ControllerKind;
 use crate::core_lib::skill::{PlanRequest, Skill, SkillOptions, plan_points, train_skill};
 
-use super::FrameSystems;
+use super::frame;
 use super::recording::Recorder;
-use super::robot::LearnedPartsFactory;
+use super::robot::RobotArm;
 use super::scene_edit::palette;
-use super::state::{ControlMode, SceneLayout, UiCapture, world_from_base};
+use super::state::{
+    ActiveSkill, ControllerPlanKey, PlanPurpose, PlannedReference, PreviewPlanKey, RobotControl,
+    SceneLayout, UiCapture,
+};
+use super::{FrameSystems, SimSystems};
 
 /// The shipped skill: `IMPEDANCE_LFD_SKILL` if set, otherwise `assets/skills/transport`
 /// (trained by `impedance-lfd train --demos demos --out assets/skills/transport`).
@@ -28,14 +32,6 @@ pub fn default_skill_dir() -> PathBuf {
     std::env::var_os("IMPEDANCE_LFD_SKILL")
         .map(PathBuf::from)
         .unwrap_or_else(|| crate::assets_dir().join("skills").join("transport"))
-}
-
-/// The skill the learned modes run, where it came from, and the last error.
-#[derive(Resource, Default)]
-pub struct ActiveSkill {
-    pub skill: Option<Arc<Skill>>,
-    pub source: Option<PathBuf>,
-    pub error: Option<String>,
 }
 
 /// A background training run started from the app.
@@ -83,33 +79,18 @@ impl TrainingProgress {
     }
 }
 
-/// The learned reference from the scene's start for the current mode (base frame), with
-/// the tangent points of the obstacle wraps, re-planned on every scene or mode change.
-#[derive(Resource, Debug, Default, Clone)]
-pub struct PlannedPath {
-    pub points: Vec<Vector3<f64>>,
-    pub tangent_points: Vec<Vector3<f64>>,
-    pub min_clearance_m: Option<f64>,
-    pub error: Option<String>,
-    planned_for: Option<PlanKey>,
-}
-
-/// What a drawn plan depends on: the scene's revision, the mode and the skill (by
-/// identity: a hot-swapped skill is a new allocation while the old one is still alive,
-/// so the address changes).
-type PlanKey = (u64, ControllerKind, usize);
-
-/// Where [`PlannedPath`] is computed. On the frame's thread (the default, headless): a
-/// test or run sees the new plan after the update that changed the scene. On a worker
-/// thread (the window): a plan takes tens of ms (`learned-avoid` wraps it up to four
-/// times), so dragging an obstacle stays smooth and the drawn plan follows a few frames
-/// behind.
+/// Where [`PlannedReference`] is computed. In the physics step (the default, headless):
+/// a test or run sees the new plan, and the controller built on it, in the step that
+/// changed what it depends on. On a worker thread (the window): a plan takes tens of ms
+/// (`learned-avoid` wraps it up to four times), so dragging an obstacle stays smooth; the
+/// drawn plan follows a few frames behind, and a learned controller switches (or
+/// re-plans) when its plan arrives.
 #[derive(Resource, Debug, Default, Clone, Copy)]
 pub struct PlanInBackground(pub bool);
 
 /// The plan being computed on the worker thread, and for what.
 #[derive(Default)]
-struct PlanInFlight(Option<(PlanKey, std::sync::mpsc::Receiver<PlannedPath>)>);
+struct PlanInFlight(Option<(PlanPurpose, std::sync::mpsc::Receiver<PlannedReference>)>);
 
 /// Where the skill a run loads comes from (set before the app starts to override
 /// [`default_skill_dir`]; `None` runs the stand-ins).
@@ -123,9 +104,7 @@ impl Default for SkillSource {
 }
 
 pub(super) fn plugin(app: &mut App) {
-    app.init_resource::<ActiveSkill>()
-        .init_resource::<SkillTraining>()
-        .init_resource::<PlannedPath>()
+    app.init_resource::<SkillTraining>()
         .init_resource::<PlanInBackground>()
         .init_resource::<SkillSource>()
         .add_systems(Startup, load_skill_at_startup)
@@ -135,58 +114,32 @@ pub(super) fn plugin(app: &mut App) {
                 .chain()
                 .in_set(FrameSystems::Input),
         )
+        .add_systems(FixedUpdate, plan_reference.in_set(SimSystems::Plan))
         .add_systems(
             Update,
-            (
-                replan_path,
-                draw_planned_path.run_if(resource_exists::<GizmoConfigStore>),
-            )
-                .chain()
+            draw_planned_reference
+                .run_if(resource_exists::<GizmoConfigStore>)
                 .in_set(FrameSystems::Ui),
         );
 }
 
-/// Makes `skill` the learned modes' parts (the robot plugin rebuilds the controller).
-pub fn install_skill(
-    skill: Skill,
-    source: PathBuf,
-    active: &mut ActiveSkill,
-    factory: &mut LearnedPartsFactory,
-) {
-    let skill = Arc::new(skill);
-    let for_factory = skill.clone();
-    *factory = LearnedPartsFactory {
-        build: Box::new(move |_chain, request| {
-            for_factory
-                .parts(request.scene, request.kind == ControllerKind::LearnedAvoid)
-                .map_err(|e| e.to_string())
-        }),
-        description: format!(
-            "skill {} ({} demonstrations, lead {:.1} cm from a {:.1} N push)",
-            source.display(),
-            skill.meta.recordings.len(),
-            skill.meta.lead_m * 100.0,
-            skill.meta.full_push_n
-        ),
-    };
-    active.skill = Some(skill);
+/// Makes `skill` the one the learned modes run (the planner re-plans for it, and a
+/// running learned controller is rebuilt on the new plan).
+pub fn install_skill(skill: Skill, source: PathBuf, active: &mut ActiveSkill) {
+    active.skill = Some(Arc::new(skill));
     active.source = Some(source);
     active.error = None;
 }
 
-fn load_skill_at_startup(
-    source: Res<SkillSource>,
-    mut active: ResMut<ActiveSkill>,
-    mut factory: ResMut<LearnedPartsFactory>,
-) {
+fn load_skill_at_startup(source: Res<SkillSource>, mut active: ResMut<ActiveSkill>) {
     let Some(dir) = source.0.clone() else {
         return;
     };
     match Skill::load(&dir) {
-        Ok(skill) => install_skill(skill, dir, &mut active, &mut factory),
+        Ok(skill) => install_skill(skill, dir, &mut active),
         Err(e) => {
             warn!("skill: {e}; the learned modes run the stand-ins");
-            active.error = Some(e.to_string());
+            active.error = Some(Arc::new(e));
         }
     }
 }
@@ -254,7 +207,6 @@ pub fn start_training(training: &mut SkillTraining, demos: PathBuf, out: PathBuf
 fn poll_training(
     mut training: ResMut<SkillTraining>,
     mut active: ResMut<ActiveSkill>,
-    mut factory: ResMut<LearnedPartsFactory>,
     mut installed: Local<bool>,
 ) {
     let Some(progress) = training.progress.clone() else {
@@ -268,11 +220,11 @@ fn poll_training(
             match Skill::load(&dir) {
                 Ok(skill) => {
                     info!("skill: trained and installed {}", dir.display());
-                    install_skill(skill, dir, &mut active, &mut factory);
+                    install_skill(skill, dir, &mut active);
                 }
                 Err(e) => {
                     error!("skill: the trained skill does not load: {e}");
-                    active.error = Some(e.to_string());
+                    active.error = Some(Arc::new(e));
                 }
             }
             training.set_changed();
@@ -286,68 +238,143 @@ fn poll_training(
     }
 }
 
-fn replan_path(
+/// What the plan must be made for now: a learned controller's reference, unless the
+/// scene is being dragged (the controller then keeps its plan until the drag ends) or
+/// no learned mode is selected; otherwise a drawn preview.
+fn wanted_plan(
+    control: &RobotControl,
+    layout: &SceneLayout,
+    active: &ActiveSkill,
+    arm: &RobotArm,
+) -> PlanPurpose {
+    if control.kind.is_learned() && !layout.editing {
+        PlanPurpose::Controller(ControllerPlanKey {
+            control: *control,
+            scene_revision: layout.revision,
+            skill: active.identity(),
+            arm_placements: arm.placements(),
+        })
+    } else {
+        PlanPurpose::Preview(PreviewPlanKey {
+            scene_revision: layout.revision,
+            kind: control.kind,
+            skill: active.identity(),
+        })
+    }
+}
+
+/// The one planning system: keeps [`PlannedReference`] planned for [`wanted_plan`]. A
+/// finished background plan is stored even if what it was for has moved on since (the
+/// controller only takes a plan made for what it runs); the next one starts at once (one
+/// in flight at a time, the newest wins).
+fn plan_reference(
     layout: Res<SceneLayout>,
-    mode: Res<ControlMode>,
+    control: Res<RobotControl>,
     active: Res<ActiveSkill>,
     background: Res<PlanInBackground>,
-    mut planned: ResMut<PlannedPath>,
+    mut arm: ResMut<RobotArm>,
+    mut planned: ResMut<PlannedReference>,
     mut in_flight: Local<PlanInFlight>,
 ) {
-    // A finished background plan is shown, even if the scene has moved on since: the
-    // next one starts below (one in flight at a time, the newest scene wins).
-    if let Some((key, receiver)) = &in_flight.0 {
+    if let Some((purpose, receiver)) = &in_flight.0 {
         match receiver.try_recv() {
-            Ok(mut done) => {
-                done.planned_for = Some(*key);
+            Ok(done) => {
                 *planned = done;
                 in_flight.0 = None;
             }
             Err(std::sync::mpsc::TryRecvError::Empty) => return,
             Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                // Not retried: the same scene would stop it again.
-                *planned = PlannedPath {
+                // Not retried: the same request would stop it again.
+                *planned = PlannedReference {
                     error: Some("the planning thread stopped".into()),
-                    planned_for: Some(*key),
+                    purpose: *purpose,
                     ..default()
                 };
                 in_flight.0 = None;
             }
         }
     }
-    let skill_id = active.skill.as_ref().map_or(0, |s| Arc::as_ptr(s) as usize);
-    let key = (layout.revision, mode.0, skill_id);
-    if planned.planned_for == Some(key) {
+    let wanted = wanted_plan(&control, &layout, &active, &arm);
+    if planned.purpose == wanted {
         return;
     }
+    let tip = arm.sim.tip_pose().translation.vector;
+    let (request, planned_from) = plan_request(wanted, &control, &layout.scene, tip);
     let Some(skill) = active.skill.clone() else {
-        *planned = PlannedPath {
-            planned_for: Some(key),
+        // The stand-ins' plan: the straight line to the goal (nothing to preview).
+        let points = match wanted {
+            PlanPurpose::Controller(_) => vec![planned_from, request.goal],
+            _ => Vec::new(),
+        };
+        *planned = PlannedReference {
+            points,
+            planned_from,
+            purpose: wanted,
             ..default()
         };
         return;
     };
-    let avoid = mode.0 == ControllerKind::LearnedAvoid;
-    let start = Vector3::from(layout.scene.start_m);
-    let request = PlanRequest::from_scene(&layout.scene, start, avoid);
     if background.0 {
         let (sender, receiver) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             // The app may have closed the receiver: nothing to report then.
-            let _ = sender.send(draw_plan(&skill, &request));
+            let _ = sender.send(plan_for(&skill, &request, planned_from, wanted));
         });
-        in_flight.0 = Some((key, receiver));
+        in_flight.0 = Some((wanted, receiver));
     } else {
-        *planned = draw_plan(&skill, &request);
-        planned.planned_for = Some(key);
+        *planned = plan_for(&skill, &request, planned_from, wanted);
     }
 }
 
-/// The plan for `request` in the form [`PlannedPath`] draws.
-fn draw_plan(skill: &Skill, request: &PlanRequest) -> PlannedPath {
+/// The request a purpose plans: a learned controller's from the tip through the scene
+/// to its goal ([`RobotControl::target_world`], else the scene's goal, else, in an empty
+/// scene, the tip), with the obstacles in `learned-avoid`; a preview from the scene's
+/// start (from the tip while a learned mode's scene is dragged).
+fn plan_request(
+    purpose: PlanPurpose,
+    control: &RobotControl,
+    scene: &TaskScene,
+    tip: Vector3<f64>,
+) -> (PlanRequest, Vector3<f64>) {
+    let avoid = control.kind == ControllerKind::LearnedAvoid;
+    match purpose {
+        PlanPurpose::Controller(_) => {
+            let goal = control
+                .target_world
+                .map(frame::point_to_root)
+                .unwrap_or_else(|| {
+                    if *scene == TaskScene::default() {
+                        tip
+                    } else {
+                        Vector3::from(scene.goal_m)
+                    }
+                });
+            let mut scene = scene.clone();
+            scene.goal_m = goal.into();
+            (PlanRequest::from_scene(&scene, tip, avoid), tip)
+        }
+        PlanPurpose::Preview(_) | PlanPurpose::None => {
+            let start = if control.kind.is_learned() {
+                tip
+            } else {
+                Vector3::from(scene.start_m)
+            };
+            (PlanRequest::from_scene(scene, start, avoid), start)
+        }
+    }
+}
+
+/// The plan for `request`, as [`PlannedReference`] holds it.
+fn plan_for(
+    skill: &Skill,
+    request: &PlanRequest,
+    planned_from: Vector3<f64>,
+    purpose: PlanPurpose,
+) -> PlannedReference {
     match skill.plan(request) {
-        Ok(plan) => PlannedPath {
+        Ok(plan) => PlannedReference {
             points: plan_points(&plan),
+            planned_from,
             tangent_points: plan
                 .obstacles
                 .iter()
@@ -356,17 +383,19 @@ fn draw_plan(skill: &Skill, request: &PlanRequest) -> PlannedPath {
                 .collect(),
             min_clearance_m: plan.min_clearance,
             error: None,
-            planned_for: None,
+            purpose,
         },
-        Err(e) => PlannedPath {
+        Err(e) => PlannedReference {
+            planned_from,
             error: Some(e.to_string()),
+            purpose,
             ..default()
         },
     }
 }
 
-fn draw_planned_path(mut gizmos: Gizmos, planned: Res<PlannedPath>) {
-    let world = |p: &Vector3<f64>| world_from_base([p.x, p.y, p.z]);
+fn draw_planned_reference(mut gizmos: Gizmos, planned: Res<PlannedReference>) {
+    let world = |p: &Vector3<f64>| frame::world_from_base([p.x, p.y, p.z]);
     if planned.points.len() >= 2 {
         gizmos.linestrip(planned.points.iter().map(world), palette::PLAN);
     }

@@ -1,42 +1,19 @@
 //! Resources shared between the plugins: the human's intent, the arm's end-effector
-//! state, the task scene and the controller mode. Each has one writer and any number of
-//! readers, so the plugins never reach into each other.
+//! state, the task scene, the controller mode and selection, the skill in use and its
+//! planned reference. Each has one writer and any number of readers, so the plugins never
+//! reach into each other.
 //!
-//! Frames: the app's world is Y-up with the table top at `y = 0`; the robot base frame
-//! (URDF, core, recordings) is Z-up. The map between them is written once, in
-//! [`super::robot::frame`]; the functions here are its array-typed face for plugins that
-//! work with recorded `[f64; 3]` values.
+//! Positions and forces here are in the app's world frame unless a field says otherwise;
+//! [`super::frame`] converts.
+
+use std::path::PathBuf;
+use std::sync::Arc;
 
 use bevy::prelude::*;
 use impedance_lfd_core::recording::TaskScene;
-use impedance_lfd_core::robot::control::ControllerKind;
+use impedance_lfd_core::robot::control::{ControllerKind, LEARNED_ORIENTATION_HOLD_NM_PER_RAD};
+use impedance_lfd_core::skill::{Skill, SkillError};
 use nalgebra::Vector3;
-
-use super::robot::frame;
-
-/// Where the robot base sits in the world (on the table top, m).
-pub const ROBOT_BASE_IN_WORLD: Vec3 = Vec3::new(0.0, 0.0, 0.0);
-
-/// Maps a point of the robot base frame (Z up, m) to the world (Y up): base x -> world x,
-/// base y -> world -z, base z -> world y.
-pub fn world_from_base(p: [f64; 3]) -> Vec3 {
-    frame::point_to_world(&Vector3::from(p))
-}
-
-/// The inverse of [`world_from_base`].
-pub fn base_from_world(p: Vec3) -> [f64; 3] {
-    frame::point_to_root(p).into()
-}
-
-/// Maps a free vector (a force, a velocity) from the world to the base frame.
-pub fn base_vector_from_world(v: Vec3) -> [f64; 3] {
-    frame::vector_to_root(v).into()
-}
-
-/// Maps a free vector from the base frame to the world.
-pub fn world_vector_from_base(v: [f64; 3]) -> Vec3 {
-    frame::vector_to_world(&Vector3::from(v))
-}
 
 /// Which of the two human channels an input drives (section 5 of the paper: one person
 /// guides the arm, another holds the object).
@@ -156,6 +133,117 @@ impl Default for ControlMode {
     }
 }
 
+/// The controller selection, switched live: change `kind` or `target_world` and the
+/// next physics step applies it. Written from [`ControlMode`] by the robot plugin (or
+/// directly by a test or bench); read by the planner and the robot.
+#[derive(Resource, Debug, Clone, Copy, PartialEq)]
+pub struct RobotControl {
+    pub kind: ControllerKind,
+    /// `fixed`: the equilibrium of the TCP (world, m); `None` keeps the pose at the
+    /// switch. `learned` / `learned-avoid`: the goal the plan goes to; `None` is the
+    /// scene's goal (or, in an empty scene, the TCP position at the switch).
+    pub target_world: Option<Vec3>,
+    /// `learned` / `learned-avoid`: the gripper's orientation hold, N m/rad (on by
+    /// default, [`LEARNED_ORIENTATION_HOLD_NM_PER_RAD`]; 0: none, the paper's position-only
+    /// control; see `CartesianGains::learned_orientation_nm_per_rad`).
+    pub orientation_hold_nm_per_rad: f64,
+}
+
+impl Default for RobotControl {
+    fn default() -> Self {
+        Self {
+            kind: ControllerKind::ZeroGravity,
+            target_world: None,
+            orientation_hold_nm_per_rad: LEARNED_ORIENTATION_HOLD_NM_PER_RAD,
+        }
+    }
+}
+
+/// The skill the learned modes run, where it came from, and why the last one failed to
+/// load. Without a skill the learned modes run the stand-ins (a straight line at
+/// 0.1 m/s, a constant 300 N/m). Written by the skill plugin.
+#[derive(Resource, Default)]
+pub struct ActiveSkill {
+    pub skill: Option<Arc<Skill>>,
+    pub source: Option<PathBuf>,
+    pub error: Option<Arc<SkillError>>,
+}
+
+impl ActiveSkill {
+    /// The skill's identity for plan keys: a hot-swapped skill is a new allocation while
+    /// the old one is still alive, so the address changes; 0 for the stand-ins.
+    pub fn identity(&self) -> usize {
+        self.skill.as_ref().map_or(0, |s| Arc::as_ptr(s) as usize)
+    }
+
+    /// What the learned modes' parts are, for readouts and run summaries.
+    pub fn description(&self) -> String {
+        match (&self.skill, &self.source) {
+            (Some(skill), source) => format!(
+                "skill {} ({} demonstrations, lead {:.1} cm from a {:.1} N push)",
+                source
+                    .as_deref()
+                    .map_or("(in memory)".into(), |p| p.display().to_string()),
+                skill.meta.recordings.len(),
+                skill.meta.lead_m * 100.0,
+                skill.meta.full_push_n
+            ),
+            (None, _) => "stand-in: straight-line reference to the goal, constant 300 N/m".into(),
+        }
+    }
+}
+
+/// What a learned controller's plan is made for: the selection, the scene's revision,
+/// the skill, and the arm's placements (a placement restarts the controller where the
+/// arm now is). A new key means the controller must be re-planned and rebuilt.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerPlanKey {
+    pub control: RobotControl,
+    pub scene_revision: u64,
+    pub skill: usize,
+    pub arm_placements: u64,
+}
+
+/// What a plan that only is drawn is made for (no learned controller runs, or the scene
+/// is being dragged): the scene's revision, the mode and the skill.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PreviewPlanKey {
+    pub scene_revision: u64,
+    pub kind: ControllerKind,
+    pub skill: usize,
+}
+
+/// What [`PlannedReference`] holds a plan for.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum PlanPurpose {
+    /// Nothing planned yet.
+    #[default]
+    None,
+    /// The learned controller's reference, from the tip where the arm was.
+    Controller(ControllerPlanKey),
+    /// A preview: the skill's plan from the scene's start (or, while a learned mode's
+    /// scene is dragged, from the tip), drawn but not run.
+    Preview(PreviewPlanKey),
+}
+
+/// The learned reference, planned once by the skill plugin in `SimSystems::Plan` (on a
+/// worker thread in the window, in the step headless) and consumed by both the robot's
+/// controller and the drawn path. Base frame, m.
+#[derive(Resource, Debug, Default, Clone)]
+pub struct PlannedReference {
+    /// The plan's points (empty without a skill or after a planning error).
+    pub points: Vec<Vector3<f64>>,
+    /// Where it was planned from.
+    pub planned_from: Vector3<f64>,
+    /// The tangent points of the obstacle wraps.
+    pub tangent_points: Vec<Vector3<f64>>,
+    /// Smallest clearance of the plan from an avoided obstacle's safety sphere, m.
+    pub min_clearance_m: Option<f64>,
+    /// Why the plan failed, if it did.
+    pub error: Option<String>,
+    pub purpose: PlanPurpose,
+}
+
 /// The arm's joint state after each physics step, written by the robot plugin (joint
 /// order of the URDF chain): positions rad, velocities rad/s, applied torques N m. Empty
 /// until the robot plugin fills it; recordings take their joint count from it.
@@ -223,6 +311,9 @@ pub(super) fn plugin(app: &mut App) {
         .init_resource::<EndEffectorState>()
         .init_resource::<SceneLayout>()
         .init_resource::<ControlMode>()
+        .init_resource::<RobotControl>()
+        .init_resource::<ActiveSkill>()
+        .init_resource::<PlannedReference>()
         .init_resource::<JointState>()
         .init_resource::<LimiterStatus>()
         .init_resource::<HumanEffort>()
@@ -233,20 +324,6 @@ pub(super) fn plugin(app: &mut App) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn frames_round_trip_and_base_z_is_world_up() {
-        let p = [0.4, -0.2, 0.7];
-        let w = world_from_base(p);
-        assert_eq!(w.y, 0.7);
-        let back = base_from_world(w);
-        for i in 0..3 {
-            assert!((back[i] - p[i]).abs() < 1e-6);
-        }
-        let v = [1.0, 2.0, 3.0];
-        let bv = base_vector_from_world(world_vector_from_base(v));
-        assert_eq!(bv, v);
-    }
 
     #[test]
     fn absurd_forces_are_clipped_and_counted() {

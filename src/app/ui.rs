@@ -4,6 +4,7 @@
 
 use std::collections::VecDeque;
 
+use bevy::ecs::system::SystemParam;
 use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
 use bevy_egui::input::EguiWantsInput;
@@ -12,16 +13,17 @@ use egui_plot::{Legend, Line, Plot};
 use impedance_lfd_core::robot::control::{ControllerKind, LEARNED_ORIENTATION_HOLD_NM_PER_RAD};
 use nalgebra::Matrix3;
 
-use super::human::{KeyboardHand, VirtualHuman, VirtualTeacher, toggle_virtual_companion};
-use super::recording::{Recorder, RecordingSystems, Replay, toggle_recording, toggle_replay};
-use super::robot::{RobotArm, RobotControl};
-use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
-use super::skill::{
-    ActiveSkill, PlannedPath, SkillTraining, TrainingProgress, start_training_on_recordings,
+use super::frame::world_vector_from_base;
+use super::human::{
+    KeyboardHand, Replay, VirtualHuman, VirtualTeacher, toggle_replay, toggle_virtual_companion,
 };
+use super::recording::{Recorder, RecordingSystems, toggle_recording};
+use super::robot::RobotArm;
+use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
+use super::skill::{SkillTraining, TrainingProgress, start_training_on_recordings};
 use super::state::{
-    ControlMode, EndEffectorState, HumanChannel, HumanEffort, HumanIntent, JointState,
-    LimiterStatus, SceneLayout, UiCapture, world_vector_from_base,
+    ActiveSkill, ControlMode, EndEffectorState, HumanChannel, HumanEffort, HumanIntent, JointState,
+    LimiterStatus, PlannedReference, RobotControl, SceneLayout, UiCapture,
 };
 use super::{FrameSystems, SimSystems};
 
@@ -209,25 +211,33 @@ fn vector_label(v: Vec3) -> String {
     )
 }
 
-#[allow(clippy::too_many_arguments)]
-fn panel(
-    mut contexts: EguiContexts,
-    (mut mode, mut control): (ResMut<ControlMode>, ResMut<RobotControl>),
-    mut intent: ResMut<HumanIntent>,
-    mut keyboard: ResMut<KeyboardHand>,
-    (mut human, mut teacher): (ResMut<VirtualHuman>, ResMut<VirtualTeacher>),
-    mut editor: ResMut<SceneEditor>,
-    mut layout: ResMut<SceneLayout>,
-    mut recorder: ResMut<Recorder>,
-    mut replay: ResMut<Replay>,
-    joints: Res<JointState>,
-    end_effector: Res<EndEffectorState>,
-    effort: Res<HumanEffort>,
-    limiter: Res<LimiterStatus>,
-    traces: Res<LiveTraces>,
-    (skill, mut training, planned): (Res<ActiveSkill>, ResMut<SkillTraining>, Res<PlannedPath>),
-    arm: Res<RobotArm>,
-) -> Result {
+/// What the panel shows and switches.
+#[derive(SystemParam)]
+struct PanelResources<'w> {
+    mode: ResMut<'w, ControlMode>,
+    control: ResMut<'w, RobotControl>,
+    intent: ResMut<'w, HumanIntent>,
+    keyboard: ResMut<'w, KeyboardHand>,
+    human: ResMut<'w, VirtualHuman>,
+    teacher: ResMut<'w, VirtualTeacher>,
+    editor: ResMut<'w, SceneEditor>,
+    layout: ResMut<'w, SceneLayout>,
+    recorder: ResMut<'w, Recorder>,
+    replay: ResMut<'w, Replay>,
+    joints: Res<'w, JointState>,
+    end_effector: Res<'w, EndEffectorState>,
+    effort: Res<'w, HumanEffort>,
+    limiter: Res<'w, LimiterStatus>,
+    traces: Res<'w, LiveTraces>,
+    skill: Res<'w, ActiveSkill>,
+    training: ResMut<'w, SkillTraining>,
+    planned: Res<'w, PlannedReference>,
+    arm: Res<'w, RobotArm>,
+}
+
+/// The tool panel: the controller and the skill, the readouts, the human inputs, the
+/// scene, the recording and the live plots.
+fn panel(mut contexts: EguiContexts, mut p: PanelResources) -> Result {
     let ctx = contexts.ctx_mut()?;
     let focused_before = ctx.memory(|m| m.focused());
     let screen = ctx.content_rect();
@@ -238,245 +248,272 @@ fn panel(
         .collapsible(true)
         .vscroll(true)
         .show(ctx, |ui| {
-            ui.heading("Controller");
-            egui::ComboBox::from_label("mode")
-                .selected_text(mode.0.name())
-                .show_ui(ui, |ui| {
-                    for kind in ControllerKind::ALL {
-                        ui.selectable_value(&mut mode.0, kind, kind.name());
-                    }
-                });
-            let mut upright = control.orientation_hold_nm_per_rad > 0.0;
-            if ui
-                .checkbox(&mut upright, "hold the gripper upright (learned modes)")
-                .on_hover_text(
-                    "Holds the start orientation without pushing the tip; off: position only, as in the paper (README, Co-manipulation)",
-                )
-                .changed()
-            {
-                control.orientation_hold_nm_per_rad = if upright {
-                    LEARNED_ORIENTATION_HOLD_NM_PER_RAD
-                } else {
-                    0.0
-                };
-            }
-
-            match (&skill.skill, &skill.source) {
-                (Some(s), Some(source)) => ui.label(format!(
-                    "skill: {} ({} demos, lead {:.1} cm from {:.1} N, limit {:.0} N)",
-                    source.file_name().map_or_else(
-                        || source.display().to_string(),
-                        |n| n.to_string_lossy().into_owned()
-                    ),
-                    s.meta.recordings.len(),
-                    s.meta.lead_m * 100.0,
-                    s.meta.full_push_n,
-                    s.meta.force_limit_n
-                )),
-                _ => ui.label("skill: stand-ins (no trained skill loaded)"),
-            };
-            let training_failed = progress_of(&training)
-                .and_then(|p| p.finished)
-                .and_then(Result::err);
-            show_problems(
-                ui,
-                [
-                    skill.error.as_ref().map(|e| format!("skill: {e}")),
-                    training_failed.map(|e| format!("training failed: {e}")),
-                    planned.error.as_ref().map(|e| format!("plan: {e}")),
-                    arm.last_stop
-                        .as_ref()
-                        .map(|e| format!("robot: {e} (Home resets the arm)")),
-                ],
-            );
-            if let Some(c) = planned.min_clearance_m {
-                ui.small(format!(
-                    "planned reference: {} points, clearance {:.3} m",
-                    planned.points.len(),
-                    c
-                ));
-            }
-            match progress_of(&training) {
-                Some(p) if p.finished.is_none() => {
-                    // The stages without steps: the loading before the motion model, the
-                    // gate fit and the encoder-decoder after it.
-                    let bar = match p.motion_fraction() {
-                        Some(fraction) => egui::ProgressBar::new(fraction).show_percentage(),
-                        None if p.stage == "motion" => egui::ProgressBar::new(1.0).animate(true),
-                        None => egui::ProgressBar::new(0.0).animate(true),
-                    };
-                    ui.add(bar.desired_width(PANEL_WIDTH - 24.0));
-                    ui.small(p.describe());
-                    // The bar moves while the thread trains: draw the next frame too.
-                    ui.ctx().request_repaint();
-                }
-                progress => {
-                    if ui.button("train on the recordings (T)").clicked() {
-                        start_training_on_recordings(&mut training, &recorder);
-                    }
-                    if let Some(Ok(dir)) = progress.and_then(|p| p.finished) {
-                        ui.small(format!("trained: {}", dir.display()));
-                    }
-                }
-            }
-
+            controller_section(ui, &mut p);
             ui.separator();
-            ui.heading("Readouts");
-            egui::Grid::new("readouts").num_columns(2).show(ui, |ui| {
-                ui.label("f_e");
-                ui.monospace(vector_label(end_effector.f_e));
-                ui.end_row();
-                ui.label("f_c");
-                ui.monospace(vector_label(end_effector.f_c));
-                ui.end_row();
-                ui.label("effort");
-                ui.monospace(format!(
-                    "{:.3} N s over {:.1} s",
-                    effort.effort_ns, effort.elapsed_s
-                ));
-                ui.end_row();
-                ui.label("limiter");
-                ui.monospace(format!(
-                    "{}, {} clips, peak {:.1} N m",
-                    if limiter.active { "LIMITING" } else { "ok" },
-                    limiter.clips,
-                    limiter.peak_torque_nm,
-                ));
-                ui.end_row();
-                let k = principal_stiffnesses(&end_effector.stiffness);
-                ui.label("stiffness");
-                ui.monospace(format!("{:.0} / {:.0} / {:.0} N/m", k[0], k[1], k[2]));
-                ui.end_row();
-            });
-            if !limiter.reason.is_empty() {
-                ui.small(format!("limited: {}", limiter.reason));
-            }
-
+            readouts_section(ui, &p);
             ui.separator();
-            ui.heading("Human");
-            ui.horizontal(|ui| {
-                ui.label("channel (Tab):");
-                for channel in [HumanChannel::Teacher, HumanChannel::Partner] {
-                    ui.radio_value(&mut intent.active_channel, channel, channel.name());
-                }
-            });
-            let (low, high) = KeyboardHand::RANGE_M_PER_S;
-            ui.add(
-                egui::Slider::new(&mut keyboard.speed_m_per_s, low..=high)
-                    .text("key hand speed m/s (+/-)"),
-            );
-            let mut scripted = human.active || teacher.0.active;
-            let companion = match intent.active_channel {
-                HumanChannel::Teacher => "virtual partner walks the scene (H)",
-                HumanChannel::Partner => "virtual teacher follows you (H)",
-            };
-            if ui.checkbox(&mut scripted, companion).changed() {
-                let channel = intent.active_channel;
-                toggle_virtual_companion(&mut human, &mut teacher, &layout.scene, channel);
-            }
-            ui.label(format!(
-                "source: {}   clipped: {} (max {:.0} N requested)",
-                intent.source.name(),
-                intent.clipped_count,
-                intent.max_requested_n
-            ));
-
+            human_section(ui, &mut p);
             ui.separator();
-            ui.heading("Scene");
-            ui.horizontal_wrapped(|ui| {
-                for tool in SceneTool::ALL {
-                    ui.radio_value(&mut editor.tool, tool, tool.name());
-                }
-            });
-            ui.add(
-                egui::Slider::new(&mut editor.placement_height_m, 0.05..=0.8)
-                    .text("placement height m"),
-            );
-            ui.add(
-                egui::Slider::new(&mut editor.obstacle_radius_m, 0.01..=0.2)
-                    .text("obstacle radius m"),
-            );
-            ui.horizontal(|ui| {
-                if ui.button("save (F5)").clicked() {
-                    save_scene_now(&mut editor, &layout);
-                }
-                if ui.button("load (F9)").clicked() {
-                    load_scene_now(&mut editor, &mut layout);
-                }
-                ui.label(format!(
-                    "{} obstacles, {} via points, rev {}",
-                    layout.scene.obstacles.len(),
-                    layout.scene.via_points_m.len(),
-                    layout.revision
-                ));
-            });
-            if !editor.status.is_empty() {
-                ui.small(editor.status.as_str());
-            }
-
+            scene_section(ui, &mut p);
             ui.separator();
-            ui.heading("Recording");
-            ui.horizontal(|ui| {
-                let label = if recorder.is_recording() {
-                    "stop (R)"
-                } else {
-                    "record (R)"
-                };
-                if ui.button(label).clicked() {
-                    toggle_recording(&mut recorder, &intent, &joints, &mode, &layout);
-                }
-                let label = if replay.playing {
-                    "stop replay (P)"
-                } else {
-                    "replay (P)"
-                };
-                if ui.button(label).clicked() {
-                    toggle_replay(&mut replay, &recorder);
-                }
-            });
-            match recorder.current_name() {
-                Some(name) => ui.label(format!(
-                    "recording {name}: {} samples at {:.0} Hz",
-                    recorder.samples(),
-                    recorder.rate_hz
-                )),
-                None => ui.label(match &recorder.last_saved {
-                    Some(path) => format!("saved {}", path.display()),
-                    None => format!("idle; files go to {}", recorder.dir.display()),
-                }),
-            };
-            show_problems(ui, [recorder.last_error.clone(), replay.last_error.clone()]);
-
-            let series = |f: &dyn Fn(&TraceSample) -> f64| -> Vec<[f64; 2]> {
-                traces.samples.iter().map(|s| [s.t_s, f(s)]).collect()
-            };
-            egui::CollapsingHeader::new("live plots (last 10 s)")
-                .default_open(true)
-                .show(ui, |ui| {
-                    ui.label("force (N)");
-                    live_plot("force plot", 70.0, 1.0)
-                        .legend(Legend::default())
-                        .show(ui, |plot| {
-                            plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
-                            plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
-                            plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
-                        });
-                    ui.label("principal stiffness (N/m)");
-                    live_plot("stiffness plot", 70.0, 10.0)
-                        .legend(Legend::default())
-                        .show(ui, |plot| {
-                            for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
-                                plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
-                            }
-                        });
-                    ui.label("effort (N s)");
-                    live_plot("effort plot", 60.0, 0.1).show(ui, |plot| {
-                        plot.line(Line::new("effort", series(&|s| s.effort_ns)));
-                    });
-                });
+            recording_section(ui, &mut p);
+            live_plots(ui, &p.traces);
         });
     keep_tab_for_the_channel(ctx, focused_before);
     Ok(())
+}
+
+/// The mode, the orientation hold, the skill, its problems and its training.
+fn controller_section(ui: &mut egui::Ui, p: &mut PanelResources) {
+    ui.heading("Controller");
+    egui::ComboBox::from_label("mode")
+        .selected_text(p.mode.0.name())
+        .show_ui(ui, |ui| {
+            for kind in ControllerKind::ALL {
+                ui.selectable_value(&mut p.mode.0, kind, kind.name());
+            }
+        });
+    let mut upright = p.control.orientation_hold_nm_per_rad > 0.0;
+    if ui
+        .checkbox(&mut upright, "hold the gripper upright (learned modes)")
+        .on_hover_text(
+            "Holds the start orientation without pushing the tip; off: position only, as in the paper (README, Co-manipulation)",
+        )
+        .changed()
+    {
+        p.control.orientation_hold_nm_per_rad = if upright {
+            LEARNED_ORIENTATION_HOLD_NM_PER_RAD
+        } else {
+            0.0
+        };
+    }
+
+    match (&p.skill.skill, &p.skill.source) {
+        (Some(s), Some(source)) => ui.label(format!(
+            "skill: {} ({} demos, lead {:.1} cm from {:.1} N, limit {:.0} N)",
+            source.file_name().map_or_else(
+                || source.display().to_string(),
+                |n| n.to_string_lossy().into_owned()
+            ),
+            s.meta.recordings.len(),
+            s.meta.lead_m * 100.0,
+            s.meta.full_push_n,
+            s.meta.force_limit_n
+        )),
+        _ => ui.label("skill: stand-ins (no trained skill loaded)"),
+    };
+    let training_failed = progress_of(&p.training)
+        .and_then(|p| p.finished)
+        .and_then(Result::err);
+    show_problems(
+        ui,
+        [
+            p.skill.error.as_ref().map(|e| format!("skill: {e}")),
+            training_failed.map(|e| format!("training failed: {e}")),
+            p.planned.error.as_ref().map(|e| format!("plan: {e}")),
+            p.arm
+                .last_stop
+                .as_ref()
+                .map(|e| format!("robot: {e} (Home resets the arm)")),
+        ],
+    );
+    if let Some(c) = p.planned.min_clearance_m {
+        ui.small(format!(
+            "planned reference: {} points, clearance {:.3} m",
+            p.planned.points.len(),
+            c
+        ));
+    }
+    match progress_of(&p.training) {
+        Some(p) if p.finished.is_none() => {
+            // The stages without steps: the loading before the motion model, the
+            // gate fit and the encoder-decoder after it.
+            let bar = match p.motion_fraction() {
+                Some(fraction) => egui::ProgressBar::new(fraction).show_percentage(),
+                None if p.stage == "motion" => egui::ProgressBar::new(1.0).animate(true),
+                None => egui::ProgressBar::new(0.0).animate(true),
+            };
+            ui.add(bar.desired_width(PANEL_WIDTH - 24.0));
+            ui.small(p.describe());
+            // The bar moves while the thread trains: draw the next frame too.
+            ui.ctx().request_repaint();
+        }
+        progress => {
+            if ui.button("train on the recordings (T)").clicked() {
+                start_training_on_recordings(&mut p.training, &p.recorder);
+            }
+            if let Some(Ok(dir)) = progress.and_then(|p| p.finished) {
+                ui.small(format!("trained: {}", dir.display()));
+            }
+        }
+    }
+}
+
+/// The forces, the effort, the limiter and the stiffness in use.
+fn readouts_section(ui: &mut egui::Ui, p: &PanelResources) {
+    ui.heading("Readouts");
+    egui::Grid::new("readouts").num_columns(2).show(ui, |ui| {
+        ui.label("f_e");
+        ui.monospace(vector_label(p.end_effector.f_e));
+        ui.end_row();
+        ui.label("f_c");
+        ui.monospace(vector_label(p.end_effector.f_c));
+        ui.end_row();
+        ui.label("effort");
+        ui.monospace(format!(
+            "{:.3} N s over {:.1} s",
+            p.effort.effort_ns, p.effort.elapsed_s
+        ));
+        ui.end_row();
+        ui.label("limiter");
+        ui.monospace(format!(
+            "{}, {} clips, peak {:.1} N m",
+            if p.limiter.active { "LIMITING" } else { "ok" },
+            p.limiter.clips,
+            p.limiter.peak_torque_nm,
+        ));
+        ui.end_row();
+        let k = principal_stiffnesses(&p.end_effector.stiffness);
+        ui.label("stiffness");
+        ui.monospace(format!("{:.0} / {:.0} / {:.0} N/m", k[0], k[1], k[2]));
+        ui.end_row();
+    });
+    if !p.limiter.reason.is_empty() {
+        ui.small(format!("limited: {}", p.limiter.reason));
+    }
+}
+
+/// The channel, the keyboard hand's speed and the virtual companion.
+fn human_section(ui: &mut egui::Ui, p: &mut PanelResources) {
+    ui.heading("Human");
+    ui.horizontal(|ui| {
+        ui.label("channel (Tab):");
+        for channel in [HumanChannel::Teacher, HumanChannel::Partner] {
+            ui.radio_value(&mut p.intent.active_channel, channel, channel.name());
+        }
+    });
+    let (low, high) = KeyboardHand::RANGE_M_PER_S;
+    ui.add(
+        egui::Slider::new(&mut p.keyboard.speed_m_per_s, low..=high)
+            .text("key hand speed m/s (+/-)"),
+    );
+    let mut scripted = p.human.active || p.teacher.0.active;
+    let companion = match p.intent.active_channel {
+        HumanChannel::Teacher => "virtual partner walks the scene (H)",
+        HumanChannel::Partner => "virtual teacher follows you (H)",
+    };
+    if ui.checkbox(&mut scripted, companion).changed() {
+        let channel = p.intent.active_channel;
+        toggle_virtual_companion(&mut p.human, &mut p.teacher, &p.layout.scene, channel);
+    }
+    ui.label(format!(
+        "source: {}   clipped: {} (max {:.0} N requested)",
+        p.intent.source.name(),
+        p.intent.clipped_count,
+        p.intent.max_requested_n
+    ));
+}
+
+/// The scene tools, the placement sizes, save and load.
+fn scene_section(ui: &mut egui::Ui, p: &mut PanelResources) {
+    ui.heading("Scene");
+    ui.horizontal_wrapped(|ui| {
+        for tool in SceneTool::ALL {
+            ui.radio_value(&mut p.editor.tool, tool, tool.name());
+        }
+    });
+    ui.add(
+        egui::Slider::new(&mut p.editor.placement_height_m, 0.05..=0.8).text("placement height m"),
+    );
+    ui.add(
+        egui::Slider::new(&mut p.editor.obstacle_radius_m, 0.01..=0.2).text("obstacle radius m"),
+    );
+    ui.horizontal(|ui| {
+        if ui.button("save (F5)").clicked() {
+            save_scene_now(&mut p.editor, &p.layout);
+        }
+        if ui.button("load (F9)").clicked() {
+            load_scene_now(&mut p.editor, &mut p.layout);
+        }
+        ui.label(format!(
+            "{} obstacles, {} via points, rev {}",
+            p.layout.scene.obstacles.len(),
+            p.layout.scene.via_points_m.len(),
+            p.layout.revision
+        ));
+    });
+    if !p.editor.status.is_empty() {
+        ui.small(p.editor.status.as_str());
+    }
+}
+
+/// Recording and replay.
+fn recording_section(ui: &mut egui::Ui, p: &mut PanelResources) {
+    ui.heading("Recording");
+    ui.horizontal(|ui| {
+        let label = if p.recorder.is_recording() {
+            "stop (R)"
+        } else {
+            "record (R)"
+        };
+        if ui.button(label).clicked() {
+            toggle_recording(&mut p.recorder, &p.intent, &p.joints, &p.mode, &p.layout);
+        }
+        let label = if p.replay.playing {
+            "stop replay (P)"
+        } else {
+            "replay (P)"
+        };
+        if ui.button(label).clicked() {
+            toggle_replay(&mut p.replay, &p.recorder);
+        }
+    });
+    match p.recorder.current_name() {
+        Some(name) => ui.label(format!(
+            "recording {name}: {} samples at {:.0} Hz",
+            p.recorder.samples(),
+            p.recorder.rate_hz
+        )),
+        None => ui.label(match &p.recorder.last_saved {
+            Some(path) => format!("saved {}", path.display()),
+            None => format!("idle; files go to {}", p.recorder.dir.display()),
+        }),
+    };
+    show_problems(
+        ui,
+        [p.recorder.last_error.clone(), p.replay.last_error.clone()],
+    );
+}
+
+/// The live plots of the last 10 s.
+fn live_plots(ui: &mut egui::Ui, traces: &LiveTraces) {
+    let series = |f: &dyn Fn(&TraceSample) -> f64| -> Vec<[f64; 2]> {
+        traces.samples.iter().map(|s| [s.t_s, f(s)]).collect()
+    };
+    egui::CollapsingHeader::new("live plots (last 10 s)")
+        .default_open(true)
+        .show(ui, |ui| {
+            ui.label("force (N)");
+            live_plot("force plot", 70.0, 1.0)
+                .legend(Legend::default())
+                .show(ui, |plot| {
+                    plot.line(Line::new("|f_e|", series(&|s| s.f_e_n)));
+                    plot.line(Line::new("|f_c|", series(&|s| s.f_c_n)));
+                    plot.line(Line::new("|f_teacher|", series(&|s| s.f_teacher_n)));
+                });
+            ui.label("principal stiffness (N/m)");
+            live_plot("stiffness plot", 70.0, 10.0)
+                .legend(Legend::default())
+                .show(ui, |plot| {
+                    for (i, name) in ["k1", "k2", "k3"].into_iter().enumerate() {
+                        plot.line(Line::new(name, series(&|s| s.stiffness_n_per_m[i])));
+                    }
+                });
+            ui.label("effort (N s)");
+            live_plot("effort plot", 60.0, 0.1).show(ui, |plot| {
+                plot.line(Line::new("effort", series(&|s| s.effort_ns)));
+            });
+        });
 }
 
 /// Tab is the channel key (`human.rs`), but with no widget focused egui gives the panel's

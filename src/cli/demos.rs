@@ -19,11 +19,12 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use impedance_lfd::app::frame::world_from_base;
 use impedance_lfd::app::human::{
     PathBlend, TimedWaypoint, VirtualHuman, following_teacher, minimum_jerk,
 };
 use impedance_lfd::app::scene_edit::transport_scene;
-use impedance_lfd::app::state::{HumanChannel, world_from_base};
+use impedance_lfd::app::state::HumanChannel;
 use impedance_lfd::core_lib::recording::TaskScene;
 use impedance_lfd::core_lib::robot::ControllerKind;
 

@@ -7,15 +7,16 @@ use std::time::Instant;
 
 use anyhow::Context;
 use bevy::prelude::*;
+use impedance_lfd::app::frame::base_from_world;
 use impedance_lfd::app::human::{VirtualHuman, VirtualTeacher};
 use impedance_lfd::app::physics::PHYSICS_HZ;
 use impedance_lfd::app::recording::Recorder;
-use impedance_lfd::app::robot::{LearnedPartsFactory, RobotArm, RobotControl, RobotSystems};
+use impedance_lfd::app::robot::RobotArm;
 use impedance_lfd::app::scene_edit::transport_scene;
-use impedance_lfd::app::skill::{ActiveSkill, SkillSource, default_skill_dir};
+use impedance_lfd::app::skill::{SkillSource, default_skill_dir};
 use impedance_lfd::app::state::{
-    ControlMode, EndEffectorState, HumanChannel, HumanEffort, JointState, LimiterStatus,
-    SceneLayout, base_from_world,
+    ActiveSkill, ControlMode, EndEffectorState, HumanChannel, HumanEffort, JointState,
+    LimiterStatus, RobotControl, SceneLayout,
 };
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
 use impedance_lfd::core_lib::comanipulation_figure::write_comanipulation_figure;
@@ -463,12 +464,7 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
             min_safety_clearance_m: f64::INFINITY,
             ..RunTracker::default()
         })
-        .add_systems(
-            FixedUpdate,
-            track_run
-                .in_set(SimSystems::Record)
-                .after(RobotSystems::Publish),
-        );
+        .add_systems(FixedUpdate, track_run.in_set(SimSystems::Record));
     let world = app.world_mut();
     {
         let mut layout = world.resource_mut::<SceneLayout>();
@@ -558,7 +554,7 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
         simulated_s: updates as f64 * STEPS_PER_UPDATE as f64 / PHYSICS_HZ,
         recording,
         learned_parts: if run.kind.is_learned() {
-            world.resource::<LearnedPartsFactory>().description.clone()
+            world.resource::<ActiveSkill>().description()
         } else {
             "-".into()
         },

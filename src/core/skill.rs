@@ -42,7 +42,6 @@
 //!   side (measured on the shipped skill); the task-space construction does not.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use nalgebra::{DVector, Matrix3, Rotation3, Vector3};
@@ -1341,12 +1340,27 @@ impl Skill {
         )
     }
 
-    /// The controller's learning parts for a scene: a [`PlannedReference`] (re-planned
-    /// from wherever the arm is when the controller starts) and the encoder-decoder.
-    pub fn parts(
-        self: &Arc<Self>,
+    /// The plan from `start` through `scene` (its via points and goal; its obstacles'
+    /// safety spheres when `avoid`) as the points a [`PlanFollower`] follows (base frame,
+    /// m).
+    pub fn plan_points_from(
+        &self,
         scene: &TaskScene,
+        start: Vector3<f64>,
         avoid: bool,
+    ) -> Result<Vec<Vector3<f64>>, SkillError> {
+        let request = PlanRequest::from_scene(scene, start, avoid);
+        self.plan(&request).map(|plan| plan_points(&plan))
+    }
+
+    /// The controller's learning parts: a [`PlanFollower`] on `plan` (planned from
+    /// `planned_from`, see [`Self::plan_points_from`]) and the bounded, smoothed
+    /// encoder-decoder. Planning is the caller's: the app plans once, in its planning
+    /// step, for both the controller and the drawn path.
+    pub fn parts(
+        &self,
+        plan: &[Vector3<f64>],
+        planned_from: Vector3<f64>,
     ) -> Result<LearnedParts, SkillError> {
         let v = |a: [f64; 3]| Vector3::from(a);
         let policy = BoundedPolicy {
@@ -1361,7 +1375,7 @@ impl Skill {
         let policy =
             SmoothedPolicy::new(policy, FRANKA_STIFFNESS_FILTER_PER_MS, self.stiffness.zeta);
         Ok(LearnedParts {
-            reference: Box::new(PlannedReference::new(self.clone(), scene.clone(), avoid)),
+            reference: Box::new(PlanFollower::new(plan, planned_from, self.meta.gate())),
             policy: Box::new(policy),
             modulation: None,
             max_force_n: Some(self.meta.force_limit_n),
@@ -1369,32 +1383,34 @@ impl Skill {
     }
 }
 
-/// The learned reference: on reset, the skill's plan from the end effector through the
-/// scene; each tick, the plan at the arm's phase plus the lead its partner's push opens
-/// ([`PhaseReference`], the module docs of [`crate::phase_reference`]). Allocation-free
+/// The learned reference on a given plan: each tick, the plan at the arm's phase plus
+/// the lead its partner's push opens ([`PhaseReference`], the module docs of
+/// [`crate::phase_reference`]). A reset where the plan was planned from starts at phase 0;
+/// a reset anywhere else (the arm was put elsewhere before a new plan came) follows a
+/// path that joins the plan from there, so the reference never jumps. Allocation-free
 /// between resets.
-pub struct PlannedReference {
-    skill: Arc<Skill>,
-    scene: TaskScene,
-    avoid: bool,
+pub struct PlanFollower {
+    plan: Vec<Vector3<f64>>,
+    planned_from: Vector3<f64>,
     phase: PhaseReference,
-    /// The last planning error, if the plan failed (the reference then holds still).
-    pub last_error: Option<String>,
 }
 
-impl PlannedReference {
-    pub fn new(skill: Arc<Skill>, scene: TaskScene, avoid: bool) -> Self {
-        let gate = skill.meta.gate();
+impl PlanFollower {
+    /// Follows `plan` (base frame, m), planned from `planned_from`, with `gate`.
+    pub fn new(plan: &[Vector3<f64>], planned_from: Vector3<f64>, gate: PhaseGate) -> Self {
+        let plan = if plan.is_empty() {
+            vec![planned_from]
+        } else {
+            plan.to_vec()
+        };
         Self {
-            skill,
-            scene,
-            avoid,
-            phase: PhaseReference::new(&[], gate),
-            last_error: None,
+            phase: PhaseReference::new(&plan, gate),
+            plan,
+            planned_from,
         }
     }
 
-    /// The planned points (base frame, m, every [`crate::phase_reference::ARC_STEP_M`]
+    /// The followed points (base frame, m, every [`crate::phase_reference::ARC_STEP_M`]
     /// of its length).
     pub fn points(&self) -> &[Vector3<f64>] {
         self.phase.points()
@@ -1406,20 +1422,16 @@ impl PlannedReference {
     }
 }
 
-impl ReferenceSource for PlannedReference {
+impl ReferenceSource for PlanFollower {
     fn reset(&mut self, x0: &Vector3<f64>) {
-        let request = PlanRequest::from_scene(&self.scene, *x0, self.avoid);
-        let points = match self.skill.plan(&request) {
-            Ok(plan) => {
-                self.last_error = None;
-                plan_points(&plan)
-            }
-            Err(e) => {
-                self.last_error = Some(e.to_string());
-                vec![*x0]
-            }
-        };
-        self.phase.restart(Some(&points));
+        if *x0 == self.planned_from {
+            self.phase.restart(None);
+        } else {
+            let mut joined = Vec::with_capacity(self.plan.len() + 1);
+            joined.push(*x0);
+            joined.extend_from_slice(&self.plan);
+            self.phase.restart(Some(&joined));
+        }
     }
 
     fn next_reference(
@@ -1605,16 +1617,16 @@ mod tests {
         let (mut skill, _) = trained();
         skill.meta.lead_m = 0.04;
         skill.meta.full_push_n = 2.0;
-        let skill = Arc::new(skill);
+
         let scene = TaskScene {
             start_m: [0.45, -0.3, 0.2],
             goal_m: [0.45, 0.3, 0.2],
             ..TaskScene::default()
         };
-        let mut reference = PlannedReference::new(skill.clone(), scene, false);
         let x0 = Vector3::new(0.45, -0.3, 0.2);
+        let plan = skill.plan_points_from(&scene, x0, false).unwrap();
+        let mut reference = PlanFollower::new(&plan, x0, skill.meta.gate());
         reference.reset(&x0);
-        assert!(reference.last_error.is_none());
         let points = reference.points().to_vec();
         let none = Vector3::zeros();
         for _ in 0..1000 {

@@ -325,6 +325,20 @@ impl ArmSim {
         f_ext_n: &Vector3<f64>,
         wrenches: &[ExternalWrench],
     ) -> Result<Option<super::safety::SafetyError>, DynamicsError> {
+        let stop = self.tick_controller(controller, f_ext_n);
+        self.advance_commanded(controller.torque(), f_ext_n, wrenches)
+            .map(|()| stop)
+    }
+
+    /// The control half of [`Self::step_controlled`]: the limited controller's torque for
+    /// the current state and the measured tip force (read it from
+    /// [`SafeController::torque`](super::safety::SafeController::torque)); a safety stop
+    /// is returned after the brake torque is set.
+    pub fn tick_controller(
+        &self,
+        controller: &mut super::safety::SafeController,
+        f_ext_n: &Vector3<f64>,
+    ) -> Option<super::safety::SafetyError> {
         let input = super::control::ControlInput {
             time_s: self.state.time_s,
             dt_s: self.dt_s,
@@ -332,12 +346,22 @@ impl ArmSim {
             qd: &self.state.qd,
             f_ext_n: *f_ext_n,
         };
-        let stop = controller.tick(&self.chain, &input).err();
+        controller.tick(&self.chain, &input).err()
+    }
+
+    /// The integration half of [`Self::step_controlled`]: the arm advances one step under
+    /// the joint torques `tau`, the tip force `f_ext_n` (at the tip) and `wrenches`.
+    pub fn advance_commanded(
+        &mut self,
+        tau: &[f64],
+        f_ext_n: &Vector3<f64>,
+        wrenches: &[ExternalWrench],
+    ) -> Result<(), DynamicsError> {
         let mut cmd = std::mem::take(&mut self.cmd);
-        cmd.copy_from_slice(controller.torque());
+        cmd.copy_from_slice(tau);
         let tip_force = (f_ext_n.norm_squared() > 0.0).then_some(f_ext_n);
         let result = self.step_inner(&cmd, wrenches, tip_force);
         self.cmd = cmd;
-        result.map(|()| stop)
+        result
     }
 }

@@ -259,10 +259,11 @@ fn mutated_skill_files_give_skills_or_errors() {
         write_temp(&dir, "skill.json", b);
         let skill = std::sync::Arc::new(Skill::load(&dir).map_err(|e| e.to_string())?);
         // What the control loop gets from it must not panic either.
-        let mut parts = skill
-            .parts(&skill.meta.scene, true)
-            .map_err(|e| e.to_string())?;
         let x = Vector3::from(skill.meta.scene.start_m);
+        let plan = skill
+            .plan_points_from(&skill.meta.scene, x, true)
+            .map_err(|e| e.to_string())?;
+        let mut parts = skill.parts(&plan, x).map_err(|e| e.to_string())?;
         for v in [0.0, 1e3, -1e3, f64::NAN] {
             let k = parts
                 .policy

@@ -1,9 +1,10 @@
-//! The human force sources: keyboard, mouse drag and a scripted virtual human. Each one
-//! writes [`HumanIntent`] and nothing else, so the robot plugin never knows which source
-//! pushed (the replayed recording, in `recording.rs`, writes it the same way).
+//! The human force sources: keyboard, mouse drag, a scripted virtual human and the replay
+//! of a recording ([`replay`]). Each one writes [`HumanIntent`] and nothing else, so the
+//! robot plugin never knows which source pushed.
 //!
 //! Per physics step, in [`SimSystems::ReadInput`]: [`HumanInputSystems::Reset`] zeroes
-//! the intent, [`HumanInputSystems::Sources`] add their forces to the channel they drive,
+//! the intent, [`HumanInputSystems::Sources`] add their forces to the channel they drive (in a fixed
+//! order: keyboard, mouse, virtual human, replay),
 //! [`HumanInputSystems::Clip`] clips each channel to [`HumanIntent::MAX_FORCE_N`] and
 //! counts the clips. Per frame: the pointer ray, the channel toggle (Tab), the keyboard
 //! hand's speed (`+`/`-`), grabbing with the left mouse button, and the force arrows.
@@ -18,11 +19,17 @@ use bevy::window::PrimaryWindow;
 use impedance_lfd_core::phase_reference::{PhaseGate, PhaseReference};
 use impedance_lfd_core::recording::TaskScene;
 
-use super::state::{
-    EndEffectorState, ForceSource, HumanChannel, HumanIntent, PointerRay, SceneLayout, UiCapture,
+use super::frame::{
     base_from_world, base_vector_from_world, world_from_base, world_vector_from_base,
 };
+use super::state::{
+    EndEffectorState, ForceSource, HumanChannel, HumanIntent, PointerRay, SceneLayout, UiCapture,
+};
 use super::{FrameSystems, SimSystems};
+
+pub mod replay;
+
+pub use replay::{Replay, ReplayFrame, replay_frame, toggle_replay};
 
 /// The order of the human inputs inside [`SimSystems::ReadInput`].
 #[derive(SystemSet, Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -573,6 +580,7 @@ impl HumanChannel {
 
 pub(super) fn plugin(app: &mut App) {
     app.init_resource::<KeyboardHand>()
+        .init_resource::<replay::Replay>()
         .init_resource::<MouseSpring>()
         .init_resource::<MouseDrag>()
         .init_resource::<VirtualHuman>()
@@ -591,7 +599,12 @@ pub(super) fn plugin(app: &mut App) {
             FixedUpdate,
             (
                 reset_intent.in_set(HumanInputSystems::Reset),
-                (keyboard_hand_force, mouse_spring_force, virtual_human_force)
+                (
+                    keyboard_hand_force,
+                    mouse_spring_force,
+                    virtual_human_force,
+                    replay::replay_force,
+                )
                     .chain()
                     .in_set(HumanInputSystems::Sources),
                 clip_intent.in_set(HumanInputSystems::Clip),
@@ -604,13 +617,14 @@ pub(super) fn plugin(app: &mut App) {
                 // Tab before H: both in one frame start the companion of the new channel.
                 (toggle_channel, adjust_keyboard_speed, toggle_virtual_human).chain(),
                 grab_with_mouse,
+                replay::replay_key,
             )
                 .chain()
                 .in_set(FrameSystems::Input),
         )
         .add_systems(
             Update,
-            draw_human_forces
+            (draw_human_forces, replay::draw_replay)
                 .in_set(FrameSystems::Ui)
                 .run_if(resource_exists::<GizmoConfigStore>),
         );
@@ -889,6 +903,10 @@ fn adjust_keyboard_speed(
 /// on the horizontal plane through the grabbed point (along the table, the transport's
 /// plane), or with Shift held at the press on the camera-facing plane (to lift or lower);
 /// release lets go.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "a Bevy system's parameters are the resources it reads"
+)]
 pub(crate) fn grab_with_mouse(
     buttons: Res<ButtonInput<MouseButton>>,
     keys: Res<ButtonInput<KeyCode>>,
