@@ -9,7 +9,7 @@
 //! [`FrameSystems::Input`] -> [`FrameSystems::Camera`] -> [`FrameSystems::Ui`].
 //!
 //! The modules are layered, and a module only names those below it: [`frame`] (the frame
-//! conversions), then [`physics`] and [`scene`], then [`state`] (the resources the
+//! conversions) and [`palette`] (the colours), then [`physics`] and [`scene`], then [`state`] (the resources the
 //! plugins share), then the plugins that write it ([`human`], [`recording`], [`robot`],
 //! [`scene_edit`], [`skill`]), then those that only show and switch ([`ui`],
 //! [`session_keys`], [`screenshot`], [`camera`]). `tests/app.rs` checks that no two app
@@ -18,6 +18,7 @@
 pub mod camera;
 pub mod frame;
 pub mod human;
+pub mod palette;
 pub mod physics;
 pub mod recording;
 pub mod robot;

@@ -6,12 +6,7 @@ use bevy_rapier3d::prelude::*;
 
 use super::SimSystems;
 
-/// The physics and control rate, Hz.
-pub const PHYSICS_HZ: f64 = 1000.0;
-/// One physics step, s.
-pub const PHYSICS_DT: f32 = (1.0 / PHYSICS_HZ) as f32;
-/// Gravity, m/s^2, along Bevy's -Y (world Y is up).
-pub const GRAVITY: f32 = 9.81;
+pub use super::state::{GRAVITY, PHYSICS_DT, PHYSICS_HZ, RapierWork};
 
 pub(super) fn plugin(app: &mut App) {
     app.insert_resource(Time::<Fixed>::from_hz(PHYSICS_HZ))
@@ -41,22 +36,6 @@ pub(super) fn plugin(app: &mut App) {
             )
                 .in_set(SimSystems::Physics),
         );
-}
-
-/// Whether rapier runs in this physics step, and whether its solver steps.
-///
-/// rapier's solver only matters for dynamic bodies: the arm is integrated by the core,
-/// and its contacts with fixed bodies are computed by the robot plugin from the shapes,
-/// so nothing reads rapier's state unless a dynamic body exists (a box to push, the
-/// falling ball of the tests). Without one, rapier's ~18 systems run once per frame
-/// (keeping its bodies and colliders at most a frame behind, so that a dynamic body
-/// spawned later starts from current poses) instead of at 1 kHz.
-#[derive(Resource, Debug, Default)]
-pub struct RapierWork {
-    /// A dynamic body exists: rapier syncs, solves and writes back every step.
-    pub solving: bool,
-    /// No step of this frame has synced rapier yet.
-    pub sync_due: bool,
 }
 
 fn rapier_has_work(work: Res<RapierWork>) -> bool {

@@ -17,7 +17,7 @@ use impedance_lfd_core::recording::{
 };
 
 use super::frame::{base_from_world, base_vector_from_world};
-use super::physics::PHYSICS_HZ;
+use super::state::PHYSICS_HZ;
 use super::state::{
     ControlMode, EndEffectorState, ForceSource, HumanEffort, HumanIntent, JointState, SceneLayout,
     UiCapture,

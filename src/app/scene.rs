@@ -3,6 +3,8 @@
 //! runs headless.
 
 use bevy::prelude::*;
+
+use super::palette;
 use bevy_rapier3d::prelude::*;
 
 /// Height of the table top above the floor, m. The world origin is on the table top,
@@ -23,15 +25,6 @@ pub struct Floor;
 
 pub(super) fn plugin(app: &mut App) {
     app.add_systems(Startup, spawn_scene);
-}
-
-/// Colours of the scene, also used by the screenshot test to recognise it.
-pub mod palette {
-    use bevy::prelude::*;
-    pub const TABLE: Color = Color::srgb(0.55, 0.38, 0.22);
-    pub const FLOOR: Color = Color::srgb(0.35, 0.37, 0.40);
-    pub const ARM: Color = Color::srgb(0.92, 0.92, 0.94);
-    pub const ARM_JOINT: Color = Color::srgb(0.15, 0.15, 0.17);
 }
 
 fn spawn_scene(

@@ -13,6 +13,8 @@ use std::path::{Path, PathBuf};
 
 use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
+
+use super::palette;
 use bevy_rapier3d::prelude::{Collider, RigidBody};
 pub use impedance_lfd_core::recording::transport_scene;
 use impedance_lfd_core::recording::{SceneObstacle, TaskScene};
@@ -438,19 +440,6 @@ pub fn load_scene_now(editor: &mut SceneEditor, layout: &mut SceneLayout) {
         }
         Err(e) => format!("cannot load: {e}"),
     };
-}
-
-/// Colours of the scene items.
-pub mod palette {
-    use bevy::prelude::*;
-    pub const START: Color = Color::srgb(0.1, 0.7, 0.2);
-    pub const GOAL: Color = Color::srgb(0.85, 0.15, 0.15);
-    pub const VIA: Color = Color::srgb(0.1, 0.5, 0.9);
-    pub const OBSTACLE: Color = Color::srgb(0.55, 0.2, 0.65);
-    pub const SAFETY: Color = Color::srgba(0.85, 0.35, 0.9, 0.6);
-    pub const HOVER: Color = Color::srgb(1.0, 0.9, 0.1);
-    /// The learned reference and its tangent points.
-    pub const PLAN: Color = Color::srgb(0.0, 0.8, 0.8);
 }
 
 fn draw_scene(mut gizmos: Gizmos, layout: Res<SceneLayout>, editor: Res<SceneEditor>) {

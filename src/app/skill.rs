@@ -17,9 +17,9 @@ use crate::core_lib::robot::ControllerKind;
 use crate::core_lib::skill::{PlanRequest, Skill, SkillOptions, plan_points, train_skill};
 
 use super::frame;
+use super::palette;
 use super::recording::Recorder;
 use super::robot::RobotArm;
-use super::scene_edit::palette;
 use super::state::{
     ActiveSkill, ControllerPlanKey, PlanPurpose, PlannedReference, PreviewPlanKey, RobotControl,
     SceneLayout, UiCapture,

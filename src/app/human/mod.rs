@@ -14,6 +14,8 @@
 
 use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
+
+use super::palette;
 use bevy::window::PrimaryWindow;
 
 use impedance_lfd_core::phase_reference::{PhaseGate, PhaseReference};
@@ -954,16 +956,6 @@ pub(crate) fn grab_with_mouse(
 
 /// Arrow length per newton of force, m/N.
 pub const ARROW_M_PER_N: f32 = 0.01;
-
-/// Colours of the force arrows.
-pub mod palette {
-    use bevy::prelude::*;
-    pub const TEACHER: Color = Color::srgb(0.1, 0.75, 0.25);
-    pub const PARTNER: Color = Color::srgb(0.95, 0.55, 0.1);
-    pub const CLIPPED: Color = Color::srgb(0.9, 0.1, 0.1);
-    pub const DRAG: Color = Color::srgb(0.2, 0.4, 0.95);
-    pub const SCRIPT_PATH: Color = Color::srgb(0.6, 0.3, 0.8);
-}
 
 fn draw_human_forces(
     mut gizmos: Gizmos,

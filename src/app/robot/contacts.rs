@@ -15,7 +15,7 @@ use nalgebra::Vector3;
 
 use super::{ArmCollider, RobotArm};
 use crate::app::frame;
-use crate::app::physics::{PHYSICS_HZ, RapierWork};
+use crate::app::state::{PHYSICS_HZ, RapierWork};
 use crate::core_lib::robot::ExternalWrench;
 
 /// The arm's colliders: entity, body, pose in the body, shape.

@@ -54,7 +54,7 @@ use crate::core_lib::robot::{
 };
 
 use super::frame;
-use super::physics::PHYSICS_HZ;
+use super::state::PHYSICS_HZ;
 use super::state::{ControllerPlanKey, RobotControl};
 use super::{FrameSystems, SimSystems};
 

@@ -11,7 +11,7 @@ use nalgebra::{Isometry3, Vector3};
 
 use super::{ArmCollider, ArmLink, CARRIED_SIZE_M, CarriedObject, RobotArm};
 use crate::app::frame;
-use crate::app::scene::palette;
+use crate::app::palette;
 use crate::core_lib::robot::Shape;
 use crate::core_lib::robot::model::LinkGeometry;
 

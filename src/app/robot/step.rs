@@ -11,7 +11,7 @@ use crate::core_lib::robot::{
 
 use super::{ArmError, ArmLink, RobotArm};
 use crate::app::frame;
-use crate::app::physics::RapierWork;
+use crate::app::state::RapierWork;
 use crate::app::state::{
     ActiveSkill, ControlMode, ControllerPlanKey, HumanIntent, PlanPurpose, PlannedReference,
     RobotControl, SceneLayout,
