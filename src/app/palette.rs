@@ -1,6 +1,5 @@
-//! The app's colours, in one place (the GUI test recognises the scene by them): the scene,
-//! the scene editor's markers, the human's
-//! force arrows and the planned reference.
+//! The app's colours, in one place: the scene and the arm, the scene editor's markers and
+//! the planned reference, the human's force arrows.
 
 use bevy::prelude::*;
 
