@@ -417,6 +417,15 @@ fn the_fixed_schedule_orders_every_conflicting_pair_of_our_systems() {
     use impedance_lfd::app::state::ControlMode;
     use impedance_lfd::core_lib::robot::ControllerKind;
 
+    #[derive(Resource, Default)]
+    struct Probe(u32);
+    fn probe_one(mut probe: ResMut<Probe>) {
+        probe.0 += 1;
+    }
+    fn probe_two(mut probe: ResMut<Probe>) {
+        probe.0 *= 2;
+    }
+
     let mut app = headless_app(2);
     app.edit_schedule(FixedUpdate, |schedule| {
         schedule.set_build_settings(ScheduleBuildSettings {
@@ -424,6 +433,11 @@ fn the_fixed_schedule_orders_every_conflicting_pair_of_our_systems() {
             ..default()
         });
     });
+    // Two unordered writers of one resource: the check must see them (it is not vacuous).
+    app.init_resource::<Probe>().add_systems(
+        FixedUpdate,
+        (probe_one, probe_two).in_set(impedance_lfd::app::SimSystems::Record),
+    );
     prime_headless(&mut app);
     app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
     app.update();
@@ -432,19 +446,45 @@ fn the_fixed_schedule_orders_every_conflicting_pair_of_our_systems() {
         .resource::<Schedules>()
         .get(FixedUpdate)
         .expect("the fixed schedule");
-    let ours = |name: &str| name.contains("impedance_lfd");
-    let ambiguous: Vec<String> = schedule
+    // After the build the systems live in the executable schedule, not the graph.
+    let names: std::collections::HashMap<_, String> = schedule
+        .systems()
+        .expect("the schedule ran")
+        .map(|(key, system)| (key, system.name().to_string()))
+        .collect();
+    let conflicts: Vec<(String, String)> = schedule
         .graph()
         .conflicting_systems()
-        .to_string(schedule.graph(), world.components())
-        .filter(|(a, b, _)| ours(a) || ours(b))
-        .map(|(a, b, on)| format!("{a} and {b} on {on:?}"))
+        .iter()
+        .map(|(a, b, on)| {
+            let component = |id: &bevy::ecs::component::ComponentId| {
+                world.components().get_name(*id).map(|n| n.to_string())
+            };
+            let on: Vec<_> = on.iter().filter_map(component).collect();
+            let (a, b) = (&names[a], &names[b]);
+            (format!("{a} and {b} on {on:?}"), format!("{a} {b}"))
+        })
+        .collect();
+    assert!(
+        conflicts
+            .iter()
+            .any(|(_, names)| names.contains("probe_one") && names.contains("probe_two")),
+        "the check sees the probe's pair: {conflicts:?}"
+    );
+    let ambiguous: Vec<&String> = conflicts
+        .iter()
+        .filter(|(_, names)| names.contains("impedance_lfd"))
+        .map(|(pair, _)| pair)
         .collect();
     assert!(
         ambiguous.is_empty(),
         "{} ambiguous pairs:\n{}",
         ambiguous.len(),
-        ambiguous.join("\n")
+        ambiguous
+            .iter()
+            .map(|p| p.as_str())
+            .collect::<Vec<_>>()
+            .join("\n")
     );
 }
 

@@ -809,9 +809,22 @@ fn learned_avoid_app(plan_in_background: bool) -> App {
     let mut app = headless_app(10);
     app.insert_resource(PlanInBackground(plan_in_background));
     prime_headless(&mut app);
+    arm_at_the_scenes_start(&mut app);
     app.world_mut().resource_mut::<ControlMode>().0 = ControllerKind::LearnedAvoid;
     app.update();
     app
+}
+
+/// The arm at rest with its tip at the scene's start, as the window starts it: a learned
+/// mode's plan (drawn and run) starts where the arm is.
+fn arm_at_the_scenes_start(app: &mut App) {
+    use impedance_lfd::app::robot::{RobotArm, place_arm_at_start};
+    let scene = app.world().resource::<SceneLayout>().scene.clone();
+    let world = app.world_mut();
+    assert!(place_arm_at_start(
+        &mut world.resource_mut::<RobotArm>(),
+        &scene
+    ));
 }
 
 /// The mean base-frame y of the drawn plan's wrap points: where the wrap is centred
@@ -1054,6 +1067,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
 
     let mut app = headless_app(10);
     prime_headless(&mut app);
+    arm_at_the_scenes_start(&mut app);
     assert!(
         app.world().resource::<ActiveSkill>().skill.is_some(),
         "the shipped skill loads: {:?}",
