@@ -125,7 +125,8 @@ impl Default for MouseSpring {
     }
 }
 
-/// The critically damped spring of a mouse perturbation (MuJoCo's, FACTS.md):
+/// The critically damped spring of a mouse perturbation (MuJoCo's,
+/// docs/method.md#mouse-perturbation):
 /// `F = k (target - p) - 2 sqrt(k m) v`, for stiffness `k` (N/m), effective mass `m`
 /// (kg), grabbed point `p` moving at `v`. The damping `2 sqrt(k m)` gives damping ratio 1
 /// for the mass on the spring.

@@ -4,7 +4,8 @@
 //! kinematic bodies so they touch the table, the carried object's obstacles and anything
 //! else with a collider.
 //!
-//! Coupling with rapier (our choice, see the second option): the core integrates
+//! Coupling with rapier (our choice; a rapier multibody takes no joint torques,
+//! docs/method.md#rapier-joint-torques): the core integrates
 //! the arm (RNEA/CRBA, RK4 at 1 kHz); rapier only detects contacts of the arm's link
 //! colliders. After each physics step [`read_arm_contacts`] turns every contact point
 //! into an external wrench on the touching link for the next step:

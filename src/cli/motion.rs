@@ -466,7 +466,7 @@ fn train_shape(
 }
 
 /// `lasa bench --method kmp`: KMP fitted to the shape's demonstrations (GMR reference,
-/// METHOD.md section 7 settings), scored like the flows; the fit time counts as training.
+/// docs/method.md#kmp-baseline settings), scored like the flows; the fit time counts as training.
 fn kmp_scores(shape: &LasaShape) -> anyhow::Result<(ShapeScores, f64)> {
     let started = Instant::now();
     let model = DemoKmp::fit_lasa(shape, &KmpDemoOptions::default())

@@ -3,7 +3,7 @@
 //!
 //! Trajectories are row-major flat slices `len x dim` in data units (mm for LASA), so the
 //! same code scores 2-D LASA reproductions, 3-D robot paths and KMP outputs. Definitions
-//! (METHOD.md section 7 notes that papers differ; these are the ones used here):
+//! (docs/method.md#metrics notes that papers differ; these are the ones used here):
 //!
 //! | metric | definition | unit |
 //! |---|---|---|

@@ -1,4 +1,4 @@
-//! A co-manipulation skill learned from recorded demonstrations (METHOD.md section 6):
+//! A co-manipulation skill learned from recorded demonstrations (docs/method.md#co-manipulation):
 //! the 3-D motion model (modified SDS-EF) and the encoder-decoder stiffness, trained
 //! together on recordings, saved in one directory, planned for a scene and handed to the
 //! `learned` / `learned-avoid` controllers.

@@ -13,7 +13,8 @@
 //! ([`super::spd::sqrtm_backward`]).
 //!
 //! Training is full batch in f64 on nalgebra matrices: for networks this small a candle
-//! step is dominated by per-op overhead (FACTS.md). The gradients are checked against
+//! step is dominated by per-op overhead (docs/method.md#training-speed). The gradients
+//! are checked against
 //! candle autograd in [`super::candle_model`]. Everything is seeded and single-threaded,
 //! so a run is bit-for-bit repeatable.
 

@@ -88,7 +88,8 @@ pub fn sqrtm_eig(k: &DMatrix<f64>) -> DMatrix<f64> {
 }
 
 /// Closed-form principal square root of a 2x2 SPD matrix:
-/// `sqrtm(K) = (K + s I) / sqrt(tr K + 2 s)`, `s = sqrt(det K)` (METHOD.md section 1).
+/// `sqrtm(K) = (K + s I) / sqrt(tr K + 2 s)`, `s = sqrt(det K)`
+/// (docs/method.md#damping-from-stiffness).
 pub fn sqrtm2(k: &Matrix2<f64>) -> Matrix2<f64> {
     let s = k.determinant().max(0.0).sqrt();
     let t = (k.trace() + 2.0 * s).sqrt();

@@ -1,6 +1,6 @@
 //! Kernelized movement primitives (Huang et al. 2019), the Table 1 baseline.
 //!
-//! A reference trajectory `{t_n, mu_n, Sigma_n}` (from GMR over time, METHOD.md section 7)
+//! A reference trajectory `{t_n, mu_n, Sigma_n}` (from GMR over time, docs/method.md#kmp-baseline)
 //! is kernelised with `k(t, t') = exp(-h (t - t')^2)` (times `I` per output dimension). The
 //! mean at `t*` is `k*^T (K + lambda Sigma)^{-1} mu` and the covariance
 //! `N / lambda_c (k(t*, t*) I - k*^T (K + lambda_c Sigma)^{-1} k*)` (Huang et al., eq. 18

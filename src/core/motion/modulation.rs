@@ -5,7 +5,7 @@
 //! chain of straight latent pieces (eq. 13), each evaluated in closed form, so generation
 //! needs no ODE integration and its accuracy does not depend on the time step.
 //!
-//! # Readings we chose (METHOD.md sections 3 and 4)
+//! # Readings we chose (docs/method.md#via-points and docs/method.md#obstacles)
 //!
 //! - `y_s = G(x_v)` (the point of energy `V_v` on the latent ray through `G(x_v)`) and the
 //!   tracked reference is `y_r = y_s - alpha beta y_s` (eq. 12).
@@ -13,7 +13,8 @@
 //!   at latent speed `alpha |y|`. With `w = y . u` (`u` the unit direction) and `h` the
 //!   distance of the line from the origin, `dw/dt = alpha sqrt(w^2 + h^2)`, whose solution is
 //!   `w(t) = w0 cosh(alpha t) + |y_0| sinh(alpha t)`: that is what we evaluate.
-//! - Switching ([`ViaSwitch`]): `Energy` switches when `V(y) <= V_v` (METHOD.md); `Passing`
+//! - Switching ([`ViaSwitch`]): `Energy` switches when `V(y) <= V_v`
+//!   (docs/method.md#via-points); `Passing`
 //!   switches at the point of the line closest to `G(x_v)`, i.e. when the motion passes it.
 //!   With `Energy` the latent miss is about `alpha beta |y_v| tan(theta)`, `theta` the angle
 //!   between the approach and the ray through `y_v`; it fails when `theta >= 90 deg` (the
@@ -409,7 +410,7 @@ impl LatentMotion for GoalShift<'_> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ViaSwitch {
-    /// When `V(y) <= V_v` (METHOD.md's reading).
+    /// When `V(y) <= V_v` (the first reading, docs/method.md#via-points).
     Energy,
     /// At the point of the latent line closest to `G(x_v)` (default).
     Passing,

@@ -236,7 +236,8 @@ fn several_via_points_are_passed_in_order_of_energy() {
 
 #[test]
 fn the_energy_switch_reading_passes_via_points_ahead_of_the_motion() {
-    // METHOD.md's switching rule, V(y) <= V_v, with via points near the nominal path.
+    // The energy switching rule of docs/method.md#via-points, V(y) <= V_v, with via points
+    // near the nominal path.
     for (name, m) in maps_2d() {
         let start = vec![-130.0, 70.0];
         let nominal = rollout(

@@ -1,6 +1,6 @@
 //! Training the flow on demonstrations (AdamW from candle), and the loss candidates.
 //!
-//! The loss is not stated in the paper (METHOD.md section 2, our reading). Selectable:
+//! The loss is not stated in the paper (docs/method.md#training-loss, our reading). Selectable:
 //!
 //! - [`LossKind::Trajectory`] (default), eq. (5) rolled out: `x_hat(t_k) =
 //!   G^{-1}(G(x_0) e^{-alpha t_k})` against the demonstration `x_k`, mean squared error in
@@ -17,7 +17,8 @@
 //!   spread of the latent start energies `V_n = 1/2 |G(x_0^n)|^2`,
 //!   `mean_n (V_n - mean V)^2 / (mean V)^2`.
 //!
-//! A naive candle graph costs about 71 ms per full-batch step here (FACTS.md), so the
+//! A naive candle graph costs about 71 ms per full-batch step here
+//! (docs/method.md#training-speed), so the
 //! gradients of these losses are written by hand ([`LossEngine`], checked against candle
 //! autograd in the tests) and computed on two threads; candle's `AdamW` updates one flat
 //! parameter tensor. Everything is seeded: the same config gives the same model.

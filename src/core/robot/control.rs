@@ -204,8 +204,9 @@ pub trait ReferenceModulation: Send {
     fn modulate(&mut self, x_r: &Vector3<f64>, x: &Vector3<f64>) -> Vector3<f64>;
 }
 
-/// Damping from stiffness, `K_v = factor * sqrtm(K_p)` (METHOD.md sec. 1; factor 2 is
-/// the franka_ros `D = 2 sqrt(K)`, critical damping of a unit mass). Allocation-free.
+/// Damping from stiffness, `K_v = factor * sqrtm(K_p)` (docs/method.md#damping-from-stiffness;
+/// factor 2 is the franka_ros `D = 2 sqrt(K)`, critical damping of a unit mass).
+/// Allocation-free.
 pub fn damping_from_stiffness(stiffness: &Matrix3<f64>, factor: f64) -> Matrix3<f64> {
     let eig = nalgebra::SymmetricEigen::new(*stiffness);
     let sqrt = eig.eigenvalues.map(|l| l.max(0.0).sqrt());
@@ -355,7 +356,8 @@ impl ReferenceModulation for SphereModulation {
     }
 }
 
-/// Gains shared by the Cartesian controllers (franka_ros example defaults, FACTS.md).
+/// Gains shared by the Cartesian controllers (franka_ros example defaults,
+/// docs/method.md#cartesian-impedance-gains).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CartesianGains {
     /// Translational stiffness of `fixed` (N/m), per axis.
@@ -387,8 +389,8 @@ pub struct CartesianGains {
 }
 
 /// The learned modes' orientation hold by default, N m/rad: franka_ros's rotational
-/// stiffness (FACTS.md). See [`CartesianGains::learned_orientation_nm_per_rad`] for why it
-/// is on.
+/// stiffness (docs/method.md#cartesian-impedance-gains). See
+/// [`CartesianGains::learned_orientation_nm_per_rad`] for why it is on.
 pub const LEARNED_ORIENTATION_HOLD_NM_PER_RAD: f64 = 10.0;
 
 impl Default for CartesianGains {

@@ -15,7 +15,7 @@ use super::control::{ControlError, ControlInput, ControlOutput, Controller};
 use super::dynamics::Workspace;
 use super::model::Chain;
 
-/// The Franka torque-rate limit (N m/s, FACTS.md).
+/// The Franka torque-rate limit (N m/s, docs/method.md#franka-panda).
 pub const FRANKA_TORQUE_RATE_NM_PER_S: f64 = 1000.0;
 
 /// Limits the [`SafeController`] enforces.
