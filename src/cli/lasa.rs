@@ -10,6 +10,10 @@ use super::motion::MotionCommand;
 use super::output::{Table, print_json};
 
 #[derive(Debug, Subcommand)]
+#[expect(
+    clippy::large_enum_variant,
+    reason = "parsed once per run and matched once; boxing would only add indirection"
+)]
 pub enum LasaCommand {
     /// List the shipped shapes with their demos, samples and duration.
     List {

@@ -48,6 +48,10 @@ pub struct WindowArgs {
 }
 
 #[derive(Debug, Subcommand)]
+#[expect(
+    clippy::large_enum_variant,
+    reason = "parsed once per run and matched once; boxing would only add indirection"
+)]
 enum Command {
     /// The LASA handwriting dataset and the motion model trained on it.
     #[command(subcommand)]

@@ -364,7 +364,7 @@ fn track_run(
     tracker.last_position = Some(p);
     // The deviation is a search over the whole plan (about a thousand segments): at the
     // recordings' 100 Hz, not every step (every step it halved the run's speed).
-    if tracker.steps % DEVIATION_EVERY_STEPS == 0 {
+    if tracker.steps.is_multiple_of(DEVIATION_EVERY_STEPS) {
         tracker.max_path_deviation_m = tracker
             .max_path_deviation_m
             .max(distance_to_polyline(&p, &tracker.nominal));

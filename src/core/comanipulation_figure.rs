@@ -10,7 +10,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::plot::{PlotError, axes, legend, render_png};
-use crate::recording::Recording;
+use crate::recording::{Recording, RecordingSample};
 
 /// One colour per run, in the order given.
 const RUN_COLOURS: [RGBColor; 4] = [
@@ -19,6 +19,9 @@ const RUN_COLOURS: [RGBColor; 4] = [
     RGBColor(220, 30, 40),
     RGBColor(40, 160, 70),
 ];
+
+/// What one panel plots of a sample.
+type SampleValue<'a> = &'a dyn Fn(&RecordingSample) -> f64;
 
 /// Writes the figure of `runs` (a label and its recording each) to `path`. Progress is
 /// the position along the straight line from the first recording's scene start to its
@@ -31,10 +34,7 @@ pub fn write_comanipulation_figure(
 }
 
 /// The series `(t, value)` of one recording.
-fn series(
-    recording: &Recording,
-    value: impl Fn(&crate::recording::RecordingSample) -> f64,
-) -> Vec<(f64, f64)> {
+fn series(recording: &Recording, value: impl Fn(&RecordingSample) -> f64) -> Vec<(f64, f64)> {
     recording
         .samples
         .iter()
@@ -54,14 +54,10 @@ fn draw(
     let along = (Vector3::from(scene.goal_m) - start)
         .try_normalize(1e-9)
         .unwrap_or_else(Vector3::y);
-    let progress = |s: &crate::recording::RecordingSample| (Vector3::from(s.x) - start).dot(&along);
-    let force = |s: &crate::recording::RecordingSample| Vector3::from(s.f_e).norm();
-    let stiffness = |s: &crate::recording::RecordingSample| s.k[0];
-    let panels: [(
-        &str,
-        &str,
-        &dyn Fn(&crate::recording::RecordingSample) -> f64,
-    ); 3] = [
+    let progress = |s: &RecordingSample| (Vector3::from(s.x) - start).dot(&along);
+    let force = |s: &RecordingSample| Vector3::from(s.f_e).norm();
+    let stiffness = |s: &RecordingSample| s.k[0];
+    let panels: [(&str, &str, SampleValue<'_>); 3] = [
         ("progress along the task", "m", &progress),
         ("partner's force |f_e|", "N", &force),
         ("largest stiffness eigenvalue", "N/m", &stiffness),

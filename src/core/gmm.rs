@@ -1,6 +1,6 @@
 //! Gaussian mixture models fitted by EM, and Gaussian mixture regression (GMR).
 //!
-//! API contract (used by the stiffness baseline [25] and by KMP):
+//! API contract (used by the stiffness baseline \[25\] and by KMP):
 //! `Gmm::fit(&[DVector<f64>], k, &GmmOptions) -> Result<Gmm, GmmError>` and
 //! `Gmm::regress(&self, input: &[f64]) -> Result<Gaussian, GmmError>`, conditioning on the
 //! first `input.len()` dimensions and returning mean and covariance of the rest.
@@ -285,7 +285,7 @@ impl Gmm {
                 reason: "must be finite and >= 0",
             });
         }
-        if !(options.tolerance >= 0.0) {
+        if options.tolerance.is_nan() || options.tolerance < 0.0 {
             return Err(GmmError::BadOption {
                 field: "tolerance",
                 reason: "must be >= 0",
@@ -384,7 +384,7 @@ impl Gmm {
 
     /// `ln p(x)` of one point.
     pub fn log_density(&self, x: &DVector<f64>) -> Result<f64, GmmError> {
-        Ok(self.log_likelihood(std::slice::from_ref(x))?)
+        self.log_likelihood(std::slice::from_ref(x))
     }
 
     /// Total log-likelihood `sum_i ln p(x_i)` of `data`.
@@ -435,17 +435,17 @@ impl Gmm {
         let no = dim - ni;
         let x = DVector::from_column_slice(input);
         let k = self.components();
-        let mut log_h = vec![0.0; k];
+        let mut log_h = Vec::with_capacity(k);
         let mut cond = Vec::with_capacity(k);
-        for c in 0..k {
-            let s = &self.covariances[c];
+        let components = self.weights.iter().zip(&self.means).zip(&self.covariances);
+        for (c, ((weight, mu), s)) in components.enumerate() {
             let s_ii = s.view((0, 0), (ni, ni)).into_owned();
             let s_oi = s.view((ni, 0), (no, ni)).into_owned();
             let s_oo = s.view((ni, ni), (no, no)).into_owned();
-            let mu_i = self.means[c].rows(0, ni).into_owned();
-            let mu_o = self.means[c].rows(ni, no).into_owned();
+            let mu_i = mu.rows(0, ni).into_owned();
+            let mu_o = mu.rows(ni, no).into_owned();
             let factor = Factor::new(&s_ii, c)?;
-            log_h[c] = self.weights[c].ln() + factor.log_density(&x, &mu_i);
+            log_h.push(weight.ln() + factor.log_density(&x, &mu_i));
             // gain = S_OI S_II^-1, via S_II gain^T = S_IO.
             let gain_t = factor.chol.solve(&s_oi.transpose());
             let mean = mu_o + gain_t.transpose() * (&x - &mu_i);
@@ -527,20 +527,22 @@ mod tests {
         // Condition on x0 = 0.3: mu_o = mu_(1,2) + S_(12),0 / S_00 (0.3 - 1).
         let g = gmm.regress(&[0.3]).unwrap();
         let s00 = 2.0;
-        let expected_mean = [
+        let expected_mean = DVector::from_vec(vec![
             -2.0 + 0.6 / s00 * (0.3 - 1.0),
             0.5 + 0.1 / s00 * (0.3 - 1.0),
-        ];
-        let expected_cov = [
-            [1.0 - 0.6 * 0.6 / s00, -0.3 - 0.6 * 0.1 / s00],
-            [-0.3 - 0.1 * 0.6 / s00, 0.5 - 0.1 * 0.1 / s00],
-        ];
-        for i in 0..2 {
-            assert!((g.mean[i] - expected_mean[i]).abs() < 1e-12);
-            for j in 0..2 {
-                assert!((g.covariance[(i, j)] - expected_cov[i][j]).abs() < 1e-12);
-            }
-        }
+        ]);
+        let expected_cov = DMatrix::from_row_slice(
+            2,
+            2,
+            &[
+                1.0 - 0.6 * 0.6 / s00,
+                -0.3 - 0.6 * 0.1 / s00,
+                -0.3 - 0.1 * 0.6 / s00,
+                0.5 - 0.1 * 0.1 / s00,
+            ],
+        );
+        assert!((&g.mean - expected_mean).amax() < 1e-12);
+        assert!((&g.covariance - expected_cov).amax() < 1e-12);
         // Conditioning on two dimensions: check against the Schur complement formula.
         let g2 = gmm.regress(&[0.3, -1.0]).unwrap();
         let s_ii = cov.view((0, 0), (2, 2)).into_owned();

@@ -380,10 +380,12 @@ mod tests {
     /// m = scipy.io.loadmat(name + '.mat'); s = m['demos'][0, i][0, 0]
     /// s['pos'][:, 0], s['pos'][:, -1], s['vel'][:, 0], s['t'][0, -1], s['dt'], s['acc'][:, 3]
     /// ```
+    /// Shape, demo, first position, first velocity, last time, `dt` and `acc[:, 3]`.
+    type ReaderCase = (&'static str, usize, [f64; 2], [f64; 2], f64, f64, [f64; 2]);
+
     #[test]
     fn samples_match_an_independent_reader() {
-        // (shape, demo, first pos, first vel, last t, dt, acc[3])
-        let cases: [(&str, usize, [f64; 2], [f64; 2], f64, f64, [f64; 2]); 6] = [
+        let cases: [ReaderCase; 6] = [
             (
                 "Angle",
                 0,

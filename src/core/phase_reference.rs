@@ -135,7 +135,7 @@ impl PhaseGate {
     /// The lead for a push of `push_along_n` N along the path: zero for no push or a push
     /// backward, `lead_m` from `full_push_n` on.
     pub fn lead_m(&self, push_along_n: f64) -> f64 {
-        if !(self.full_push_n > 0.0) {
+        if self.full_push_n.is_nan() || self.full_push_n <= 0.0 {
             return 0.0;
         }
         self.lead_m * (push_along_n / self.full_push_n).clamp(0.0, 1.0)

@@ -540,16 +540,16 @@ pub fn read_samples(
         samples.push(parse_sample(
             path, line_no, line, &expected, joints, version,
         )?);
-        if let [.., a, b] = samples.as_slice() {
-            if b.t_s <= a.t_s {
-                return Err(RecordingError::BadField {
-                    path: path.to_owned(),
-                    line: line_no,
-                    field: "t_s".into(),
-                    value: b.t_s.to_string(),
-                    reason: format!("does not increase (previous {})", a.t_s),
-                });
-            }
+        if let [.., a, b] = samples.as_slice()
+            && b.t_s <= a.t_s
+        {
+            return Err(RecordingError::BadField {
+                path: path.to_owned(),
+                line: line_no,
+                field: "t_s".into(),
+                value: b.t_s.to_string(),
+                reason: format!("does not increase (previous {})", a.t_s),
+            });
         }
     }
     if line_no == 0 {

@@ -192,14 +192,17 @@ pub fn check_takes(takes: &[Take<'_>]) -> Result<(), Inconsistency> {
 mod tests {
     use super::*;
 
+    /// A take's positions and partner forces.
+    type TakeLine = (Vec<Vector3<f64>>, Vec<Vector3<f64>>);
+
     /// A straight take from `start` to `end` in 100 samples, pushed with `push` N.
-    fn line(start: [f64; 3], end: [f64; 3], push: f64) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+    fn line(start: [f64; 3], end: [f64; 3], push: f64) -> TakeLine {
         let (a, b) = (Vector3::from(start), Vector3::from(end));
         let x = (0..100).map(|k| a + (b - a) * (k as f64 / 99.0)).collect();
         (x, vec![Vector3::new(0.0, push, 0.0); 100])
     }
 
-    fn check(lines: &[(Vec<Vector3<f64>>, Vec<Vector3<f64>>)]) -> Result<(), Inconsistency> {
+    fn check(lines: &[TakeLine]) -> Result<(), Inconsistency> {
         let names: Vec<String> = (0..lines.len()).map(|i| format!("take-{i}")).collect();
         let takes: Vec<Take<'_>> = lines
             .iter()

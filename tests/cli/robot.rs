@@ -55,10 +55,11 @@ fn inspect_panda_at_zero_matches_the_published_kinematics() {
     assert!((jac[5][0] - 1.0).abs() < 1e-12 && (jac[1][0] - 0.088).abs() < 1e-12);
     let m = matrix(&v["mass_matrix"]);
     assert_eq!(m.len(), 7);
-    for i in 0..7 {
-        assert!(m[i][i] > 0.0);
-        for j in 0..7 {
-            assert!((m[i][j] - m[j][i]).abs() < 1e-12);
+    assert!(m.iter().all(|r| r.len() == 7));
+    for (i, row) in m.iter().enumerate() {
+        assert!(row[i] > 0.0);
+        for (j, entry) in row.iter().enumerate() {
+            assert!((entry - m[j][i]).abs() < 1e-12);
         }
     }
     let g: Vec<f64> = v["gravity_torques"]

@@ -1,10 +1,10 @@
-//! Baseline [25] (Abu-Dakka et al. 2018): the stiffness labels of [`super::labels`], a
+//! Baseline \[25\] (Abu-Dakka et al. 2018): the stiffness labels of [`super::labels`], a
 //! GMM fitted by EM on the joint (interaction force, stiffness) data, and GMR predicting
 //! the stiffness from the force alone.
 //!
 //! The stiffness enters the mixture in log-Euclidean coordinates, the Mandel vector of
 //! `log K`, so the regressed mean maps back to an SPD matrix through `exp` (a Euclidean
-//! stand-in for the Riemannian GMM of [25]; like it, the prediction is always SPD).
+//! stand-in for the Riemannian GMM of \[25\]; like it, the prediction is always SPD).
 
 use nalgebra::{DMatrix, DVector};
 

@@ -6,7 +6,7 @@
 //! - [`demo`]: recorded or synthetic demonstrations (`x, xd, xdd, f_e, x_r`, N-D).
 //! - [`synthetic`]: the paper's 2-DoF mass-spring-damper data set, and a 3-DoF variant.
 //! - [`labels`]: per-time-step SPD stiffness labels by least squares as an SDP (Clarabel).
-//! - [`gmr`]: baseline [25] (Abu-Dakka et al. 2018): GMM on (force, stiffness), GMR.
+//! - [`gmr`]: baseline \[25\] (Abu-Dakka et al. 2018): GMM on (force, stiffness), GMR.
 //! - [`network`]: the encoder (labels) and the encoder-decoder (end to end), on nalgebra
 //!   with hand-written gradients.
 //! - [`candle_model`]: the same network in candle ops, the reference for gradients and

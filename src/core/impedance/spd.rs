@@ -145,7 +145,6 @@ pub fn sqrtm_fixed<const D: usize>(k: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D>
 /// operator is self-adjoint for symmetric `S`). Solved as a `D^2` linear system by
 /// Gaussian elimination with partial pivoting, allocation-free (`D <= 3`). Returns zeros
 /// if `S` is singular.
-#[allow(clippy::needless_range_loop)] // row operations on two rows of one array
 pub fn sqrtm_backward<const D: usize>(
     s: &SMatrix<f64, D, D>,
     g: &SMatrix<f64, D, D>,
@@ -173,11 +172,12 @@ pub fn sqrtm_backward<const D: usize>(
             return SMatrix::zeros();
         }
         a.swap(col, pivot);
-        for row in col + 1..n {
-            let f = a[row][col] / a[col][col];
+        let pivot_row = a[col];
+        for row in &mut a[col + 1..n] {
+            let f = row[col] / pivot_row[col];
             if f != 0.0 {
-                for c in col..=n {
-                    a[row][c] -= f * a[col][c];
+                for (entry, p) in row[col..=n].iter_mut().zip(&pivot_row[col..=n]) {
+                    *entry -= f * p;
                 }
             }
         }
@@ -200,7 +200,7 @@ pub fn rotation2(angle: f64) -> Matrix2<f64> {
 }
 
 /// Boundary of the stiffness ellipse of a 2x2 SPD `K`: the image `K u` of the unit
-/// circle (Mussa-Ivaldi et al. 1985, ref. [33]), `n` points, scaled by `scale`, centred
+/// circle (Mussa-Ivaldi et al. 1985, ref. \[33\]), `n` points, scaled by `scale`, centred
 /// at `centre`.
 pub fn stiffness_ellipse(
     k: &Matrix2<f64>,

@@ -127,7 +127,6 @@ fn base_force(dim: usize, amplitude: f64, phases: &[f64], s: f64) -> DVector<f64
 impl SyntheticSet {
     /// Generates the set. The dynamics are integrated with RK4 at `dt / 10`; every stored
     /// sample satisfies eq. (2) exactly: `xdd = K_t (0 - x) - D xd + f_e`.
-    #[allow(clippy::needless_range_loop)] // per-axis factors of every group
     pub fn generate(config: &SyntheticConfig) -> Result<SyntheticSet, SyntheticError> {
         let bad = |field, reason| Err(SyntheticError::BadConfig { field, reason });
         if config.dim != 2 && config.dim != 3 {
@@ -163,6 +162,10 @@ impl SyntheticSet {
         // 1, 3, 5, 7, 8, each set shuffled per axis: test forces lie inside the range
         // of the training forces on every axis, in new combinations.
         let mut factors = vec![vec![0.0; dim]; 10];
+        #[expect(
+            clippy::needless_range_loop,
+            reason = "`axis` indexes each group's factors, `factors[g][axis]`, not `factors`"
+        )]
         for axis in 0..dim {
             let grid = |i: usize| lo + (hi - lo) * i as f64 / 9.0;
             for (groups, positions) in [

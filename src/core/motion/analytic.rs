@@ -229,10 +229,11 @@ fn solve_small(
         }
         m.swap(col, piv);
         b.swap(col, piv);
+        let pivot = m[col];
         for row in col + 1..dim {
-            let f = m[row][col] / m[col][col];
-            for k in col..dim {
-                m[row][k] -= f * m[col][k];
+            let f = m[row][col] / pivot[col];
+            for (entry, p) in m[row][col..dim].iter_mut().zip(&pivot[col..dim]) {
+                *entry -= f * p;
             }
             b[row] -= f * b[col];
         }
@@ -277,12 +278,13 @@ impl LatentMotion for TanhMap {
             let mut ax = [0.0; MAX_ANALYTIC_DIM];
             mat_vec(&self.a, d, x, &mut ax);
             let mut jac = [[0.0; MAX_ANALYTIC_DIM]; MAX_ANALYTIC_DIM];
-            for i in 0..d {
+            for (i, (row, a_row)) in jac.iter_mut().zip(&self.a).take(d).enumerate() {
                 let th = (ax[i] / self.length).tanh();
                 let sech2 = 1.0 - th * th;
-                for j in 0..d {
-                    jac[i][j] = self.c * sech2 * self.a[i][j] + if i == j { 1.0 } else { 0.0 };
+                for (entry, a_ij) in row.iter_mut().zip(a_row).take(d) {
+                    *entry = self.c * sech2 * a_ij;
                 }
+                row[i] += 1.0;
             }
             if !solve_small(&mut jac, &mut r, d) {
                 break;

@@ -533,7 +533,7 @@ pub struct FigureSet {
 /// Writes the motion figures of `shape` into `out_dir` (created if needed):
 /// `<shape>_reproduction.png`, `<shape>_latent.png`, `<shape>_via.png`,
 /// `<shape>_obstacles.png`, `<shape>_streamlines.png`. Table 1 is separate
-/// ([`table1`], [`write_table1`]) because it needs the KMP baseline.
+/// ([`table1`], [`Table1::to_markdown`]) because it needs the KMP baseline.
 pub fn write_motion_figures(
     model: &dyn LatentMotion,
     shape: &LasaShape,

@@ -28,6 +28,10 @@ pub trait LatentMotion: Send + Sync {
     /// `y = G(x)`.
     fn to_latent(&self, x: &[f64], y: &mut [f64]);
     /// `x = G^{-1}(y)`.
+    #[expect(
+        clippy::wrong_self_convention,
+        reason = "the inverse map of `to_latent`, named for its direction, not a constructor"
+    )]
     fn from_latent(&self, y: &[f64], x: &mut [f64]);
     /// The latent offset `eps` of the finite-time law (0: eq. 4 as in the paper), latent
     /// units.

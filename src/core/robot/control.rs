@@ -533,12 +533,9 @@ impl CartesianState {
         let d = 2.0 * k.sqrt();
         let n = tau.len();
         let mut y = Vector6::zeros();
-        for i in 0..n {
-            let t0 = k * (q0[i] - input.q[i]) - d * input.qd[i];
-            self.posture_error[i] = t0;
-            for r in 0..6 {
-                y[r] += self.jac[(r, i)] * t0;
-            }
+        for (i, error) in self.posture_error.iter_mut().enumerate().take(n) {
+            *error = k * (q0[i] - input.q[i]) - d * input.qd[i];
+            y += self.jac.fixed_view::<6, 1>(0, i) * *error;
         }
         let mut jjt = Matrix6::identity() * (gains.pinv_damping * gains.pinv_damping);
         for a in 0..6 {

@@ -422,18 +422,19 @@ impl Chain {
         let mut v = Vector3::zeros(); // velocity of the current body origin
         let mut prev_origin = Vector3::zeros();
         let mut energy = 0.0;
-        for i in 0..self.dof() {
-            let z = ws.axes[i];
-            v += omega.cross(&(ws.origins[i] - prev_origin));
-            match self.joints[i].kind {
-                JointKind::Revolute => omega += z * qd[i],
-                JointKind::Prismatic => v += z * qd[i],
+        let links = self.joints.iter().zip(&self.bodies).zip(qd);
+        for (i, ((joint, body), &qd_i)) in links.enumerate() {
+            let (z, origin) = (ws.axes[i], ws.origins[i]);
+            v += omega.cross(&(origin - prev_origin));
+            match joint.kind {
+                JointKind::Revolute => omega += z * qd_i,
+                JointKind::Prismatic => v += z * qd_i,
             }
-            let v_com = v + omega.cross(&(ws.coms[i] - ws.origins[i]));
-            energy += 0.5 * self.bodies[i].mass * v_com.norm_squared()
+            let v_com = v + omega.cross(&(ws.coms[i] - origin));
+            energy += 0.5 * body.mass * v_com.norm_squared()
                 + 0.5 * omega.dot(&(ws.inertias[i] * omega))
-                + 0.5 * self.joints[i].armature * qd[i] * qd[i];
-            prev_origin = ws.origins[i];
+                + 0.5 * joint.armature * qd_i * qd_i;
+            prev_origin = origin;
         }
         energy
     }
@@ -471,7 +472,7 @@ pub fn cholesky_in_place(a: &mut DMatrix<f64>) -> Result<(), DynamicsError> {
         for k in 0..j {
             d -= a[(j, k)] * a[(j, k)];
         }
-        if !(d > 0.0) || !d.is_finite() {
+        if !(d.is_finite() && d > 0.0) {
             return Err(DynamicsError::SingularMass { pivot: j, value: d });
         }
         let d = d.sqrt();

@@ -456,7 +456,7 @@ pub fn force_limit_from_demonstrations(
     if forces.is_empty() {
         return Err(SafetyError::BadDemonstrations("no forces recorded".into()));
     }
-    if !(0.0..=1.0).contains(&quantile) || !(margin.is_finite() && margin > 0.0) {
+    if !((0.0..=1.0).contains(&quantile) && margin.is_finite() && margin > 0.0) {
         return Err(SafetyError::BadDemonstrations(format!(
             "quantile {quantile} must be in [0, 1] and margin {margin} positive"
         )));

@@ -201,8 +201,8 @@ impl ArmSim {
                     &mut self.mass,
                     qdd,
                 )?;
-                for i in 0..n {
-                    self.state.qd[i] += h * qdd[i];
+                for (i, acc) in qdd.iter().enumerate().take(n) {
+                    self.state.qd[i] += h * acc;
                     self.state.q[i] += h * self.state.qd[i];
                 }
             }
