@@ -7,9 +7,10 @@
 //! [`publish`], in `SimSystems::Writeback`). The plugin reads only the shared state
 //! ([`super::state`]) and names no other plugin.
 //!
-//! Coupling with rapier (our choice: the core integrates, rapier detects): the core
-//! integrates the arm (RNEA/CRBA, one semi-implicit Euler step per 1 ms); rapier only
-//! detects contacts of the arm's link colliders. After each physics step
+//! Coupling with rapier (our choice; a rapier multibody takes no joint torques,
+//! docs/method.md#rapier-joint-torques): the core integrates the arm (RNEA/CRBA, one
+//! semi-implicit Euler step per 1 ms); rapier only detects contacts of the arm's link
+//! colliders. After each physics step
 //! [`contacts::read_arm_contacts`] turns every contact point
 //! into an external wrench on the touching link for the next step:
 //! - against a *dynamic* body (a box the arm pushes), rapier's solver impulse (from its
