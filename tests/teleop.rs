@@ -918,10 +918,11 @@ fn the_drawn_plan_computed_in_the_background_matches_and_the_newest_edit_wins() 
     // Two moves in quick succession (one update apart): the second one is drawn.
     let y0 = app.world().resource::<SceneLayout>().scene.obstacles[0].center_m[1];
     for dy in [0.05, 0.1] {
-        let mut layout = app.world_mut().resource_mut::<SceneLayout>();
-        layout.scene.obstacles[0].center_m[1] = y0 + dy;
-        layout.revision += 1;
-        drop(layout);
+        {
+            let mut layout = app.world_mut().resource_mut::<SceneLayout>();
+            layout.scene.obstacles[0].center_m[1] = y0 + dy;
+            layout.revision += 1;
+        }
         app.update();
     }
     let near_last = |p: &PlannedReference| (mean_wrap_y(p) - (y0 + 0.1)).abs() < 0.03;

@@ -2,6 +2,10 @@
 //! and the headless one (`ButtonInput`, `tests/teleop.rs`): the legs of each take, and
 //! the checks of the takes and of the learned run.
 
+// Each test crate that includes `tests/common` uses a part of it (an outer `expect` would
+// go unfulfilled in the crates that do use an item).
+#![allow(dead_code, reason = "each test crate uses only a part of tests/common")]
+
 use std::path::Path;
 
 use impedance_lfd::core_lib::recording::{Recording, RecordingSample, TaskScene};
@@ -16,7 +20,6 @@ pub enum Arrow {
 
 impl Arrow {
     /// The X keysym (for xdotool).
-    #[allow(dead_code)]
     pub fn keysym(self) -> &'static str {
         match self {
             Arrow::Up => "Up",
@@ -26,7 +29,6 @@ impl Arrow {
     }
 
     /// Bevy's key code (for `ButtonInput`).
-    #[allow(dead_code)]
     pub fn key_code(self) -> bevy::prelude::KeyCode {
         use bevy::prelude::KeyCode;
         match self {
@@ -133,7 +135,6 @@ pub fn check_key_take(take: &Recording, scene: &TaskScene, swing_m: f64) -> Stri
 /// What a learned run did: travel toward the goal (+y), the final goal distance, peak
 /// `|f_c|` and peak stiffness eigenvalue (the tests print them).
 #[derive(Debug, Clone, Copy)]
-#[allow(dead_code)]
 pub struct LearnedRun {
     pub travel_y_m: f64,
     pub goal_distance_m: f64,
