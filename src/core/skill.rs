@@ -635,6 +635,32 @@ pub struct SkillReport {
     pub mean_push_n: f64,
 }
 
+/// Each demo's nominal plan, along which the gate search replays the recording, runs this
+/// many of the demo's own durations plus [`PLAN_TAIL_S`].
+const DEMO_PLAN_DURATIONS: f64 = 2.0;
+/// The gate with no lead (its push then opens nothing): the plans' arc-length resampling
+/// is built once with it, and it is the search's fallback.
+const NO_LEAD_GATE: PhaseGate = PhaseGate {
+    lead_m: 0.0,
+    full_push_n: 1.0,
+};
+/// The boxes of the network's inputs ([`SkillMeta::x_box`], [`SkillMeta::xd_box`],
+/// [`SkillMeta::f_e_box`]) are the training data's, widened on each side by this fraction of
+/// their extent.
+const INPUT_BOX_MARGIN: f64 = 0.2;
+/// [`SkillMeta::stiffness_range_n_per_m`]: the smallest eigenvalue on the training data
+/// times the first factor, the largest times the second.
+const STIFFNESS_RANGE_FACTORS: [f64; 2] = [0.5, 1.5];
+/// [`SkillMeta::force_limit_n`]: this quantile of the teacher's force norms ...
+const FORCE_LIMIT_QUANTILE: f64 = 0.99;
+/// ... times this margin ([`force_limit_from_demonstrations`]) ...
+const FORCE_LIMIT_MARGIN: f64 = 1.5;
+/// ... and at least this, N.
+const MIN_FORCE_LIMIT_N: f64 = 10.0;
+/// [`SkillReport::stiffness_nmse`] divides by the forces' variance, or by this if that is
+/// smaller, N^2.
+const MIN_FORCE_VARIANCE_N2: f64 = 1e-12;
+
 /// Trains the motion model on the positions of `recordings` and then the encoder-decoder
 /// on their teacher forces (see the module docs). `progress(stage, step, loss)` reports.
 pub fn train_skill(
@@ -647,7 +673,105 @@ pub fn train_skill(
     }
     let demos: Vec<TrimmedDemo> = recordings.iter().map(trim).collect::<Result<_, _>>()?;
     check_consistency(recordings, &demos)?;
+    let names: Vec<String> = recordings.iter().map(|r| r.sidecar.name.clone()).collect();
     let rotation = diagonal_rotation(&demos);
+    let motion_fit = train_motion(&demos, &names, rotation, options, &mut progress)?;
+    let motion = motion_fit.motion;
+
+    let goal = motion.goal().to_vec();
+    let shifted = GoalShift::new(&motion, &goal)?;
+    let demo_plans: Vec<Vec<Vector3<f64>>> = demos
+        .iter()
+        .map(|d| demo_plan(&shifted, &rotation, d))
+        .collect();
+    let (gate, references) = fit_gate(&demos, &demo_plans, options.stiffness.zeta);
+    let scene = &recordings[0].sidecar.scene;
+    let scene_plan = scene_plan_excursion(&motion, rotation, scene, &demos)?;
+    let path_errors = PathErrors::of(&demos, &demo_plans);
+    let stiffness_demos = stiffness_demonstrations(&demos, &references);
+
+    let started = Instant::now();
+    let (stiffness, stiffness_report) =
+        train_encoder_decoder(&stiffness_demos, &options.stiffness)?;
+    progress(
+        "stiffness",
+        options.stiffness.steps,
+        stiffness_report.final_loss,
+    );
+    let stiffness_seconds = started.elapsed().as_secs_f64();
+    let stiffness_fit = StiffnessFit::measure(&stiffness, &stiffness_demos, path_errors.samples)?;
+
+    let force_limit_n = teacher_force_limit_n(&demos, &names)?;
+    let samples = path_errors.samples;
+    let report = SkillReport {
+        demos: demos.len(),
+        samples,
+        motion_seconds: motion_fit.report.seconds,
+        motion_final_loss: motion_fit.report.final_loss,
+        motion_mean_error_m: motion_fit.mean_error_m,
+        path_mean_error_m: path_errors.sum_m / samples as f64,
+        lead_m: gate.lead_m,
+        full_push_n: gate.full_push_n,
+        stiffness_seconds,
+        stiffness_nmse: stiffness_fit.nmse,
+        stiffness_mean_n_per_m: stiffness_fit.top_eigenvalue_sum / samples as f64,
+        stiffness_min_n_per_m: stiffness_fit.top_eigenvalue_min,
+        stiffness_max_n_per_m: stiffness_fit.top_eigenvalue_max,
+        mean_push_n: mean_push_along_motion_n(&demos),
+    };
+    if options.refuse_untrusted {
+        check_trained(&names, &report, &path_errors.per_take_mean_m, &scene_plan)?;
+    }
+    let meta = SkillMeta {
+        format_version: SKILL_FORMAT_VERSION,
+        recordings: names,
+        lead_m: gate.lead_m,
+        full_push_n: gate.full_push_n,
+        duration_s: mean_duration_s(&demos),
+        model_rotation: [
+            [rotation[(0, 0)], rotation[(0, 1)], rotation[(0, 2)]],
+            [rotation[(1, 0)], rotation[(1, 1)], rotation[(1, 2)]],
+            [rotation[(2, 0)], rotation[(2, 1)], rotation[(2, 2)]],
+        ],
+        force_limit_n,
+        stiffness_range_n_per_m: [
+            STIFFNESS_RANGE_FACTORS[0] * stiffness_fit.eigenvalue_min,
+            STIFFNESS_RANGE_FACTORS[1] * stiffness_fit.top_eigenvalue_max,
+        ],
+        xd_box: stiffness_fit.xd_box,
+        f_e_box: stiffness_fit.f_e_box,
+        x_box: stiffness_fit.x_box,
+        scene: recordings[0].sidecar.scene.clone(),
+        training: serde_json::to_value(&report).unwrap_or_default(),
+    };
+    Ok((
+        Skill {
+            motion,
+            stiffness,
+            meta,
+        },
+        report,
+    ))
+}
+
+/// The trained motion model and how well its plans follow the takes.
+struct MotionFit {
+    motion: MotionModel,
+    report: crate::motion::train::TrainReport,
+    /// [`SkillReport::motion_mean_error_m`].
+    mean_error_m: f64,
+}
+
+/// Trains the motion model (3-D, in the frame `rotation` maps the base frame to) on the
+/// takes without their pauses and on the plan's clock, and measures the plan from each
+/// take's start against the take on that clock.
+fn train_motion(
+    demos: &[TrimmedDemo],
+    names: &[String],
+    rotation: Matrix3<f64>,
+    options: &SkillOptions,
+    progress: &mut impl FnMut(&str, usize, f64),
+) -> Result<MotionFit, SkillError> {
     let flat = |v: &[Vector3<f64>]| {
         v.iter()
             .flat_map(|p| {
@@ -668,50 +792,67 @@ pub fn train_skill(
     let pos: Vec<Vec<f64>> = motion_takes.iter().map(|d| flat(&d.x)).collect();
     let vel: Vec<Vec<f64>> = motion_takes.iter().map(|d| flat(&d.xd)).collect();
     let times: Vec<Vec<f64>> = motion_takes.iter().map(|d| d.t.clone()).collect();
-    let names: Vec<String> = recordings.iter().map(|r| r.sidecar.name.clone()).collect();
     let motion_demos = Demos::new(3, &pos, &vel, &times, 1, "recordings", &names.join(","))?;
     let mut motion_config = options.motion.clone();
     motion_config.flow.dim = 3;
-    let (motion, motion_report) = train(&motion_demos, &motion_config, |step, loss| {
+    let (motion, report) = train(&motion_demos, &motion_config, |step, loss| {
         progress("motion", step, loss)
     })?;
 
-    // The planned motion from each demo's start, over its own time stamps plus leads.
+    // The plan from each take's start against the take on the plan's clock.
     let goal = motion.goal().to_vec();
     let shifted = GoalShift::new(&motion, &goal)?;
-    // The rollout of eq. (5) from a demo's start.
-    let rollout = |d: &TrimmedDemo, exponents: &mut dyn Iterator<Item = f64>| {
-        latent_rollout(&shifted, &rotation, &d.x[0], exponents)
-    };
     let alpha = shifted.alpha();
-    let plan_at = |d: &TrimmedDemo| rollout(d, &mut d.t.iter().map(|t| -alpha * t));
-    // The plan from each take's start against the take on the plan's clock.
     let (mut motion_error, mut motion_samples) = (0.0, 0usize);
     for d in &motion_takes {
-        motion_error += plan_at(d)
-            .iter()
-            .zip(&d.x)
-            .map(|(p, x)| (p - x).norm())
-            .sum::<f64>();
+        motion_error +=
+            latent_rollout(&shifted, &rotation, &d.x[0], d.t.iter().map(|t| -alpha * t))
+                .iter()
+                .zip(&d.x)
+                .map(|(p, x)| (p - x).norm())
+                .sum::<f64>();
         motion_samples += d.x.len();
     }
-    // Each demo's nominal plan from its start, for the person-gated reference.
-    let plan_points_from = |d: &TrimmedDemo| -> Vec<Vector3<f64>> {
-        let horizon = d.t[d.t.len() - 1] * 2.0 + PLAN_TAIL_S;
-        let samples = (horizon / PLAN_DT_S).ceil() as usize + 1;
-        rollout(d, &mut (0..samples).map(|k| -alpha * k as f64 * PLAN_DT_S))
-    };
-    let demo_plans: Vec<Vec<Vector3<f64>>> = demos.iter().map(plan_points_from).collect();
-    // The references the gate would have given along each recording.
+    Ok(MotionFit {
+        motion,
+        report,
+        mean_error_m: motion_error / motion_samples.max(1) as f64,
+    })
+}
+
+/// A demo's nominal plan from its start (base frame), sampled every [`PLAN_DT_S`] over
+/// [`DEMO_PLAN_DURATIONS`] of its durations plus [`PLAN_TAIL_S`], for the person-gated
+/// reference.
+fn demo_plan(
+    shifted: &GoalShift<'_>,
+    rotation: &Matrix3<f64>,
+    d: &TrimmedDemo,
+) -> Vec<Vector3<f64>> {
+    let alpha = shifted.alpha();
+    let horizon = d.t[d.t.len() - 1] * DEMO_PLAN_DURATIONS + PLAN_TAIL_S;
+    let samples = (horizon / PLAN_DT_S).ceil() as usize + 1;
+    latent_rollout(
+        shifted,
+        rotation,
+        &d.x[0],
+        (0..samples).map(|k| -alpha * k as f64 * PLAN_DT_S),
+    )
+}
+
+/// The gate search (module docs): of [`gate_candidates`], the gate whose references along
+/// the recordings, with the best isotropic stiffness (damping ratio `zeta`), explain the
+/// teacher forces with the least squared error; with those references.
+fn fit_gate(
+    demos: &[TrimmedDemo],
+    demo_plans: &[Vec<Vector3<f64>>],
+    zeta: f64,
+) -> (PhaseGate, Vec<Vec<Vector3<f64>>>) {
     // Each plan resampled by arc length once, for every gate the search tries.
-    let no_lead = PhaseGate {
-        lead_m: 0.0,
-        full_push_n: 1.0,
-    };
     let demo_references: Vec<PhaseReference> = demo_plans
         .iter()
-        .map(|plan| PhaseReference::new(plan, no_lead))
+        .map(|plan| PhaseReference::new(plan, NO_LEAD_GATE))
         .collect();
+    // The references the gate would have given along each recording.
     let gated_references = |gate: PhaseGate| -> Vec<Vec<Vector3<f64>>> {
         demos
             .iter()
@@ -725,7 +866,6 @@ pub fn train_skill(
             })
             .collect()
     };
-    let zeta = options.stiffness.zeta;
     let fit = |gate: PhaseGate| -> f64 {
         let (mut dd, mut vv, mut ff) = (Vec::new(), Vec::new(), Vec::new());
         for (d, x_r) in demos.iter().zip(gated_references(gate)) {
@@ -745,152 +885,161 @@ pub fn train_skill(
     let gate = gate_candidates()
         .map(|gate| (gate, fit(gate)))
         .min_by(|a, b| a.1.total_cmp(&b.1))
-        .map_or(no_lead, |(gate, _)| gate);
-    let lead_m = gate.lead_m;
-    let references = gated_references(gate);
-    let scene = &recordings[0].sidecar.scene;
-    let scene_plan = scene_plan_excursion(&motion, rotation, scene, &demos)?;
-    let mut path_error = 0.0;
-    let mut per_take_path_error_m = Vec::with_capacity(demos.len());
-    let mut samples = 0usize;
-    let stiffness_demos: Vec<Demonstration> = demos
-        .iter()
-        .zip(&references)
-        .zip(&demo_plans)
-        .map(|((d, x_r), plan)| {
+        .map_or(NO_LEAD_GATE, |(gate, _)| gate);
+    (gate, gated_references(gate))
+}
+
+/// How far the demos' positions lie from the paths planned from their starts.
+struct PathErrors {
+    /// The sum over every sample of every demo, m.
+    sum_m: f64,
+    /// Per demo, the mean over its samples, m.
+    per_take_mean_m: Vec<f64>,
+    /// The samples of all demos.
+    samples: usize,
+}
+
+impl PathErrors {
+    fn of(demos: &[TrimmedDemo], demo_plans: &[Vec<Vector3<f64>>]) -> Self {
+        let mut errors = Self {
+            sum_m: 0.0,
+            per_take_mean_m: Vec::with_capacity(demos.len()),
+            samples: 0,
+        };
+        for (d, plan) in demos.iter().zip(demo_plans) {
             let take_error =
                 d.x.iter()
                     .map(|x| distance_to_polyline(x, plan))
                     .sum::<f64>();
-            path_error += take_error;
-            per_take_path_error_m.push(take_error / d.x.len() as f64);
-            samples += d.x.len();
-            let dv = |v: &Vector3<f64>| DVector::from_column_slice(v.as_slice());
-            Demonstration {
-                x: d.x.iter().map(dv).collect(),
-                xd: d.xd.iter().map(dv).collect(),
-                xdd: d
-                    .f_teacher
-                    .iter()
-                    .zip(&d.f_e)
-                    .map(|(t, e)| dv(&(t + e)))
-                    .collect(),
-                f_e: d.f_e.iter().map(dv).collect(),
-                x_r: x_r.iter().map(dv).collect(),
-            }
-        })
-        .collect();
-    let started = Instant::now();
-    let (stiffness, stiffness_report) =
-        train_encoder_decoder(&stiffness_demos, &options.stiffness)?;
-    progress(
-        "stiffness",
-        options.stiffness.steps,
-        stiffness_report.final_loss,
-    );
-    let stiffness_seconds = started.elapsed().as_secs_f64();
+            errors.sum_m += take_error;
+            errors.per_take_mean_m.push(take_error / d.x.len() as f64);
+            errors.samples += d.x.len();
+        }
+        errors
+    }
+}
 
-    // Errors and stiffness range on the training data, with the real-time evaluator.
-    let realtime = RealtimeStiffness3::from_net(&stiffness)?;
-    let (mut err2, mut var) = (0.0, 0.0);
-    let mut mean_f = Vector3::zeros();
-    for d in &stiffness_demos {
-        for k in 0..d.len() {
-            mean_f += Vector3::from_column_slice(d.control_force(k).as_slice());
+/// The encoder-decoder's training data: each demo with the gate's `references` along it,
+/// its `xdd` set to `f_teacher + f_e` so that the control force is the teacher's (module
+/// docs).
+fn stiffness_demonstrations(
+    demos: &[TrimmedDemo],
+    references: &[Vec<Vector3<f64>>],
+) -> Vec<Demonstration> {
+    let dv = |v: &Vector3<f64>| DVector::from_column_slice(v.as_slice());
+    demos
+        .iter()
+        .zip(references)
+        .map(|(d, x_r)| Demonstration {
+            x: d.x.iter().map(dv).collect(),
+            xd: d.xd.iter().map(dv).collect(),
+            xdd: d
+                .f_teacher
+                .iter()
+                .zip(&d.f_e)
+                .map(|(t, e)| dv(&(t + e)))
+                .collect(),
+            f_e: d.f_e.iter().map(dv).collect(),
+            x_r: x_r.iter().map(dv).collect(),
+        })
+        .collect()
+}
+
+/// The trained stiffness on its own training data, with the real-time evaluator: the
+/// control-force error, the eigenvalue range and the input boxes.
+struct StiffnessFit {
+    /// [`SkillReport::stiffness_nmse`].
+    nmse: f64,
+    /// Sum, smallest and largest of the largest eigenvalue over the samples, N/m.
+    top_eigenvalue_sum: f64,
+    top_eigenvalue_min: f64,
+    top_eigenvalue_max: f64,
+    /// The smallest eigenvalue over the samples, N/m.
+    eigenvalue_min: f64,
+    /// The boxes of [`SkillMeta`], widened by [`INPUT_BOX_MARGIN`].
+    x_box: [[f64; 3]; 2],
+    xd_box: [[f64; 3]; 2],
+    f_e_box: [[f64; 3]; 2],
+}
+
+impl StiffnessFit {
+    /// `samples`: the number of samples of `demos`.
+    fn measure(
+        stiffness: &StiffnessNet,
+        demos: &[Demonstration],
+        samples: usize,
+    ) -> Result<Self, SkillError> {
+        let realtime = RealtimeStiffness3::from_net(stiffness)?;
+        let (mut err2, mut var) = (0.0, 0.0);
+        let mut mean_f = Vector3::zeros();
+        for d in demos {
+            for k in 0..d.len() {
+                mean_f += Vector3::from_column_slice(d.control_force(k).as_slice());
+            }
         }
+        mean_f /= samples as f64;
+        let (mut k_sum, mut k_min, mut k_max) = (0.0, f64::INFINITY, 0.0f64);
+        let mut eig_min = f64::INFINITY;
+        let mut x_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+        let mut xd_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+        let mut f_e_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
+        let widen = |b: &mut [[f64; 3]; 2], v: &DVector<f64>| {
+            for i in 0..3 {
+                b[0][i] = b[0][i].min(v[i]);
+                b[1][i] = b[1][i].max(v[i]);
+            }
+        };
+        for d in demos {
+            for k in 0..d.len() {
+                let v = |a: &DVector<f64>| Vector3::from_column_slice(a.as_slice());
+                let (f, stiff) =
+                    realtime.control_force(&v(&d.x[k]), &v(&d.xd[k]), &v(&d.f_e[k]), &v(&d.x_r[k]));
+                let target = v(&d.control_force(k));
+                err2 += (f - target).norm_squared();
+                var += (target - mean_f).norm_squared();
+                let eig = stiff.symmetric_eigenvalues();
+                let top = eig.max();
+                eig_min = eig_min.min(eig.min());
+                widen(&mut x_box, &d.x[k]);
+                widen(&mut xd_box, &d.xd[k]);
+                widen(&mut f_e_box, &d.f_e[k]);
+                k_sum += top;
+                k_min = k_min.min(top);
+                k_max = k_max.max(top);
+            }
+        }
+        for b in [&mut x_box, &mut xd_box, &mut f_e_box] {
+            for i in 0..3 {
+                let margin = INPUT_BOX_MARGIN * (b[1][i] - b[0][i]);
+                b[0][i] -= margin;
+                b[1][i] += margin;
+            }
+        }
+        Ok(Self {
+            nmse: err2 / var.max(MIN_FORCE_VARIANCE_N2),
+            top_eigenvalue_sum: k_sum,
+            top_eigenvalue_min: k_min,
+            top_eigenvalue_max: k_max,
+            eigenvalue_min: eig_min,
+            x_box,
+            xd_box,
+            f_e_box,
+        })
     }
-    mean_f /= samples as f64;
-    let (mut k_sum, mut k_min, mut k_max) = (0.0, f64::INFINITY, 0.0f64);
-    let mut eig_min = f64::INFINITY;
-    let mut x_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
-    let mut xd_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
-    let mut f_e_box = [[f64::INFINITY; 3], [f64::NEG_INFINITY; 3]];
-    let widen = |b: &mut [[f64; 3]; 2], v: &DVector<f64>| {
-        for i in 0..3 {
-            b[0][i] = b[0][i].min(v[i]);
-            b[1][i] = b[1][i].max(v[i]);
-        }
-    };
-    for d in &stiffness_demos {
-        for k in 0..d.len() {
-            let v = |a: &DVector<f64>| Vector3::from_column_slice(a.as_slice());
-            let (f, stiff) =
-                realtime.control_force(&v(&d.x[k]), &v(&d.xd[k]), &v(&d.f_e[k]), &v(&d.x_r[k]));
-            let target = v(&d.control_force(k));
-            err2 += (f - target).norm_squared();
-            var += (target - mean_f).norm_squared();
-            let eig = stiff.symmetric_eigenvalues();
-            let top = eig.max();
-            eig_min = eig_min.min(eig.min());
-            widen(&mut x_box, &d.x[k]);
-            widen(&mut xd_box, &d.xd[k]);
-            widen(&mut f_e_box, &d.f_e[k]);
-            k_sum += top;
-            k_min = k_min.min(top);
-            k_max = k_max.max(top);
-        }
-    }
-    for b in [&mut x_box, &mut xd_box, &mut f_e_box] {
-        for i in 0..3 {
-            let margin = 0.2 * (b[1][i] - b[0][i]);
-            b[0][i] -= margin;
-            b[1][i] += margin;
-        }
-    }
+}
+
+/// [`SkillMeta::force_limit_n`] from the demos' teacher forces: [`FORCE_LIMIT_MARGIN`]
+/// times their [`FORCE_LIMIT_QUANTILE`], at least [`MIN_FORCE_LIMIT_N`].
+fn teacher_force_limit_n(demos: &[TrimmedDemo], names: &[String]) -> Result<f64, SkillError> {
     let teacher: Vec<Vector3<f64>> = demos.iter().flat_map(|d| d.f_teacher.clone()).collect();
-    let force_limit_n = force_limit_from_demonstrations(&teacher, 0.99, 1.5)
-        .map_err(|e| SkillError::BadRecording {
-            name: names.join(","),
-            reason: e.to_string(),
-        })?
-        .max(10.0);
-    let duration_s = mean_duration_s(&demos);
-    let report = SkillReport {
-        demos: demos.len(),
-        samples,
-        motion_seconds: motion_report.seconds,
-        motion_final_loss: motion_report.final_loss,
-        motion_mean_error_m: motion_error / motion_samples.max(1) as f64,
-        path_mean_error_m: path_error / samples as f64,
-        lead_m,
-        full_push_n: gate.full_push_n,
-        stiffness_seconds,
-        stiffness_nmse: err2 / var.max(1e-12),
-        stiffness_mean_n_per_m: k_sum / samples as f64,
-        stiffness_min_n_per_m: k_min,
-        stiffness_max_n_per_m: k_max,
-        mean_push_n: mean_push_along_motion_n(&demos),
-    };
-    if options.refuse_untrusted {
-        check_trained(&names, &report, &per_take_path_error_m, &scene_plan)?;
-    }
-    let meta = SkillMeta {
-        format_version: SKILL_FORMAT_VERSION,
-        recordings: names,
-        lead_m,
-        full_push_n: gate.full_push_n,
-        duration_s,
-        model_rotation: [
-            [rotation[(0, 0)], rotation[(0, 1)], rotation[(0, 2)]],
-            [rotation[(1, 0)], rotation[(1, 1)], rotation[(1, 2)]],
-            [rotation[(2, 0)], rotation[(2, 1)], rotation[(2, 2)]],
-        ],
-        force_limit_n,
-        stiffness_range_n_per_m: [0.5 * eig_min, 1.5 * k_max],
-        xd_box,
-        f_e_box,
-        x_box,
-        scene: recordings[0].sidecar.scene.clone(),
-        training: serde_json::to_value(&report).unwrap_or_default(),
-    };
-    Ok((
-        Skill {
-            motion,
-            stiffness,
-            meta,
-        },
-        report,
-    ))
+    Ok(
+        force_limit_from_demonstrations(&teacher, FORCE_LIMIT_QUANTILE, FORCE_LIMIT_MARGIN)
+            .map_err(|e| SkillError::BadRecording {
+                name: names.join(","),
+                reason: e.to_string(),
+            })?
+            .max(MIN_FORCE_LIMIT_N),
+    )
 }
 
 /// How the plan the skill runs for its own scene (the first recording's: start to goal,
