@@ -424,9 +424,7 @@ impl Chain {
         let mut warnings = Vec::new();
         let tree = Tree::new(robot)?;
         validate_numbers(robot)?;
-        let tip = options.tip.as_deref();
-
-        let tip_index = match tip {
+        let tip_index = match options.tip.as_deref() {
             Some(name) => *tree
                 .link_index
                 .get(name)
@@ -435,72 +433,12 @@ impl Chain {
                 })?,
             None => tree.default_tip(robot),
         };
-        // Chain joints root -> tip.
-        let mut chain_joints = Vec::new();
-        let mut link = tip_index;
-        while let Some(j) = tree.parent_joint[link] {
-            chain_joints.push(j);
-            link = tree.link_index[&robot.joints[j].parent.link];
-        }
-        chain_joints.reverse();
-        let chain_set: HashSet<usize> = chain_joints.iter().copied().collect();
-
-        // Assign each link to a body, walking the tree from the root.
-        let n_links = robot.links.len();
-        let mut body_of = vec![0usize; n_links];
-        let mut in_body = vec![Isometry3::identity(); n_links];
-        let mut joints = Vec::new();
-        let mut queue = VecDeque::from([tree.root]);
-        let mut moving_index: HashMap<usize, usize> = HashMap::new();
-        for &j in &chain_joints {
-            let joint = &robot.joints[j];
-            if matches!(
-                joint.joint_type,
-                urdf_rs::JointType::Revolute
-                    | urdf_rs::JointType::Continuous
-                    | urdf_rs::JointType::Prismatic
-            ) {
-                moving_index.insert(j, moving_index.len());
-            }
-        }
-        while let Some(parent) = queue.pop_front() {
-            for &j in &tree.children[parent] {
-                let joint = &robot.joints[j];
-                let child = tree.link_index[&joint.child.link];
-                let origin = pose(&joint.origin);
-                if let (true, Some(&k)) = (chain_set.contains(&j), moving_index.get(&j)) {
-                    joints.push((
-                        k,
-                        chain_joint(joint, in_body[parent] * origin, &mut warnings)?,
-                    ));
-                    body_of[child] = k + 1;
-                    in_body[child] = Isometry3::identity();
-                } else {
-                    match joint.joint_type {
-                        urdf_rs::JointType::Fixed
-                        | urdf_rs::JointType::Revolute
-                        | urdf_rs::JointType::Continuous
-                        | urdf_rs::JointType::Prismatic => {}
-                        ref other => {
-                            return Err(RobotError::UnsupportedJoint {
-                                joint: joint.name.clone(),
-                                kind: format!("{other:?}").to_lowercase(),
-                            });
-                        }
-                    }
-                    if joint.joint_type != urdf_rs::JointType::Fixed {
-                        // Off-chain moving joint (a finger): held at q = 0; its numbers are
-                        // still checked, its limits do not matter.
-                        chain_joint(joint, origin, &mut Vec::new())?;
-                    }
-                    body_of[child] = body_of[parent];
-                    in_body[child] = in_body[parent] * origin;
-                }
-                queue.push_back(child);
-            }
-        }
-        joints.sort_by_key(|(k, _)| *k);
-        let joints: Vec<ChainJoint> = joints.into_iter().map(|(_, j)| j).collect();
+        let chain_joints = tree.joints_to(robot, tip_index);
+        let BodyPlacement {
+            body_of,
+            in_body,
+            joints,
+        } = BodyPlacement::of(robot, &tree, &chain_joints, &mut warnings)?;
         if joints.is_empty() {
             return Err(RobotError::NoMovableJoints {
                 root: robot.links[tree.root].name.clone(),
@@ -523,7 +461,7 @@ impl Chain {
         // Lump the links' inertias into their bodies.
         let mut bodies = vec![RigidInertia::zero(); joints.len()];
         let mut base_mass = 0.0;
-        let mut links = Vec::with_capacity(n_links);
+        let mut links = Vec::with_capacity(robot.links.len());
         for (l, link) in robot.links.iter().enumerate() {
             let inertial = link_inertias[l].transformed(&in_body[l]);
             if body_of[l] == 0 {
@@ -532,61 +470,18 @@ impl Chain {
                 let b = &mut bodies[body_of[l] - 1];
                 *b = b.combined(&inertial);
             }
-            let approx = fallback_shape(&link_inertias[l]);
-            let shapes =
-                |geometries: Vec<(&urdf_rs::Pose, &urdf_rs::Geometry, Option<[f64; 4]>)>,
-                 warnings: &mut Vec<String>| {
-                    geometries
-                        .into_iter()
-                        .map(|(p, g, rgba)| {
-                            resolve_shape(
-                                g,
-                                (base_dir, &options.package_path),
-                                &link.name,
-                                &approx,
-                                warnings,
-                            )
-                            .map(|(shape, at_com)| ShapeInstance {
-                                origin: if at_com {
-                                    Isometry3::from_parts(
-                                        Translation3::from(link_inertias[l].com),
-                                        UnitQuaternion::identity(),
-                                    )
-                                } else {
-                                    pose(p)
-                                },
-                                shape,
-                                rgba,
-                            })
-                        })
-                        .collect::<Vec<_>>()
-                };
-            let visuals = shapes(
-                link.visual
-                    .iter()
-                    .map(|v| {
-                        (
-                            &v.origin,
-                            &v.geometry,
-                            material_rgba(v.material.as_ref(), &robot.materials),
-                        )
-                    })
-                    .collect(),
-                &mut warnings,
-            );
-            let collisions = shapes(
-                link.collision
-                    .iter()
-                    .map(|c| (&c.origin, &c.geometry, None))
-                    .collect(),
-                &mut warnings,
-            );
+            let shapes = LinkShapes {
+                link,
+                inertia: &link_inertias[l],
+                base_dir,
+                package_path: &options.package_path,
+            };
             links.push(LinkGeometry {
                 name: link.name.clone(),
                 body: body_of[l],
                 link_in_body: in_body[l],
-                visuals: visuals.into_iter().flatten().collect(),
-                collisions: collisions.into_iter().flatten().collect(),
+                visuals: shapes.visuals(&robot.materials, &mut warnings),
+                collisions: shapes.collisions(&mut warnings),
             });
         }
         for (i, b) in bodies.iter().enumerate() {
@@ -833,6 +728,18 @@ impl Tree {
         })
     }
 
+    /// The joints from the root to link `tip`, in that order.
+    fn joints_to(&self, robot: &urdf_rs::Robot, tip: usize) -> Vec<usize> {
+        let mut joints = Vec::new();
+        let mut link = tip;
+        while let Some(j) = self.parent_joint[link] {
+            joints.push(j);
+            link = self.link_index[&robot.joints[j].parent.link];
+        }
+        joints.reverse();
+        joints
+    }
+
     /// The end of the longest chain (see [`Chain::from_urdf`]).
     fn default_tip(&self, robot: &urdf_rs::Robot) -> usize {
         let mut best = (0usize, 0.0f64, self.root);
@@ -857,6 +764,154 @@ impl Tree {
             }
         }
         best.2
+    }
+}
+
+/// Where each link of a URDF sits on the chain: on which body (0 the fixed base, `i + 1`
+/// the body of moving joint `i`) and where in that body's frame, with the chain's moving
+/// joints in order from the root.
+struct BodyPlacement {
+    body_of: Vec<usize>,
+    /// Body frame -> link frame (off-chain joints at q = 0).
+    in_body: Vec<Isometry3<f64>>,
+    joints: Vec<ChainJoint>,
+}
+
+impl BodyPlacement {
+    /// Walks the tree from the root: a moving joint of `chain_joints` starts a new body,
+    /// any other joint (fixed, or an off-chain finger held at q = 0) keeps its child on its
+    /// parent's body. Every joint's numbers are checked; a joint type the chain cannot hold
+    /// is refused.
+    fn of(
+        robot: &urdf_rs::Robot,
+        tree: &Tree,
+        chain_joints: &[usize],
+        warnings: &mut Vec<String>,
+    ) -> Result<Self, RobotError> {
+        let chain_set: HashSet<usize> = chain_joints.iter().copied().collect();
+        let n_links = robot.links.len();
+        let mut body_of = vec![0usize; n_links];
+        let mut in_body = vec![Isometry3::identity(); n_links];
+        let mut joints = Vec::new();
+        let mut queue = VecDeque::from([tree.root]);
+        let mut moving_index: HashMap<usize, usize> = HashMap::new();
+        for &j in chain_joints {
+            let joint = &robot.joints[j];
+            if matches!(
+                joint.joint_type,
+                urdf_rs::JointType::Revolute
+                    | urdf_rs::JointType::Continuous
+                    | urdf_rs::JointType::Prismatic
+            ) {
+                moving_index.insert(j, moving_index.len());
+            }
+        }
+        while let Some(parent) = queue.pop_front() {
+            for &j in &tree.children[parent] {
+                let joint = &robot.joints[j];
+                let child = tree.link_index[&joint.child.link];
+                let origin = pose(&joint.origin);
+                if let (true, Some(&k)) = (chain_set.contains(&j), moving_index.get(&j)) {
+                    joints.push((k, chain_joint(joint, in_body[parent] * origin, warnings)?));
+                    body_of[child] = k + 1;
+                    in_body[child] = Isometry3::identity();
+                } else {
+                    match joint.joint_type {
+                        urdf_rs::JointType::Fixed
+                        | urdf_rs::JointType::Revolute
+                        | urdf_rs::JointType::Continuous
+                        | urdf_rs::JointType::Prismatic => {}
+                        ref other => {
+                            return Err(RobotError::UnsupportedJoint {
+                                joint: joint.name.clone(),
+                                kind: format!("{other:?}").to_lowercase(),
+                            });
+                        }
+                    }
+                    if joint.joint_type != urdf_rs::JointType::Fixed {
+                        // Off-chain moving joint (a finger): held at q = 0; its numbers are
+                        // still checked, its limits do not matter.
+                        chain_joint(joint, origin, &mut Vec::new())?;
+                    }
+                    body_of[child] = body_of[parent];
+                    in_body[child] = in_body[parent] * origin;
+                }
+                queue.push_back(child);
+            }
+        }
+        joints.sort_by_key(|(k, _)| *k);
+        Ok(Self {
+            body_of,
+            in_body,
+            joints: joints.into_iter().map(|(_, j)| j).collect(),
+        })
+    }
+}
+
+/// Turns one link's URDF visuals and collisions into [`ShapeInstance`]s; a mesh that
+/// cannot be used becomes the link's inertia-equivalent box at its centre of mass.
+struct LinkShapes<'a> {
+    link: &'a urdf_rs::Link,
+    inertia: &'a RigidInertia,
+    base_dir: Option<&'a Path>,
+    package_path: &'a [PathBuf],
+}
+
+impl LinkShapes<'_> {
+    fn visuals(
+        &self,
+        materials: &[urdf_rs::Material],
+        warnings: &mut Vec<String>,
+    ) -> Vec<ShapeInstance> {
+        let geometries = self.link.visual.iter().map(|v| {
+            (
+                &v.origin,
+                &v.geometry,
+                material_rgba(v.material.as_ref(), materials),
+            )
+        });
+        self.resolve(geometries.collect(), warnings)
+    }
+
+    fn collisions(&self, warnings: &mut Vec<String>) -> Vec<ShapeInstance> {
+        let geometries = self
+            .link
+            .collision
+            .iter()
+            .map(|c| (&c.origin, &c.geometry, None));
+        self.resolve(geometries.collect(), warnings)
+    }
+
+    fn resolve(
+        &self,
+        geometries: Vec<(&urdf_rs::Pose, &urdf_rs::Geometry, Option<[f64; 4]>)>,
+        warnings: &mut Vec<String>,
+    ) -> Vec<ShapeInstance> {
+        let approx = fallback_shape(self.inertia);
+        geometries
+            .into_iter()
+            .filter_map(|(p, g, rgba)| {
+                resolve_shape(
+                    g,
+                    (self.base_dir, self.package_path),
+                    &self.link.name,
+                    &approx,
+                    warnings,
+                )
+                .map(|(shape, at_com)| ShapeInstance {
+                    origin: if at_com {
+                        Isometry3::from_parts(
+                            Translation3::from(self.inertia.com),
+                            UnitQuaternion::identity(),
+                        )
+                    } else {
+                        pose(p)
+                    },
+                    shape,
+                    rgba,
+                })
+            })
+            .collect()
     }
 }
 
