@@ -64,46 +64,7 @@ pub enum MotionCommand {
     },
     /// Generate motions from a saved model (or train one first with --shape), passing via
     /// points and avoiding circular obstacles without retraining (eq. 11-14).
-    Reproduce {
-        /// A model directory written by `lasa train`.
-        #[arg(long = "model", value_name = "DIR")]
-        model_dir: Option<PathBuf>,
-        /// The shape: trains a model first when no --model is given, else checks the model
-        /// was trained on it.
-        #[arg(long)]
-        shape: Option<String>,
-        /// A start `x,y` in mm (repeatable); default: the demonstrations' starts.
-        #[arg(long = "start", value_name = "X,Y", allow_hyphen_values = true)]
-        starts: Vec<String>,
-        /// A via point `x,y` in mm (repeatable); passed in order of energy.
-        #[arg(long = "via", value_name = "X,Y", allow_hyphen_values = true)]
-        vias: Vec<String>,
-        /// A circular obstacle `x,y,r` in mm (repeatable): its safety boundary.
-        #[arg(long = "obstacle", value_name = "X,Y,R", allow_hyphen_values = true)]
-        obstacles: Vec<String>,
-        /// A new goal `x,y` in mm (default: the demonstrations' goal).
-        #[arg(long, value_name = "X,Y", allow_hyphen_values = true)]
-        goal: Option<String>,
-        /// Samples per trajectory (default: as the demonstrations, 1000 for LASA).
-        #[arg(long)]
-        samples: Option<usize>,
-        /// Accept starts and via points outside the data region (+10 %) with a warning
-        /// instead of an error.
-        #[arg(long)]
-        allow_outside: bool,
-        /// Save the model trained for --shape here.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Replace a model already in --out.
-        #[arg(long)]
-        force: bool,
-        #[command(flatten)]
-        train: ModelArgs,
-        /// Print JSON: {"trajectories": [{"start", "points", "via_pass_mm", "via_unreachable",
-        /// "min_clearance_mm", ...}]}.
-        #[arg(long)]
-        json: bool,
-    },
+    Reproduce(ReproduceArgs),
     /// Write the motion figures (Fig. 6-8 style PNGs) and Table 1 (markdown) into a directory.
     Figures {
         /// Output directory (created if missing).
@@ -124,6 +85,49 @@ pub enum MotionCommand {
         #[arg(long)]
         force: bool,
     },
+}
+
+// The options of `lasa reproduce`; its help is the doc comment of `MotionCommand::Reproduce`.
+#[derive(Debug, Args)]
+pub struct ReproduceArgs {
+    /// A model directory written by `lasa train`.
+    #[arg(long = "model", value_name = "DIR")]
+    model_dir: Option<PathBuf>,
+    /// The shape: trains a model first when no --model is given, else checks the model
+    /// was trained on it.
+    #[arg(long)]
+    shape: Option<String>,
+    /// A start `x,y` in mm (repeatable); default: the demonstrations' starts.
+    #[arg(long = "start", value_name = "X,Y", allow_hyphen_values = true)]
+    starts: Vec<String>,
+    /// A via point `x,y` in mm (repeatable); passed in order of energy.
+    #[arg(long = "via", value_name = "X,Y", allow_hyphen_values = true)]
+    vias: Vec<String>,
+    /// A circular obstacle `x,y,r` in mm (repeatable): its safety boundary.
+    #[arg(long = "obstacle", value_name = "X,Y,R", allow_hyphen_values = true)]
+    obstacles: Vec<String>,
+    /// A new goal `x,y` in mm (default: the demonstrations' goal).
+    #[arg(long, value_name = "X,Y", allow_hyphen_values = true)]
+    goal: Option<String>,
+    /// Samples per trajectory (default: as the demonstrations, 1000 for LASA).
+    #[arg(long)]
+    samples: Option<usize>,
+    /// Accept starts and via points outside the data region (+10 %) with a warning
+    /// instead of an error.
+    #[arg(long)]
+    allow_outside: bool,
+    /// Save the model trained for --shape here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Replace a model already in --out.
+    #[arg(long)]
+    force: bool,
+    #[command(flatten)]
+    train: ModelArgs,
+    /// Print JSON: {"trajectories": [{"start", "points", "via_pass_mm", "via_unreachable",
+    /// "min_clearance_mm", ...}]}.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Parses `x,y` (finite numbers).
@@ -598,6 +602,13 @@ fn protocol_bench(version: &str, list: &str, model: &ModelArgs, json: bool) -> a
             mean,
         });
     }
+    print_protocol_table(method, &rows, &mean);
+    Ok(())
+}
+
+/// The table of `lasa bench --protocol`: a train and a held-out row per shape, then the
+/// mean.
+fn print_protocol_table(method: Method, rows: &[ProtocolRow], mean: &ProtocolMeanRow) {
     println!(
         "{} v{}, method {}: trained on demos 1-4, scored on 1-4 (train) and 5-7 (held out); mm, mm/s, mm^2",
         protocol::PROTOCOL_NAME,
@@ -642,7 +653,7 @@ fn protocol_bench(version: &str, list: &str, model: &ModelArgs, json: bool) -> a
             table.row(row);
         }
     };
-    for r in &rows {
+    for r in rows {
         let g = r.scores.start_grid;
         add(
             &r.name,
@@ -661,7 +672,6 @@ fn protocol_bench(version: &str, list: &str, model: &ModelArgs, json: bool) -> a
         mean.train_seconds,
     );
     table.print();
-    Ok(())
 }
 
 /// One row of `lasa bench --json`.
@@ -746,7 +756,6 @@ fn parse_shapes(list: &str) -> anyhow::Result<Vec<String>> {
 }
 
 pub fn run(command: MotionCommand) -> anyhow::Result<()> {
-    let dir = impedance_lfd::lasa_dir();
     match command {
         MotionCommand::Train {
             shape,
@@ -754,48 +763,7 @@ pub fn run(command: MotionCommand) -> anyhow::Result<()> {
             force,
             model,
             json,
-        } => {
-            let method = Method::parse(&model.method)?;
-            if method == Method::Kmp {
-                anyhow::bail!(
-                    "lasa train trains a flow model (sdsef or sdsef-velocity); KMP has nothing to save"
-                );
-            }
-            let shape = lasa::load_shape(&shape, &dir)?;
-            let out = out.unwrap_or_else(|| {
-                PathBuf::from("models").join(format!("{}-{}", shape.name, method.name()))
-            });
-            refuse_to_replace_model(&out, force)?;
-            let (trained, seconds) = train_shape(&shape, method, &model)?;
-            trained
-                .save(&out)
-                .with_context(|| format!("saving the model to {}", out.display()))?;
-            let scores = train::score_lasa(&trained, &shape)?;
-            if json {
-                return print_json(&TrainOutput {
-                    shape: shape.name.clone(),
-                    method: method.name().into(),
-                    model_dir: out.display().to_string(),
-                    scores,
-                    train_seconds: seconds,
-                    alpha: trained.meta.alpha,
-                    scale_mm: trained.meta.scale,
-                    training: trained.meta.training.clone(),
-                });
-            }
-            println!(
-                "{} ({}): trained in {seconds:.2} s, saved to {}",
-                shape.name,
-                method.name(),
-                out.display()
-            );
-            let mut table = Table::new(COLUMNS);
-            let mut row = vec![shape.name.clone()];
-            row.extend(score_cells(&scores, seconds));
-            table.row(row);
-            table.print();
-            Ok(())
-        }
+        } => train_command(&shape, out, force, &model, json),
         MotionCommand::Bench {
             shapes,
             protocol: Some(version),
@@ -807,138 +775,8 @@ pub fn run(command: MotionCommand) -> anyhow::Result<()> {
             protocol: None,
             model,
             json,
-        } => {
-            let method = Method::parse(&model.method)?;
-            let loaded = bench_shapes(&shapes, method, &model)?;
-            // `bench` runs the public reference for sdsef-velocity: validate its options
-            // too, before the first (long) training run.
-            if matches!(method, Method::SdsefVelocity) {
-                drop(model.reference_config()?);
-            }
-            let mut rows = Vec::new();
-            for shape in &loaded {
-                let (scores, seconds) = match method {
-                    Method::Kmp => kmp_scores(shape)?,
-                    Method::SdsefVelocity => reference_scores(shape, &model)?,
-                    _ => {
-                        let (trained, seconds) = train_shape(shape, method, &model)?;
-                        (train::score_lasa(&trained, shape)?, seconds)
-                    }
-                };
-                if !json {
-                    eprintln!(
-                        "{}: dtw {:.3} mm, sea {:.1} mm^2, converged {:.3}, {seconds:.2} s",
-                        shape.name, scores.dtw_mm, scores.sea_mm2, scores.converged_fraction
-                    );
-                }
-                rows.push(BenchRow {
-                    name: shape.name.clone(),
-                    scores,
-                    train_seconds: seconds,
-                });
-            }
-            let all: Vec<ShapeScores> = rows.iter().map(|r| r.scores).collect();
-            let mean = BenchMean {
-                scores: ShapeScores::mean(&all),
-                train_seconds: rows.iter().map(|r| r.train_seconds).sum::<f64>()
-                    / rows.len().max(1) as f64,
-            };
-            if json {
-                return print_json(&BenchOutput {
-                    method: method.name().into(),
-                    shapes: rows,
-                    mean,
-                });
-            }
-            println!("method: {}", method.name());
-            let mut table = Table::new(COLUMNS);
-            for r in &rows {
-                let mut row = vec![r.name.clone()];
-                row.extend(score_cells(&r.scores, r.train_seconds));
-                table.row(row);
-            }
-            let mut row = vec!["mean".to_owned()];
-            row.extend(score_cells(&mean.scores, mean.train_seconds));
-            table.row(row);
-            table.print();
-            Ok(())
-        }
-        MotionCommand::Reproduce {
-            model_dir,
-            shape,
-            starts,
-            vias,
-            obstacles,
-            goal,
-            samples,
-            allow_outside,
-            out,
-            force,
-            train,
-            json,
-        } => {
-            // Points are parsed here (not by clap) so that bad input is an error like any
-            // other: exit code 1 and a message naming the option.
-            let points = |option: &str, values: &[String]| -> anyhow::Result<Vec<[f64; 2]>> {
-                values
-                    .iter()
-                    .map(|v| parse_point(v).map_err(|e| anyhow::anyhow!("--{option} {e}")))
-                    .collect()
-            };
-            let starts = points("start", &starts)?;
-            let vias = points("via", &vias)?;
-            let goal = points("goal", goal.as_slice())?.first().copied();
-            let obstacles: Vec<[f64; 3]> = obstacles
-                .iter()
-                .map(|v| parse_circle(v).map_err(|e| anyhow::anyhow!("--obstacle {e}")))
-                .collect::<anyhow::Result<_>>()?;
-            if let Some(n) = samples
-                && !(2..=MAX_SAMPLES).contains(&n)
-            {
-                anyhow::bail!("--samples {n}: a trajectory needs 2 to {MAX_SAMPLES} samples");
-            }
-            if let Some(out) = &out {
-                refuse_to_replace_model(out, force)?;
-            }
-            let (model, shape, trained) =
-                model_for(model_dir.as_deref(), shape.as_deref(), &train)?;
-            if let (Some(out), Some(_)) = (&out, trained) {
-                model
-                    .save(out)
-                    .with_context(|| format!("saving the model to {}", out.display()))?;
-            }
-            let mut rollout = RolloutOptions::for_shape(&shape);
-            if let Some(n) = samples {
-                rollout.samples = n;
-            }
-            let request = ReproduceRequest {
-                starts,
-                via_points: vias,
-                obstacles,
-                goal,
-                options: ModulationOptions {
-                    rollout,
-                    region_policy: if allow_outside {
-                        RegionPolicy::Warn
-                    } else {
-                        RegionPolicy::Reject
-                    },
-                    ..ModulationOptions::default()
-                },
-            };
-            let report = modulation::reproduce(&model, &shape, &request)
-                .with_context(|| format!("reproducing {}", shape.name))?;
-            if json {
-                return print_json(&ReproduceOutput {
-                    shape: shape.name.clone(),
-                    model_dir: model_dir.map(|d| d.display().to_string()),
-                    train_seconds: trained,
-                    report,
-                });
-            }
-            print_reproduce(&shape.name, &report);
-            Ok(())
-        }
+        } => bench_command(&shapes, &model, json),
+        MotionCommand::Reproduce(args) => reproduce_command(args),
         MotionCommand::Figures {
             out,
             shapes,
@@ -953,6 +791,193 @@ pub fn run(command: MotionCommand) -> anyhow::Result<()> {
             figures_command(&out, &shapes, model_dir.as_deref(), &train, json)
         }
     }
+}
+
+/// `lasa train`: trains a flow model on one shape, saves it and prints its scores.
+fn train_command(
+    shape: &str,
+    out: Option<PathBuf>,
+    force: bool,
+    model: &ModelArgs,
+    json: bool,
+) -> anyhow::Result<()> {
+    let dir = impedance_lfd::lasa_dir();
+    let method = Method::parse(&model.method)?;
+    if method == Method::Kmp {
+        anyhow::bail!(
+            "lasa train trains a flow model (sdsef or sdsef-velocity); KMP has nothing to save"
+        );
+    }
+    let shape = lasa::load_shape(shape, &dir)?;
+    let out = out.unwrap_or_else(|| {
+        PathBuf::from("models").join(format!("{}-{}", shape.name, method.name()))
+    });
+    refuse_to_replace_model(&out, force)?;
+    let (trained, seconds) = train_shape(&shape, method, model)?;
+    trained
+        .save(&out)
+        .with_context(|| format!("saving the model to {}", out.display()))?;
+    let scores = train::score_lasa(&trained, &shape)?;
+    if json {
+        return print_json(&TrainOutput {
+            shape: shape.name.clone(),
+            method: method.name().into(),
+            model_dir: out.display().to_string(),
+            scores,
+            train_seconds: seconds,
+            alpha: trained.meta.alpha,
+            scale_mm: trained.meta.scale,
+            training: trained.meta.training.clone(),
+        });
+    }
+    println!(
+        "{} ({}): trained in {seconds:.2} s, saved to {}",
+        shape.name,
+        method.name(),
+        out.display()
+    );
+    let mut table = Table::new(COLUMNS);
+    let mut row = vec![shape.name.clone()];
+    row.extend(score_cells(&scores, seconds));
+    table.row(row);
+    table.print();
+    Ok(())
+}
+
+/// `lasa bench` (without `--protocol`): trains and scores one method on each shape.
+fn bench_command(shapes: &str, model: &ModelArgs, json: bool) -> anyhow::Result<()> {
+    let method = Method::parse(&model.method)?;
+    let loaded = bench_shapes(shapes, method, model)?;
+    // `bench` runs the public reference for sdsef-velocity: validate its options
+    // too, before the first (long) training run.
+    if matches!(method, Method::SdsefVelocity) {
+        drop(model.reference_config()?);
+    }
+    let mut rows = Vec::new();
+    for shape in &loaded {
+        let (scores, seconds) = match method {
+            Method::Kmp => kmp_scores(shape)?,
+            Method::SdsefVelocity => reference_scores(shape, model)?,
+            _ => {
+                let (trained, seconds) = train_shape(shape, method, model)?;
+                (train::score_lasa(&trained, shape)?, seconds)
+            }
+        };
+        if !json {
+            eprintln!(
+                "{}: dtw {:.3} mm, sea {:.1} mm^2, converged {:.3}, {seconds:.2} s",
+                shape.name, scores.dtw_mm, scores.sea_mm2, scores.converged_fraction
+            );
+        }
+        rows.push(BenchRow {
+            name: shape.name.clone(),
+            scores,
+            train_seconds: seconds,
+        });
+    }
+    let all: Vec<ShapeScores> = rows.iter().map(|r| r.scores).collect();
+    let mean = BenchMean {
+        scores: ShapeScores::mean(&all),
+        train_seconds: rows.iter().map(|r| r.train_seconds).sum::<f64>() / rows.len().max(1) as f64,
+    };
+    if json {
+        return print_json(&BenchOutput {
+            method: method.name().into(),
+            shapes: rows,
+            mean,
+        });
+    }
+    println!("method: {}", method.name());
+    let mut table = Table::new(COLUMNS);
+    for r in &rows {
+        let mut row = vec![r.name.clone()];
+        row.extend(score_cells(&r.scores, r.train_seconds));
+        table.row(row);
+    }
+    let mut row = vec!["mean".to_owned()];
+    row.extend(score_cells(&mean.scores, mean.train_seconds));
+    table.row(row);
+    table.print();
+    Ok(())
+}
+
+/// `lasa reproduce`: motions from a saved (or freshly trained) model through via points
+/// and around obstacles.
+fn reproduce_command(args: ReproduceArgs) -> anyhow::Result<()> {
+    let ReproduceArgs {
+        model_dir,
+        shape,
+        starts,
+        vias,
+        obstacles,
+        goal,
+        samples,
+        allow_outside,
+        out,
+        force,
+        train,
+        json,
+    } = args;
+    // Points are parsed here (not by clap) so that bad input is an error like any
+    // other: exit code 1 and a message naming the option.
+    let points = |option: &str, values: &[String]| -> anyhow::Result<Vec<[f64; 2]>> {
+        values
+            .iter()
+            .map(|v| parse_point(v).map_err(|e| anyhow::anyhow!("--{option} {e}")))
+            .collect()
+    };
+    let starts = points("start", &starts)?;
+    let vias = points("via", &vias)?;
+    let goal = points("goal", goal.as_slice())?.first().copied();
+    let obstacles: Vec<[f64; 3]> = obstacles
+        .iter()
+        .map(|v| parse_circle(v).map_err(|e| anyhow::anyhow!("--obstacle {e}")))
+        .collect::<anyhow::Result<_>>()?;
+    if let Some(n) = samples
+        && !(2..=MAX_SAMPLES).contains(&n)
+    {
+        anyhow::bail!("--samples {n}: a trajectory needs 2 to {MAX_SAMPLES} samples");
+    }
+    if let Some(out) = &out {
+        refuse_to_replace_model(out, force)?;
+    }
+    let (model, shape, trained) = model_for(model_dir.as_deref(), shape.as_deref(), &train)?;
+    if let (Some(out), Some(_)) = (&out, trained) {
+        model
+            .save(out)
+            .with_context(|| format!("saving the model to {}", out.display()))?;
+    }
+    let mut rollout = RolloutOptions::for_shape(&shape);
+    if let Some(n) = samples {
+        rollout.samples = n;
+    }
+    let request = ReproduceRequest {
+        starts,
+        via_points: vias,
+        obstacles,
+        goal,
+        options: ModulationOptions {
+            rollout,
+            region_policy: if allow_outside {
+                RegionPolicy::Warn
+            } else {
+                RegionPolicy::Reject
+            },
+            ..ModulationOptions::default()
+        },
+    };
+    let report = modulation::reproduce(&model, &shape, &request)
+        .with_context(|| format!("reproducing {}", shape.name))?;
+    if json {
+        return print_json(&ReproduceOutput {
+            shape: shape.name.clone(),
+            model_dir: model_dir.map(|d| d.display().to_string()),
+            train_seconds: trained,
+            report,
+        });
+    }
+    print_reproduce(&shape.name, &report);
+    Ok(())
 }
 
 /// The model `reproduce` works with: loaded from `model_dir` (checked against `shape` if
