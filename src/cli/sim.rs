@@ -435,13 +435,10 @@ pub struct ScriptedRun<'a> {
     pub orientation_hold_nm_per_rad: f64,
 }
 
-/// Runs `run` on the shipped Panda and summarises it.
-pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
-    run_scripted_on(run, None)
-}
-
-/// Runs `run` on `arm` (default: the shipped Panda) and summarises it.
-pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Result<RunSummary> {
+/// The headless app of a scripted run, primed: `arm` (default: the shipped Panda) at
+/// rest with its tip at the scene's start, the recorder, the skill and the run's tracker
+/// in place, the controller mode not yet switched to `run.kind`.
+fn scripted_app(run: &ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Result<App> {
     let mut app = headless_app(STEPS_PER_UPDATE);
     if let Some(chain) = arm {
         let arm = RobotArm::for_chain(chain.clone()).map_err(|e| anyhow::anyhow!(e))?;
@@ -496,6 +493,18 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
     }
     let nominal = nominal_plan(world.resource::<ActiveSkill>().skill.as_deref(), run.scene);
     world.resource_mut::<RunTracker>().nominal = nominal;
+    Ok(app)
+}
+
+/// Runs `run` on the shipped Panda and summarises it.
+pub fn run_scripted(run: ScriptedRun<'_>) -> anyhow::Result<RunSummary> {
+    run_scripted_on(run, None)
+}
+
+/// Runs `run` on `arm` (default: the shipped Panda) and summarises it.
+pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Result<RunSummary> {
+    let mut app = scripted_app(&run, arm)?;
+    let world = app.world_mut();
     world.resource_mut::<ControlMode>().0 = run.kind;
     world.insert_resource(run.human);
     if let Some(teacher) = run.teacher {

@@ -355,6 +355,21 @@ impl Tag {
     }
 }
 
+/// The sub-elements a miMATRIX element opens with, read by `Reader::array_header`.
+struct ArrayHeader {
+    /// The array class (`MX_CELL`, `MX_STRUCT`, ...).
+    class: u8,
+    complex: bool,
+    /// Where the array flags are, for errors.
+    flags_offset: usize,
+    dims: Vec<usize>,
+    /// The number of elements, the product of `dims`.
+    count: usize,
+    name: String,
+    /// Just after the name.
+    cursor: usize,
+}
+
 /// Reads elements from one buffer: the file itself, or an inflated compressed element.
 struct Reader<'a> {
     bytes: &'a [u8],
@@ -570,96 +585,35 @@ impl<'a> Reader<'a> {
                 },
             ));
         }
-        let mut cursor = tag.data_offset;
-        let flags_tag = self.tag(cursor, "array flags")?;
-        let flags = self.u32_at(flags_tag.data_offset, "array flags")?;
-        let class = (flags & 0xff) as u8;
-        let complex = flags & 0x0800 != 0;
-        cursor = flags_tag.end_aligned();
-
-        let dims_tag = self.tag(cursor, "array dimensions")?;
-        let dims: Vec<usize> = self
-            .numbers(&dims_tag, "array dimensions")?
-            .into_iter()
-            .map(|d| d.max(0.0) as usize)
-            .collect();
-        cursor = dims_tag.end_aligned();
-        let count = dims
-            .iter()
-            .try_fold(1usize, |acc, &d| acc.checked_mul(d))
-            .ok_or_else(|| self.malformed(dims_tag.data_offset, "dimensions overflow".into()))?;
-
-        let name_tag = self.tag(cursor, "array name")?;
-        let name = String::from_utf8_lossy(self.payload(&name_tag, "array name")?).into_owned();
-        cursor = name_tag.end_aligned();
-
+        let ArrayHeader {
+            class,
+            complex,
+            flags_offset,
+            dims,
+            count,
+            name,
+            mut cursor,
+        } = self.array_header(tag)?;
         let value = match class {
             MX_CELL => {
-                // Every item has at least an 8-byte tag inside this element.
-                self.fits(cursor, end, count, 1, "cell items")?;
-                let mut items = Vec::with_capacity(count);
-                for _ in 0..count {
-                    let item_tag = self.tag(cursor, "a cell item")?;
-                    self.expect_matrix(&item_tag, cursor, "a cell item")?;
-                    items.push(self.matrix(&item_tag, depth + 1)?.1);
-                    cursor = item_tag.end_aligned();
-                }
+                let (items, after) = self.cell_items(cursor, end, count, depth)?;
+                cursor = after;
                 MatValue::Cell { dims, items }
             }
             MX_STRUCT => {
-                let len_tag = self.tag(cursor, "struct field-name length")?;
-                let name_len =
-                    self.u32_at(len_tag.data_offset, "struct field-name length")? as usize;
-                cursor = len_tag.end_aligned();
-                let names_tag = self.tag(cursor, "struct field names")?;
-                let raw = self.payload(&names_tag, "struct field names")?;
-                if name_len == 0 && !raw.is_empty() {
-                    return Err(self.malformed(cursor, "struct field-name length is 0".into()));
-                }
-                let field_names: Vec<String> = if name_len == 0 {
-                    vec![]
-                } else {
-                    raw.chunks(name_len)
-                        .map(|c| {
-                            let end = c.iter().position(|&b| b == 0).unwrap_or(c.len());
-                            String::from_utf8_lossy(&c[..end]).into_owned()
-                        })
-                        .collect()
-                };
-                cursor = names_tag.end_aligned();
-                self.fits(cursor, end, count, field_names.len(), "struct fields")?;
-                // An element without fields still costs its (empty) field list.
-                self.charge_values(cursor, count, 24, "struct elements")?;
-                let mut elements = Vec::with_capacity(count);
-                for _ in 0..count {
-                    let mut fields = Vec::with_capacity(field_names.len());
-                    for field in &field_names {
-                        let what = format!("struct field '{field}'");
-                        let field_tag = self.tag(cursor, &what)?;
-                        self.expect_matrix(&field_tag, cursor, &what)?;
-                        fields.push(self.matrix(&field_tag, depth + 1)?.1);
-                        cursor = field_tag.end_aligned();
-                    }
-                    elements.push(fields);
-                }
+                let (field_names, elements, after) =
+                    self.struct_elements(cursor, end, count, depth)?;
+                cursor = after;
                 MatValue::Struct {
                     dims,
                     field_names,
                     elements,
                 }
             }
-            MX_CHAR => {
-                let data_tag = self.tag(cursor, "char data")?;
-                let codes = self.numbers(&data_tag, "char data")?;
-                let text = if data_tag.data_type == MI_UTF8 || data_tag.data_type == MI_UINT8 {
-                    let raw: Vec<u8> = codes.iter().map(|&c| c as u8).collect();
-                    String::from_utf8_lossy(&raw).into_owned()
-                } else {
-                    let units: Vec<u16> = codes.iter().map(|&c| c as u16).collect();
-                    String::from_utf16_lossy(&units)
-                };
-                MatValue::Char { dims, text }
-            }
+            MX_CHAR => MatValue::Char {
+                dims,
+                text: self.char_text(cursor)?,
+            },
             MX_SPARSE => {
                 return Err(self.malformed(
                     tag.data_offset,
@@ -694,10 +648,7 @@ impl<'a> Reader<'a> {
                 MatValue::Numeric { dims, data }
             }
             other => {
-                return Err(self.malformed(
-                    flags_tag.data_offset,
-                    format!("unknown array class {other}"),
-                ));
+                return Err(self.malformed(flags_offset, format!("unknown array class {other}")));
             }
         };
         if cursor > end.max(tag.end_aligned()) {
@@ -707,6 +658,121 @@ impl<'a> Reader<'a> {
             ));
         }
         Ok((name, value))
+    }
+
+    /// The sub-elements every miMATRIX element opens with: array flags, dimensions, name.
+    fn array_header(&self, tag: &Tag) -> Result<ArrayHeader, MatError> {
+        let mut cursor = tag.data_offset;
+        let flags_tag = self.tag(cursor, "array flags")?;
+        let flags = self.u32_at(flags_tag.data_offset, "array flags")?;
+        cursor = flags_tag.end_aligned();
+
+        let dims_tag = self.tag(cursor, "array dimensions")?;
+        let dims: Vec<usize> = self
+            .numbers(&dims_tag, "array dimensions")?
+            .into_iter()
+            .map(|d| d.max(0.0) as usize)
+            .collect();
+        cursor = dims_tag.end_aligned();
+        let count = dims
+            .iter()
+            .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+            .ok_or_else(|| self.malformed(dims_tag.data_offset, "dimensions overflow".into()))?;
+
+        let name_tag = self.tag(cursor, "array name")?;
+        let name = String::from_utf8_lossy(self.payload(&name_tag, "array name")?).into_owned();
+        Ok(ArrayHeader {
+            class: (flags & 0xff) as u8,
+            complex: flags & 0x0800 != 0,
+            flags_offset: flags_tag.data_offset,
+            dims,
+            count,
+            name,
+            cursor: name_tag.end_aligned(),
+        })
+    }
+
+    /// The `count` items of a cell array from `cursor` (its element ends at `end`), and
+    /// the cursor after them.
+    fn cell_items(
+        &self,
+        mut cursor: usize,
+        end: usize,
+        count: usize,
+        depth: usize,
+    ) -> Result<(Vec<MatValue>, usize), MatError> {
+        // Every item has at least an 8-byte tag inside this element.
+        self.fits(cursor, end, count, 1, "cell items")?;
+        let mut items = Vec::with_capacity(count);
+        for _ in 0..count {
+            let item_tag = self.tag(cursor, "a cell item")?;
+            self.expect_matrix(&item_tag, cursor, "a cell item")?;
+            items.push(self.matrix(&item_tag, depth + 1)?.1);
+            cursor = item_tag.end_aligned();
+        }
+        Ok((items, cursor))
+    }
+
+    /// The field names and the `count` elements of a struct array from `cursor` (its
+    /// element ends at `end`), and the cursor after them.
+    #[allow(clippy::type_complexity)]
+    fn struct_elements(
+        &self,
+        mut cursor: usize,
+        end: usize,
+        count: usize,
+        depth: usize,
+    ) -> Result<(Vec<String>, Vec<Vec<MatValue>>, usize), MatError> {
+        let len_tag = self.tag(cursor, "struct field-name length")?;
+        let name_len = self.u32_at(len_tag.data_offset, "struct field-name length")? as usize;
+        cursor = len_tag.end_aligned();
+        let names_tag = self.tag(cursor, "struct field names")?;
+        let raw = self.payload(&names_tag, "struct field names")?;
+        if name_len == 0 && !raw.is_empty() {
+            return Err(self.malformed(cursor, "struct field-name length is 0".into()));
+        }
+        let field_names: Vec<String> = if name_len == 0 {
+            vec![]
+        } else {
+            raw.chunks(name_len)
+                .map(|c| {
+                    let end = c.iter().position(|&b| b == 0).unwrap_or(c.len());
+                    String::from_utf8_lossy(&c[..end]).into_owned()
+                })
+                .collect()
+        };
+        cursor = names_tag.end_aligned();
+        self.fits(cursor, end, count, field_names.len(), "struct fields")?;
+        // An element without fields still costs its (empty) field list.
+        self.charge_values(cursor, count, 24, "struct elements")?;
+        let mut elements = Vec::with_capacity(count);
+        for _ in 0..count {
+            let mut fields = Vec::with_capacity(field_names.len());
+            for field in &field_names {
+                let what = format!("struct field '{field}'");
+                let field_tag = self.tag(cursor, &what)?;
+                self.expect_matrix(&field_tag, cursor, &what)?;
+                fields.push(self.matrix(&field_tag, depth + 1)?.1);
+                cursor = field_tag.end_aligned();
+            }
+            elements.push(fields);
+        }
+        Ok((field_names, elements, cursor))
+    }
+
+    /// The text of a char array whose data starts at `cursor` (UTF-8 or UTF-16 codes).
+    fn char_text(&self, cursor: usize) -> Result<String, MatError> {
+        let data_tag = self.tag(cursor, "char data")?;
+        let codes = self.numbers(&data_tag, "char data")?;
+        Ok(
+            if data_tag.data_type == MI_UTF8 || data_tag.data_type == MI_UINT8 {
+                let raw: Vec<u8> = codes.iter().map(|&c| c as u8).collect();
+                String::from_utf8_lossy(&raw).into_owned()
+            } else {
+                let units: Vec<u16> = codes.iter().map(|&c| c as u16).collect();
+                String::from_utf16_lossy(&units)
+            },
+        )
     }
 
     /// Checks that `count` elements of `per_element` sub-elements, each at least an 8-byte

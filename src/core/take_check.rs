@@ -58,134 +58,181 @@ fn cm(m: f64) -> String {
 
 /// The first inconsistency among `takes`, worst first within each kind of check.
 pub fn check_takes(takes: &[Take<'_>]) -> Result<(), Inconsistency> {
-    // Within one take: turning back.
     for take in takes {
-        let (start, end) = (take.x[0], take.x[take.x.len() - 1]);
-        let length = (end - start).norm();
-        let Some(along) = (end - start).try_normalize(1e-9) else {
-            return Err(Inconsistency {
-                name: take.name.into(),
-                reason: "ends where it starts".into(),
-            });
-        };
-        let (mut best, mut back) = (0.0f64, 0.0f64);
-        for p in take.x {
-            let s = (p - start).dot(&along);
-            best = best.max(s);
-            back = back.max(best - s);
-        }
-        if back > MAX_BACKTRACK_FRACTION * length.max(best) {
-            return Err(Inconsistency {
-                name: take.name.into(),
-                reason: format!(
-                    "turns back toward its start by {} of its {} (more than {:.0} %): a take \
-                     must move from the start to the goal",
-                    cm(back),
-                    cm(length),
-                    MAX_BACKTRACK_FRACTION * 100.0
-                ),
-            });
-        }
+        check_no_turning_back(take)?;
     }
     if takes.len() < 2 {
         return Ok(());
     }
-    let name_of = |i: usize| -> String {
-        if takes.len() == 2 {
-            format!("{} (or {})", takes[i].name, takes[1 - i].name)
-        } else {
-            takes[i].name.to_owned()
-        }
-    };
-    let others = |i: usize| {
-        takes
-            .iter()
-            .enumerate()
-            .filter(move |(j, _)| *j != i)
-            .map(|(_, t)| t)
-    };
-    let ends: Vec<Vector3<f64>> = takes.iter().map(|t| t.x[t.x.len() - 1]).collect();
-    let moves: Vec<Vector3<f64>> = takes.iter().map(|t| t.x[t.x.len() - 1] - t.x[0]).collect();
-    let worst = |score: &dyn Fn(usize) -> f64| {
-        (0..takes.len())
-            .map(|i| (i, score(i)))
-            .max_by(|a, b| a.1.total_cmp(&b.1))
-            .expect("two takes or more")
-    };
-    let n_others = takes.len() - 1;
-    // Where they end.
-    let end_gap = |i: usize| (ends[i] - median_point(others(i).map(|t| t.x[t.x.len() - 1]))).norm();
-    let (i, gap) = worst(&end_gap);
-    if gap > END_SPREAD_M {
-        let m = median_point(others(i).map(|t| t.x[t.x.len() - 1]));
+    let others = Others { takes };
+    others.check_ends()?;
+    others.check_moves()?;
+    others.check_pushes()
+}
+
+/// Within one take: turning back toward its start.
+fn check_no_turning_back(take: &Take<'_>) -> Result<(), Inconsistency> {
+    let (start, end) = (take.x[0], take.x[take.x.len() - 1]);
+    let length = (end - start).norm();
+    let Some(along) = (end - start).try_normalize(1e-9) else {
         return Err(Inconsistency {
-            name: name_of(i),
-            reason: format!(
-                "ends {} from where the other {n_others} end (their median end ({:.3}, {:.3}, \
-                 {:.3}) m; more than {} apart is another task): leave it out or record it again",
-                cm(gap),
-                m.x,
-                m.y,
-                m.z,
-                cm(END_SPREAD_M)
-            ),
+            name: take.name.into(),
+            reason: "ends where it starts".into(),
         });
-    }
-    // Which way they move, and how far.
-    let median_move = |i: usize| median_point(others(i).map(|t| t.x[t.x.len() - 1] - t.x[0]));
-    let turn = |i: usize| moves[i].angle(&median_move(i)).to_degrees().max(0.0);
-    let (i, angle) = worst(&turn);
-    if angle > MAX_TURN_DEG {
-        return Err(Inconsistency {
-            name: name_of(i),
-            reason: format!(
-                "moves {angle:.0} degrees away from the direction the other {n_others} move in \
-                 (more than {MAX_TURN_DEG:.0}): leave it out or record it again"
-            ),
-        });
-    }
-    let ratio = |i: usize| {
-        let r = moves[i].norm() / median_move(i).norm().max(1e-9);
-        r.max(1.0 / r.max(1e-9))
     };
-    let (i, r) = worst(&ratio);
-    if r > MAX_LENGTH_RATIO {
-        return Err(Inconsistency {
-            name: name_of(i),
-            reason: format!(
-                "covers {} from start to end where the other {n_others} cover {} (more than \
-                 x{MAX_LENGTH_RATIO:.0} apart): leave it out or record it again",
-                cm(moves[i].norm()),
-                cm(median_move(i).norm())
-            ),
-        });
+    let (mut best, mut back) = (0.0f64, 0.0f64);
+    for p in take.x {
+        let s = (p - start).dot(&along);
+        best = best.max(s);
+        back = back.max(best - s);
     }
-    // The partner's push: all takes with one or all without.
-    let pushed: Vec<bool> = takes
-        .iter()
-        .map(|t| t.f_e.iter().any(|f| f.norm() > PUSH_N))
-        .collect();
-    let with = pushed.iter().filter(|p| **p).count();
-    if with != 0 && with != takes.len() {
-        let odd_one_is_pushed = with * 2 < takes.len();
-        let i = pushed
-            .iter()
-            .position(|p| *p == odd_one_is_pushed)
-            .expect("a take of the minority");
-        let how = if odd_one_is_pushed {
-            "has a partner pushing the object and the others have none"
-        } else {
-            "has no partner pushing the object (|f_e| never above 0.5 N) while the others do"
-        };
+    if back > MAX_BACKTRACK_FRACTION * length.max(best) {
         return Err(Inconsistency {
-            name: name_of(i),
+            name: take.name.into(),
             reason: format!(
-                "{how}: the skill learns how the robot follows the partner's push, so record \
-                 every take the same way (H in the window gives a virtual partner)"
+                "turns back toward its start by {} of its {} (more than {:.0} %): a take \
+                 must move from the start to the goal",
+                cm(back),
+                cm(length),
+                MAX_BACKTRACK_FRACTION * 100.0
             ),
         });
     }
     Ok(())
+}
+
+/// Two takes or more, each compared with the others.
+struct Others<'t, 'a> {
+    takes: &'t [Take<'a>],
+}
+
+impl Others<'_, '_> {
+    /// Take `i`'s name; with two takes there is no majority, so both are named.
+    fn name_of(&self, i: usize) -> String {
+        if self.takes.len() == 2 {
+            format!("{} (or {})", self.takes[i].name, self.takes[1 - i].name)
+        } else {
+            self.takes[i].name.to_owned()
+        }
+    }
+
+    /// The component-wise median of `of` over the takes but `i`.
+    fn median_of_others(
+        &self,
+        i: usize,
+        of: impl Fn(&Take<'_>) -> Vector3<f64> + Clone,
+    ) -> Vector3<f64> {
+        let others = self
+            .takes
+            .iter()
+            .enumerate()
+            .filter(move |(j, _)| *j != i)
+            .map(|(_, t)| t);
+        median_point(others.map(of))
+    }
+
+    /// The take with the largest `score`, and the score.
+    fn worst(&self, score: &dyn Fn(usize) -> f64) -> (usize, f64) {
+        (0..self.takes.len())
+            .map(|i| (i, score(i)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .expect("two takes or more")
+    }
+
+    fn n_others(&self) -> usize {
+        self.takes.len() - 1
+    }
+
+    /// Where they end.
+    fn check_ends(&self) -> Result<(), Inconsistency> {
+        let end = |t: &Take<'_>| t.x[t.x.len() - 1];
+        let end_gap = |i: usize| (end(&self.takes[i]) - self.median_of_others(i, end)).norm();
+        let (i, gap) = self.worst(&end_gap);
+        if gap > END_SPREAD_M {
+            let m = self.median_of_others(i, end);
+            return Err(Inconsistency {
+                name: self.name_of(i),
+                reason: format!(
+                    "ends {} from where the other {} end (their median end ({:.3}, {:.3}, \
+                     {:.3}) m; more than {} apart is another task): leave it out or record it \
+                     again",
+                    cm(gap),
+                    self.n_others(),
+                    m.x,
+                    m.y,
+                    m.z,
+                    cm(END_SPREAD_M)
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Which way they move, and how far.
+    fn check_moves(&self) -> Result<(), Inconsistency> {
+        let n_others = self.n_others();
+        let motion = |t: &Take<'_>| t.x[t.x.len() - 1] - t.x[0];
+        let moves: Vec<Vector3<f64>> = self.takes.iter().map(motion).collect();
+        let median_move = |i: usize| self.median_of_others(i, motion);
+        let turn = |i: usize| moves[i].angle(&median_move(i)).to_degrees().max(0.0);
+        let (i, angle) = self.worst(&turn);
+        if angle > MAX_TURN_DEG {
+            return Err(Inconsistency {
+                name: self.name_of(i),
+                reason: format!(
+                    "moves {angle:.0} degrees away from the direction the other {n_others} move \
+                     in (more than {MAX_TURN_DEG:.0}): leave it out or record it again"
+                ),
+            });
+        }
+        let ratio = |i: usize| {
+            let r = moves[i].norm() / median_move(i).norm().max(1e-9);
+            r.max(1.0 / r.max(1e-9))
+        };
+        let (i, r) = self.worst(&ratio);
+        if r > MAX_LENGTH_RATIO {
+            return Err(Inconsistency {
+                name: self.name_of(i),
+                reason: format!(
+                    "covers {} from start to end where the other {n_others} cover {} (more \
+                     than x{MAX_LENGTH_RATIO:.0} apart): leave it out or record it again",
+                    cm(moves[i].norm()),
+                    cm(median_move(i).norm())
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// The partner's push: all takes with one or all without.
+    fn check_pushes(&self) -> Result<(), Inconsistency> {
+        let takes = self.takes;
+        let pushed: Vec<bool> = takes
+            .iter()
+            .map(|t| t.f_e.iter().any(|f| f.norm() > PUSH_N))
+            .collect();
+        let with = pushed.iter().filter(|p| **p).count();
+        if with != 0 && with != takes.len() {
+            let odd_one_is_pushed = with * 2 < takes.len();
+            let i = pushed
+                .iter()
+                .position(|p| *p == odd_one_is_pushed)
+                .expect("a take of the minority");
+            let how = if odd_one_is_pushed {
+                "has a partner pushing the object and the others have none"
+            } else {
+                "has no partner pushing the object (|f_e| never above 0.5 N) while the others do"
+            };
+            return Err(Inconsistency {
+                name: self.name_of(i),
+                reason: format!(
+                    "{how}: the skill learns how the robot follows the partner's push, so record \
+                     every take the same way (H in the window gives a virtual partner)"
+                ),
+            });
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

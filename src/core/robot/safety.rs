@@ -310,27 +310,7 @@ impl SafeController {
             ));
         }
         let controller = self.controller.name();
-        let bad = (self
-            .raw
-            .tau_task
-            .iter()
-            .position(|v| !v.is_finite())
-            .map(|j| ("task torque", j, self.raw.tau_task[j])))
-        .or_else(|| {
-            self.raw
-                .tau_rest
-                .iter()
-                .position(|v| !v.is_finite())
-                .map(|j| ("torque", j, self.raw.tau_rest[j]))
-        })
-        .or_else(|| {
-            self.raw
-                .force_n
-                .iter()
-                .position(|v| !v.is_finite())
-                .map(|j| ("force", j, self.raw.force_n[j]))
-        });
-        if let Some((what, joint, value)) = bad {
+        if let Some((what, joint, value)) = self.first_non_finite_command() {
             return Err(self.safe_stop(
                 chain,
                 input,
@@ -343,9 +323,41 @@ impl SafeController {
                 },
             ));
         }
-        // Cartesian force limit.
+        let scale = self.force_scale(t);
+        if !self.primed {
+            chain.rnea(
+                input.q,
+                &self.zeros,
+                &self.zeros,
+                true,
+                &mut self.ws,
+                &mut self.prev,
+            );
+            self.primed = true;
+        }
+        self.limit_joint_torques(scale, self.limits.torque_rate_nm_per_s * input.dt_s, t);
+        Ok(&self.tau)
+    }
+
+    /// The first non-finite value of the controller's raw output: what it is, its index
+    /// and the value.
+    fn first_non_finite_command(&self) -> Option<(&'static str, usize, f64)> {
+        let first = |what: &'static str, values: &[f64]| {
+            values
+                .iter()
+                .position(|v| !v.is_finite())
+                .map(|j| (what, j, values[j]))
+        };
+        first("task torque", self.raw.tau_task.as_slice())
+            .or_else(|| first("torque", self.raw.tau_rest.as_slice()))
+            .or_else(|| first("force", self.raw.force_n.as_slice()))
+    }
+
+    /// The Cartesian force limit: the factor on the task torque that brings the raw
+    /// force within [`SafetyLimits::max_force_n`] (1 within it; a clip is recorded).
+    fn force_scale(&mut self, t: f64) -> f64 {
         let f = self.raw.force_n.norm();
-        let scale = if f > self.limits.max_force_n {
+        if f > self.limits.max_force_n {
             let excess = f - self.limits.max_force_n;
             self.stats.force_clips += 1;
             self.stats.force_max_excess_n = self.stats.force_max_excess_n.max(excess);
@@ -358,19 +370,13 @@ impl SafeController {
             self.limits.max_force_n / f
         } else {
             1.0
-        };
-        let max_step = self.limits.torque_rate_nm_per_s * input.dt_s;
-        if !self.primed {
-            chain.rnea(
-                input.q,
-                &self.zeros,
-                &self.zeros,
-                true,
-                &mut self.ws,
-                &mut self.prev,
-            );
-            self.primed = true;
         }
+    }
+
+    /// The command `tau_task * scale + tau_rest`, each joint's change since the last
+    /// command kept within `max_step` (Nm) and its size within the joint's torque limit
+    /// (each clip recorded), into `tau` and `prev`.
+    fn limit_joint_torques(&mut self, scale: f64, max_step: f64, t: f64) {
         for i in 0..self.tau.len() {
             let mut tau = self.raw.tau_task[i] * scale + self.raw.tau_rest[i];
             let (lo, hi) = (self.prev[i] - max_step, self.prev[i] + max_step);
@@ -403,7 +409,6 @@ impl SafeController {
             self.tau[i] = tau;
             self.prev[i] = tau;
         }
-        Ok(&self.tau)
     }
 
     fn safe_stop(
