@@ -175,6 +175,11 @@ fn hostile_scenarios_are_refused_by_field() {
             "scene.obstacles[0].radius_m",
         ),
         (
+            "safety.json",
+            Box::new(|v| v["scene"]["obstacles"][0]["safety_radius_m"] = serde_json::json!(0.02)),
+            "scene.obstacles[0].safety_radius_m",
+        ),
+        (
             "name.json",
             Box::new(|v| v["name"] = serde_json::json!("../../x")),
             "field `name`",
