@@ -1008,11 +1008,11 @@ impl StiffnessFit {
                 k_max = k_max.max(top);
             }
         }
-        for b in [&mut x_box, &mut xd_box, &mut f_e_box] {
-            for i in 0..3 {
-                let margin = INPUT_BOX_MARGIN * (b[1][i] - b[0][i]);
-                b[0][i] -= margin;
-                b[1][i] += margin;
+        for [lo, hi] in [&mut x_box, &mut xd_box, &mut f_e_box] {
+            for (lo, hi) in lo.iter_mut().zip(hi.iter_mut()) {
+                let margin = INPUT_BOX_MARGIN * (*hi - *lo);
+                *lo -= margin;
+                *hi += margin;
             }
         }
         Ok(Self {

@@ -29,8 +29,8 @@ impl Line {
     }
     fn eval(&self, tau: f64, y: &mut [f64]) {
         let s = self.w(tau) - self.w0;
-        for i in 0..y.len() {
-            y[i] = self.start[i] + s * self.u[i];
+        for ((yi, start), u) in y.iter_mut().zip(&self.start).zip(&self.u) {
+            *yi = start + s * u;
         }
     }
 }

@@ -167,7 +167,7 @@ fn check_points(dim: usize, request: &ModulationRequest<'_>) -> Result<(), Modul
     for (i, v) in request.via_points.iter().enumerate() {
         check_point(&format!("via point {i}"), v, dim)?;
     }
-    if !request.obstacles.is_empty() && !(dim == 2 || dim == 3) {
+    if !request.obstacles.is_empty() && dim != 2 && dim != 3 {
         return Err(ModulationError::ObstacleDimension { dim });
     }
     for (i, o) in request.obstacles.iter().enumerate() {

@@ -147,7 +147,7 @@ pub fn rollout_into(
     let dim = model.dim();
     check_point("start", x0, dim)?;
     positive("dt_s", dt_s)?;
-    if dim == 0 || dim > MAX_DIM || x_out.len() % dim != 0 {
+    if dim == 0 || dim > MAX_DIM || !x_out.len().is_multiple_of(dim) {
         return Err(ModulationError::Dimension {
             what: "output buffer".into(),
             expected: dim,

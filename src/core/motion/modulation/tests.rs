@@ -129,7 +129,7 @@ fn latent_pieces_solve_eq_13() {
     };
     let ab = 0.05;
     // Without shaping: the one straight piece toward the via point.
-    let path = LatentPath::build(&m, &y0, &[target.clone()], ab, false);
+    let path = LatentPath::build(&m, &y0, std::slice::from_ref(&target), ab, false);
     let yr: Vec<f64> = target.y.iter().map(|v| v * (1.0 - ab)).collect();
     let t_event = path.events[0].t;
     let h = 1e-6;
@@ -820,8 +820,8 @@ fn the_finite_time_law_ends_at_the_goal_with_via_points_and_obstacles() {
         assert!((cos - 1.0).abs() < 1e-9, "{name}: {cos}");
 
         let via = vec![nominal.point(60)[0] + 6.0, nominal.point(60)[1] - 4.0];
-        let vias = vec![via.clone()];
-        let obstacles = vec![Obstacle {
+        let vias = [via.clone()];
+        let obstacles = [Obstacle {
             center: nominal.point(25).to_vec(),
             radius: 8.0,
         }];
