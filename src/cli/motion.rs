@@ -508,8 +508,12 @@ fn kmp_unavailable() -> anyhow::Error {
 fn bench_shapes(list: &str, method: Method, model: &ModelArgs) -> anyhow::Result<Vec<LasaShape>> {
     let names = parse_shapes(list)?;
     match method {
-        Method::Sdsef => drop(model.train_config()?),
-        Method::SdsefVelocity => drop(model.baseline_config()?),
+        Method::Sdsef => {
+            model.train_config()?;
+        }
+        Method::SdsefVelocity => {
+            model.baseline_config()?;
+        }
         Method::Kmp => {}
     }
     let dir = impedance_lfd::lasa_dir();
@@ -851,7 +855,7 @@ fn bench_command(shapes: &str, model: &ModelArgs, json: bool) -> anyhow::Result<
     // `bench` runs the public reference for sdsef-velocity: validate its options
     // too, before the first (long) training run.
     if matches!(method, Method::SdsefVelocity) {
-        drop(model.reference_config()?);
+        model.reference_config()?;
     }
     let mut rows = Vec::new();
     for shape in &loaded {

@@ -715,7 +715,10 @@ impl<'a> Reader<'a> {
 
     /// The field names and the `count` elements of a struct array from `cursor` (its
     /// element ends at `end`), and the cursor after them.
-    #[allow(clippy::type_complexity)]
+    #[expect(
+        clippy::type_complexity,
+        reason = "a (names, elements, cursor) triple read in one pass"
+    )]
     fn struct_elements(
         &self,
         mut cursor: usize,
