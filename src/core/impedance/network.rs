@@ -19,7 +19,8 @@
 
 use std::time::Instant;
 
-use nalgebra::{DMatrix, DVector, SMatrix, SVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{DMatrix, DVector, DefaultAllocator, Dim, OMatrix, OVector, SMatrix, SVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -158,6 +159,52 @@ pub struct StiffnessNet {
     pub zeta: f64,
 }
 
+/// The activations `(h1, h2, o)` of [`encoder_forward`] on `N` columns.
+pub type EncoderActivations<H, O, N> = (OMatrix<f64, H, N>, OMatrix<f64, H, N>, OMatrix<f64, O, N>);
+
+/// The encoder's three layers on the columns of `u` (standardised inputs, `3 D x N`):
+/// `h1 = relu(W1 u + b1)`, `h2 = relu(W2 h1 + b2)`, `o = W3 h2 + b3`, returned as
+/// `(h1, h2, o)`. The one definition of the MLP: generic over nalgebra's dimensions, so the
+/// trainer runs it on its dynamic batch and [`super::realtime`] on one fixed-size column
+/// (the products are nalgebra's for each storage, so each path rounds as it always did).
+#[inline]
+pub fn encoder_forward<I: Dim, H: Dim, O: Dim, N: Dim>(
+    w1: &OMatrix<f64, H, I>,
+    b1: &OVector<f64, H>,
+    w2: &OMatrix<f64, H, H>,
+    b2: &OVector<f64, H>,
+    w3: &OMatrix<f64, O, H>,
+    b3: &OVector<f64, O>,
+    u: &OMatrix<f64, I, N>,
+) -> EncoderActivations<H, O, N>
+where
+    DefaultAllocator: Allocator<H, I>
+        + Allocator<H>
+        + Allocator<H, H>
+        + Allocator<O, H>
+        + Allocator<O>
+        + Allocator<I, N>
+        + Allocator<H, N>
+        + Allocator<O, N>,
+{
+    let relu = |v: f64| v.max(0.0);
+    let mut z1 = w1 * u;
+    for mut col in z1.column_iter_mut() {
+        col += b1;
+    }
+    let h1 = z1.map(relu);
+    let mut z2 = w2 * &h1;
+    for mut col in z2.column_iter_mut() {
+        col += b2;
+    }
+    let h2 = z2.map(relu);
+    let mut o = w3 * &h2;
+    for mut col in o.column_iter_mut() {
+        col += b3;
+    }
+    (h1, h2, o)
+}
+
 /// Forward pass of the head for one sample: raw outputs `o` to `(L, K)`.
 pub fn head_forward<const D: usize>(
     o: &[f64],
@@ -289,18 +336,8 @@ impl StiffnessNet {
     /// Raw encoder outputs for a batch of standardised inputs (`3 D x N`), with the
     /// pre-activations needed by the backward pass.
     fn forward_batch(&self, u: &DMatrix<f64>) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
-        let add_bias = |mut z: DMatrix<f64>, b: &DVector<f64>| {
-            for mut col in z.column_iter_mut() {
-                col += b;
-            }
-            z
-        };
-        let z1 = add_bias(&self.mlp.w1 * u, &self.mlp.b1);
-        let h1 = z1.map(|v| v.max(0.0));
-        let z2 = add_bias(&self.mlp.w2 * &h1, &self.mlp.b2);
-        let h2 = z2.map(|v| v.max(0.0));
-        let o = add_bias(&self.mlp.w3 * &h2, &self.mlp.b3);
-        (h1, h2, o)
+        let mlp = &self.mlp;
+        encoder_forward(&mlp.w1, &mlp.b1, &mlp.w2, &mlp.b2, &mlp.w3, &mlp.b3, u)
     }
 
     /// Standardised input of one raw `(x, xd, f_e)` row.

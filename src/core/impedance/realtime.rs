@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
 
-use super::network::{HIDDEN, StiffnessNet, decoder_forward, head_forward};
+use super::network::{HIDDEN, StiffnessNet, decoder_forward, encoder_forward, head_forward};
 
 /// Errors of loading, saving or converting a stiffness network.
 #[derive(Debug, thiserror::Error)]
@@ -231,9 +231,9 @@ impl<const D: usize, const IN: usize, const M: usize> RealtimeStiffness<D, IN, M
             u[2 * D + i] = f_e[i];
         }
         let u = (u - self.mean).component_mul(&self.inv_scale);
-        let h1 = (self.w1 * u + self.b1).map(|v| v.max(0.0));
-        let h2 = (self.w2 * h1 + self.b2).map(|v| v.max(0.0));
-        let o = self.w3 * h2 + self.b3;
+        let (_, _, o) = encoder_forward(
+            &self.w1, &self.b1, &self.w2, &self.b2, &self.w3, &self.b3, &u,
+        );
         head_forward::<D>(o.as_slice(), self.c, self.eps).1
     }
 
