@@ -27,6 +27,10 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
+use super::coupling::{
+    FastMath, LayerRec, coupling_backward, coupling_forward, solve_transposed_with_tangents,
+    solve_with_tangents,
+};
 use super::model::{Flow, FlowConfig, ModelKind, ModelMeta, MotionModel};
 use super::train::{Demos, TrainError, TrainReport};
 
@@ -102,23 +106,6 @@ impl Default for BaselineConfig {
 
 /// Epoch cap of [`BaselineConfig::default`] (see the module documentation).
 pub const DEFAULT_EPOCHS: usize = 2000;
-
-/// Per-layer record of one sample's forward pass, for the backward pass (2-D: one `a` and
-/// one `b` coordinate per layer).
-#[derive(Debug, Clone, Copy, Default)]
-pub(super) struct LayerRec {
-    pub(super) za: f64,
-    pub(super) zb: f64,
-    /// `a` and `b` components of the two tangents entering the layer.
-    pub(super) ua: [f64; 2],
-    pub(super) ub: [f64; 2],
-    /// `e^s`, `s'`, `s''`, `t'`, `t''` (derivatives with respect to `z^a`).
-    pub(super) e: f64,
-    pub(super) sp: f64,
-    pub(super) spp: f64,
-    pub(super) tp: f64,
-    pub(super) tpp: f64,
-}
 
 /// Scratch of one worker: gradient accumulator and the per-sample tape.
 struct Workspace {
@@ -219,80 +206,6 @@ impl VelocityEngine {
     }
 }
 
-/// One 2-D coupling layer's forward step on the point `z` and its two tangents `u`
-/// (`u[e]` is `dz/dx_e`): `z^b <- z^b e^s + t(z^a)`, the tangents by the chain rule, with
-/// `e = e^s`, `sp = s'`, `tp = t'` at `z^a`. [`coupling_backward`] is its adjoint.
-#[inline(always)]
-pub(super) fn coupling_forward(
-    z: &mut [f64; 2],
-    u: &mut [[f64; 2]; 2],
-    p: usize,
-    q: usize,
-    [e, sp, t, tp]: [f64; 4],
-) {
-    let coef = z[q] * e * sp + tp;
-    for ue in u.iter_mut() {
-        ue[q] = ue[q] * e + coef * ue[p];
-    }
-    z[q] = z[q] * e + t;
-}
-
-/// `J^-1 v` for the 2-D flow Jacobian `J` whose columns are the tangents `u`
-/// (`J[r][e] = u[e][r]`).
-#[inline(always)]
-pub(super) fn solve_with_tangents(u: &[[f64; 2]; 2], v: [f64; 2]) -> [f64; 2] {
-    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
-    let det = j00 * j11 - j01 * j10;
-    [
-        (j11 * v[0] - j01 * v[1]) / det,
-        (j00 * v[1] - j10 * v[0]) / det,
-    ]
-}
-
-/// `J^-T v` for the same `J` as [`solve_with_tangents`] (the backward pass's adjoint).
-#[inline(always)]
-pub(super) fn solve_transposed_with_tangents(u: &[[f64; 2]; 2], v: [f64; 2]) -> [f64; 2] {
-    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
-    let det = j00 * j11 - j01 * j10;
-    [
-        (j11 * v[0] - j10 * v[1]) / det,
-        (j00 * v[1] - j01 * v[0]) / det,
-    ]
-}
-
-/// One 2-D coupling layer's reverse step (`z^b <- z^b e^s + t`, tangents `u^b <- u^b e^s +
-/// (z^b e^s s' + t') u^a`), shared by both velocity engines: from the adjoints `gz`, `gu` of
-/// the layer's output point and tangents, those of its input (in place); returns the
-/// adjoints of `s, s', t, t'`.
-#[inline(always)]
-pub(super) fn coupling_backward(
-    r: &LayerRec,
-    p: usize,
-    q: usize,
-    gz: &mut [f64; 2],
-    gu: &mut [[f64; 2]; 2],
-) -> [f64; 4] {
-    let coef = r.zb * r.e * r.sp + r.tp;
-    let gzb = gz[q];
-    let (mut pp, mut qq) = (0.0, 0.0);
-    for e in 0..2 {
-        pp += gu[e][q] * r.ua[e];
-        qq += gu[e][q] * r.ub[e];
-    }
-    let gs = r.e * (gzb * r.zb + qq + pp * r.zb * r.sp);
-    let gt = gzb;
-    let gsp = pp * r.zb * r.e;
-    let gtp = pp;
-    gz[q] = gzb * r.e + pp * r.e * r.sp;
-    gz[p] += gs * r.sp + gt * r.tp + gsp * r.spp + gtp * r.tpp;
-    for ue in gu.iter_mut() {
-        let gb = ue[q];
-        ue[q] = gb * r.e;
-        ue[p] += gb * coef;
-    }
-    [gs, gsp, gt, gtp]
-}
-
 /// [`sample_loss_grad`] compiled for AVX2 (the feature loops run four lanes wide). Rust
 /// never contracts to FMA, so the results are bit-identical to the baseline build.
 ///
@@ -343,65 +256,6 @@ pub(super) fn have_avx2() -> bool {
     }
 }
 
-/// One layer's features of `za` written to `cs` (cos), `sf` (sin * freq), `sg` (sigmoid),
-/// `hg` (sigmoid' * gate), and the sums behind `s, s', s'', t, t', t''` (before the
-/// factors `c`, `-c` and `z^a`).
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn layer_features(
-    za: f64,
-    l: &super::model::Coupling,
-    ws_w: &[f64],
-    wt_w: &[f64],
-    cs: &mut [f64],
-    sf: &mut [f64],
-    sg: &mut [f64],
-    hg: &mut [f64],
-) -> [f64; 6] {
-    let m = l.phase.len();
-    // Equal lengths let the compiler drop the bounds checks and vectorise.
-    let (freq, phase, gate) = (&l.freq[..m], &l.phase[..m], &l.gate[..m]);
-    let (ws_w, wt_w) = (&ws_w[..m], &wt_w[..m]);
-    let (cs, sf, sg, hg) = (&mut cs[..m], &mut sf[..m], &mut sg[..m], &mut hg[..m]);
-    for i in 0..m {
-        let (f, gam) = (freq[i], gate[i]);
-        let (sn, co) = sin_cos_fast(f * za + phase[i]);
-        let g = 1.0 / (1.0 + exp_fast(-gam * za));
-        cs[i] = co;
-        sf[i] = sn * f;
-        sg[i] = g;
-        hg[i] = g * (1.0 - g) * gam;
-    }
-    // Six sums, four lanes each (a fixed order: deterministic).
-    let mut acc = [[0.0f64; 4]; 6];
-    let full = m - m % 4;
-    for base in (0..full).step_by(4) {
-        for lane in 0..4 {
-            let i = base + lane;
-            let (a, b) = (ws_w[i], wt_w[i]);
-            let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
-            acc[0][lane] += cs[i] * a;
-            acc[1][lane] += sf[i] * a;
-            acc[2][lane] += cs[i] * f * f * a;
-            acc[3][lane] += g * b;
-            acc[4][lane] += b * (hgi * za + g);
-            acc[5][lane] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
-        }
-    }
-    for i in full..m {
-        let (a, b) = (ws_w[i], wt_w[i]);
-        let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
-        acc[0][0] += cs[i] * a;
-        acc[1][0] += sf[i] * a;
-        acc[2][0] += cs[i] * f * f * a;
-        acc[3][0] += g * b;
-        acc[4][0] += b * (hgi * za + g);
-        acc[5][0] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
-    }
-    let total = |k: usize| (acc[k][0] + acc[k][1]) + (acc[k][2] + acc[k][3]);
-    [total(0), total(1), total(2), total(3), total(4), total(5)]
-}
-
 /// Loss of one sample (already divided by `2 n` through `inv`), gradient added to
 /// `ws.grad`.
 #[inline(always)]
@@ -413,25 +267,19 @@ fn sample_loss_grad(
     alpha: f64,
     inv: f64,
 ) -> f64 {
-    let c = flow.feature_scale();
     let m = flow.config.features;
     let mut z = [x[0], x[1]];
     // Tangent e = column e of the Jacobian.
     let mut u = [[1.0, 0.0], [0.0, 1.0]];
     for (k, l) in flow.layers.iter().enumerate() {
         let (p, q) = (l.a_off, l.b_off);
-        let ws_w = &flow.theta[l.ws_off..l.ws_off + m];
-        let wt_w = &flow.theta[l.wt_off..l.wt_off + m];
         let feats = &mut ws.feats[4 * m * k..4 * m * (k + 1)];
         let (cs, rest) = feats.split_at_mut(m);
         let (sf, rest) = rest.split_at_mut(m);
         let (sg, hg) = rest.split_at_mut(m);
         let (za, zb) = (z[p], z[q]);
-        let [s, sp, spp, t, tp, tpp] = layer_features(za, l, ws_w, wt_w, cs, sf, sg, hg);
-        let s = c * s;
-        let (sp, spp) = (-c * sp, -c * spp);
-        let t = c * t * za;
-        let (tp, tpp) = (c * tp, c * tpp);
+        let [s, sp, spp, t, tp, tpp] =
+            l.st_derivatives_1d::<FastMath>(&flow.theta, za, cs, sf, sg, hg);
         let e = s.exp();
         ws.recs[k] = LayerRec {
             za,
@@ -466,107 +314,18 @@ fn sample_loss_grad(
     for (k, l) in flow.layers.iter().enumerate().rev() {
         let (p, q) = (l.a_off, l.b_off);
         let r = ws.recs[k];
-        let [gs, gsp, gt, gtp] = coupling_backward(&r, p, q, &mut gz, &mut gu);
-        // Parameters: s = c sum cos w_s, s' = -c sum sin f w_s;
-        // t = c za sum sig w_t, t' = c sum (sig' gate za + sig) w_t.
+        let adjoints = coupling_backward(&r, p, q, &mut gz, &mut gu);
         let feats = &ws.feats[4 * m * k..4 * m * (k + 1)];
         let (cs, rest) = feats.split_at(m);
         let (sf, rest) = rest.split_at(m);
         let (sg, hg) = rest.split_at(m);
-        let (a_cos, a_sf) = (c * gs, -c * gsp);
-        let (a_sig, a_hg) = (c * (gt * r.za + gtp), c * gtp * r.za);
         let (gws, gwt) = {
             let (lo, hi) = ws.grad.split_at_mut(l.wt_off);
             (&mut lo[l.ws_off..l.ws_off + m], &mut hi[..m])
         };
-        let (cs, sf, sg, hg) = (&cs[..m], &sf[..m], &sg[..m], &hg[..m]);
-        for i in 0..m {
-            gws[i] += a_cos * cs[i] + a_sf * sf[i];
-            gwt[i] += a_sig * sg[i] + a_hg * hg[i];
-        }
+        l.weight_grad_1d(r.za, [cs, sf, sg, hg], adjoints, gws, gwt);
     }
     loss * inv
-}
-
-/// `(sin x, cos x)` without branches (so loops over it vectorise): Cody-Waite reduction by
-/// `pi/2` with a three-part constant (exact products for `|x| < 2^20`), fdlibm's kernel
-/// polynomials on `[-pi/4, pi/4]`, quadrant by bit operations. Within a few ulp of
-/// `f64::sin_cos` for the feature arguments here (`|x|` below about 1e5; tested).
-#[inline(always)]
-pub(super) fn sin_cos_fast(x: f64) -> (f64, f64) {
-    // 1.5 * 2^52: adding it rounds to an integer, whose low bits the mantissa then holds.
-    const MAGIC: f64 = 6_755_399_441_055_744.0;
-    const PIO2_1: f64 = 1.570_796_326_734_125_614_17;
-    const PIO2_2: f64 = 6.077_100_506_303_965_976_6e-11;
-    const PIO2_2T: f64 = 2.022_266_248_795_950_631_54e-21;
-    const S: [f64; 6] = [
-        -1.666_666_666_666_663_243_48e-1,
-        8.333_333_333_322_489_461_24e-3,
-        -1.984_126_982_985_794_931_34e-4,
-        2.755_731_370_707_006_767_89e-6,
-        -2.505_076_025_340_686_341_95e-8,
-        1.589_690_995_211_550_102_21e-10,
-    ];
-    const C: [f64; 6] = [
-        4.166_666_666_666_660_190_37e-2,
-        -1.388_888_888_887_410_957_49e-3,
-        2.480_158_728_947_672_941_78e-5,
-        -2.755_731_435_139_066_330_35e-7,
-        2.087_572_321_298_174_827_90e-9,
-        -1.135_964_755_778_819_482_65e-11,
-    ];
-    let kf = x * std::f64::consts::FRAC_2_PI + MAGIC;
-    let q = kf.to_bits();
-    let k = kf - MAGIC;
-    let r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_2T;
-    let z = r * r;
-    let sp = S[0] + z * (S[1] + z * (S[2] + z * (S[3] + z * (S[4] + z * S[5]))));
-    let sin = r + r * z * sp;
-    let cp = C[0] + z * (C[1] + z * (C[2] + z * (C[3] + z * (C[4] + z * C[5]))));
-    let cos = (1.0 - 0.5 * z) + z * z * cp;
-    // Quadrant q mod 4: (s, c), (c, -s), (-s, -c), (-c, s).
-    let swap = 0u64.wrapping_sub(q & 1);
-    let (sb, cb) = (sin.to_bits(), cos.to_bits());
-    let out_s = (sb & !swap) | (cb & swap);
-    let out_c = (cb & !swap) | (sb & swap);
-    (
-        f64::from_bits(out_s ^ ((q & 2) << 62)),
-        f64::from_bits(out_c ^ ((q.wrapping_add(1) & 2) << 62)),
-    )
-}
-
-/// `e^x` without branches, `x` clamped to `[-700, 700]`: reduction by `ln 2` (two-part
-/// constant), degree-12 Taylor polynomial on `|r| <= ln(2) / 2`, scaling by building
-/// `2^n`. Within a few ulp of `f64::exp` (tested).
-#[inline(always)]
-pub(super) fn exp_fast(x: f64) -> f64 {
-    const MAGIC: f64 = 6_755_399_441_055_744.0;
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
-    let x = x.max(-700.0).min(700.0);
-    let nf = x * std::f64::consts::LOG2_E + MAGIC;
-    let n = nf - MAGIC;
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let mut p = 1.0 / 479_001_600.0;
-    for d in [
-        39_916_800.0,
-        3_628_800.0,
-        362_880.0,
-        40_320.0,
-        5040.0,
-        720.0,
-        120.0,
-        24.0,
-        6.0,
-        2.0,
-        1.0,
-        1.0,
-    ] {
-        p = p * r + 1.0 / d;
-    }
-    // The low 12 bits of nf's mantissa are n mod 4096; n + 1023 lies in [1, 2046].
-    let scale = f64::from_bits((nf.to_bits().wrapping_add(1023) & 0x7ff) << 52);
-    p * scale
 }
 
 /// candle graph of the velocity loss: the autograd reference of [`VelocityEngine`] (tests)
@@ -990,30 +749,6 @@ mod tests {
                 );
             }
         }
-    }
-
-    #[test]
-    fn fast_sin_cos_and_exp_agree_with_std() {
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        let ulp = |a: f64, b: f64| (a - b).abs() / b.abs().max(f64::MIN_POSITIVE) / f64::EPSILON;
-        let (mut worst_sc, mut worst_e) = (0.0f64, 0.0f64);
-        for k in 0..200_000 {
-            let x = if k % 2 == 0 {
-                rng.random_range(-60.0..60.0)
-            } else {
-                rng.random_range(-1e5..1e5)
-            };
-            let (s, c) = sin_cos_fast(x);
-            let (s0, c0) = x.sin_cos();
-            worst_sc = worst_sc.max((s - s0).abs()).max((c - c0).abs());
-            let y = rng.random_range(-700.0..700.0);
-            worst_e = worst_e.max(ulp(exp_fast(y), y.exp()));
-        }
-        assert!(worst_sc < 4.0 * f64::EPSILON, "sin/cos error {worst_sc:e}");
-        assert!(worst_e < 8.0, "exp error {worst_e} ulp");
-        assert_eq!(exp_fast(0.0), 1.0);
-        assert_eq!(sin_cos_fast(0.0), (0.0, 1.0));
-        assert!(exp_fast(-1e4) > 0.0 && exp_fast(1e4).is_finite());
     }
 
     fn angle() -> Demos {

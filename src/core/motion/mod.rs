@@ -6,6 +6,7 @@
 
 pub mod analytic;
 pub mod baseline;
+pub mod coupling;
 pub mod figures;
 pub mod kmp;
 pub mod model;

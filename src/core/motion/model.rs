@@ -11,7 +11,8 @@
 //! Fourier features `phi_i(z) = cos(a_i^T z + b_i)` (eq. 7-8), `t_k(z) = c zeta(z)^T W_t`
 //! swish features `zeta_{i,c}(z) = sigmoid(g_i^T z) z_c` (eq. 9-10), `c = sqrt(2/m)`,
 //! `a_i, g_i ~ N(0, l^-2 I)`, `b_i ~ U(0, 2 pi)` fixed; only `W_s`, `W_t` are trained.
-//! Since `t_k(0) = 0` and `s_k` only scales, `G(0) = 0`.
+//! Since `t_k(0) = 0` and `s_k` only scales, `G(0) = 0`. The layer's math itself (features,
+//! `s`, `t`, their derivatives, the coupling step) is [`super::coupling`]'s.
 //!
 //! [`MotionModel`] adds the normalisation (goal shift and scale) and the latent rate
 //! `alpha`, implements [`LatentMotion`] in data units (mm for LASA) with the goal at the
@@ -25,6 +26,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::LatentMotion;
+use super::coupling::StdMath;
+pub use super::coupling::{Coupling, sigmoid};
 
 /// Largest supported task-space dimension (stack buffers of the allocation-free paths).
 pub const MAX_DIM: usize = 6;
@@ -154,43 +157,6 @@ impl FlowConfig {
     }
 }
 
-/// One affine coupling layer: which coordinates it reads (`a`) and writes (`b`), its fixed
-/// random features and the offsets of its trained weights in [`Flow::theta`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct Coupling {
-    pub a_off: usize,
-    pub a_len: usize,
-    pub b_off: usize,
-    pub b_len: usize,
-    /// RFF frequencies `a_i`, row-major `m x a_len`.
-    pub freq: Vec<f64>,
-    /// RFF phases `b_i`, `m`.
-    pub phase: Vec<f64>,
-    /// Swish gate directions `g_i`, row-major `m x a_len`.
-    pub gate: Vec<f64>,
-    /// Offset of `W_s` (`m x b_len`, row-major) in `theta`.
-    pub ws_off: usize,
-    /// Offset of `W_t` (`(a_len * m) x b_len`, row `c * m + i`) in `theta`.
-    pub wt_off: usize,
-}
-
-impl Coupling {
-    /// Number of entries of `W_s`.
-    pub fn ws_len(&self) -> usize {
-        self.phase.len() * self.b_len
-    }
-    /// Number of entries of `W_t`.
-    pub fn wt_len(&self) -> usize {
-        self.phase.len() * self.a_len * self.b_len
-    }
-}
-
-/// The logistic sigmoid.
-#[inline]
-pub fn sigmoid(x: f64) -> f64 {
-    1.0 / (1.0 + (-x).exp())
-}
-
 /// `G` on normalised coordinates: the coupling layers and the flat vector of trained weights.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Flow {
@@ -260,82 +226,35 @@ impl Flow {
         (2.0 / self.config.features as f64).sqrt()
     }
 
-    /// `s_k(z^a)` and `t_k(z^a)` of layer `l` (exact sums), written to `s`, `t` (`b_len`).
+    /// `s_k(z^a)` and `t_k(z^a)` of layer `l` (exact sums), written to `s`, `t` (`b_len`):
+    /// [`Coupling::st`] with this flow's weights.
     #[inline]
     pub fn layer_st(&self, l: &Coupling, za: &[f64], s: &mut [f64], t: &mut [f64]) {
-        let m = l.phase.len();
-        let (al, bl) = (l.a_len, l.b_len);
-        let ws = &self.theta[l.ws_off..l.ws_off + m * bl];
-        let wt = &self.theta[l.wt_off..l.wt_off + m * al * bl];
-        s[..bl].fill(0.0);
-        t[..bl].fill(0.0);
-        if al == 1 && bl == 1 {
-            // The 2-D case, written out so it vectorises.
-            let z = za[0];
-            let (mut ss, mut tt) = (0.0, 0.0);
-            for i in 0..m {
-                ss += (l.freq[i] * z + l.phase[i]).cos() * ws[i];
-                tt += sigmoid(l.gate[i] * z) * wt[i];
-            }
-            let c = self.feature_scale();
-            s[0] = c * ss;
-            t[0] = c * tt * z;
-            return;
-        }
-        for i in 0..m {
-            let mut arg = l.phase[i];
-            let mut garg = 0.0;
-            for c in 0..al {
-                arg += l.freq[i * al + c] * za[c];
-                garg += l.gate[i * al + c] * za[c];
-            }
-            let cs = arg.cos();
-            let sg = sigmoid(garg);
-            for j in 0..bl {
-                s[j] += cs * ws[i * bl + j];
-            }
-            for c in 0..al {
-                let zeta = sg * za[c];
-                let row = (c * m + i) * bl;
-                for j in 0..bl {
-                    t[j] += zeta * wt[row + j];
-                }
-            }
-        }
-        let c = self.feature_scale();
-        for j in 0..bl {
-            s[j] *= c;
-            t[j] *= c;
-        }
+        l.st::<StdMath, ()>(&self.theta, za, s, t, &mut ());
+    }
+
+    /// Layer `l` on the point `z` in place, forward or (`inverse`) backward.
+    #[inline]
+    fn layer_point(&self, l: &Coupling, z: &mut [f64], inverse: bool) {
+        let mut s = [0.0; MAX_DIM];
+        let mut t = [0.0; MAX_DIM];
+        let mut za = [0.0; MAX_DIM];
+        za[..l.a_len].copy_from_slice(&z[l.a_off..l.a_off + l.a_len]);
+        self.layer_st(l, &za[..l.a_len], &mut s, &mut t);
+        l.step(z, &s, &t, inverse);
     }
 
     /// `G(x)` in place on one point (exact, allocation-free).
     pub fn forward_point(&self, z: &mut [f64]) {
-        let mut s = [0.0; MAX_DIM];
-        let mut t = [0.0; MAX_DIM];
-        let mut za = [0.0; MAX_DIM];
         for l in &self.layers {
-            za[..l.a_len].copy_from_slice(&z[l.a_off..l.a_off + l.a_len]);
-            self.layer_st(l, &za[..l.a_len], &mut s, &mut t);
-            for j in 0..l.b_len {
-                let zb = &mut z[l.b_off + j];
-                *zb = *zb * s[j].exp() + t[j];
-            }
+            self.layer_point(l, z, false);
         }
     }
 
     /// `G^{-1}(y)` in place on one point (exact, allocation-free).
     pub fn inverse_point(&self, z: &mut [f64]) {
-        let mut s = [0.0; MAX_DIM];
-        let mut t = [0.0; MAX_DIM];
-        let mut za = [0.0; MAX_DIM];
         for l in self.layers.iter().rev() {
-            za[..l.a_len].copy_from_slice(&z[l.a_off..l.a_off + l.a_len]);
-            self.layer_st(l, &za[..l.a_len], &mut s, &mut t);
-            for j in 0..l.b_len {
-                let zb = &mut z[l.b_off + j];
-                *zb = (*zb - t[j]) * (-s[j]).exp();
-            }
+            self.layer_point(l, z, true);
         }
     }
 
@@ -353,42 +272,10 @@ impl Flow {
         }
     }
 
-    /// `ds/dz^a` and `dt/dz^a` of layer `l` at `za` (exact), row-major `b_len x a_len`.
+    /// `ds/dz^a` and `dt/dz^a` of layer `l` at `za` (exact), row-major `b_len x a_len`:
+    /// [`Coupling::st_jacobian`] with this flow's weights.
     pub fn layer_st_jacobian(&self, l: &Coupling, za: &[f64], ds: &mut [f64], dt: &mut [f64]) {
-        let m = l.phase.len();
-        let (al, bl) = (l.a_len, l.b_len);
-        let ws = &self.theta[l.ws_off..l.ws_off + m * bl];
-        let wt = &self.theta[l.wt_off..l.wt_off + m * al * bl];
-        ds[..al * bl].fill(0.0);
-        dt[..al * bl].fill(0.0);
-        let c = self.feature_scale();
-        for i in 0..m {
-            let mut arg = l.phase[i];
-            let mut garg = 0.0;
-            for q in 0..al {
-                arg += l.freq[i * al + q] * za[q];
-                garg += l.gate[i * al + q] * za[q];
-            }
-            let sn = arg.sin();
-            let sg = sigmoid(garg);
-            let dsg = sg * (1.0 - sg);
-            for j in 0..bl {
-                for q in 0..al {
-                    ds[j * al + q] -= c * sn * l.freq[i * al + q] * ws[i * bl + j];
-                }
-            }
-            for cc in 0..al {
-                let row = (cc * m + i) * bl;
-                for j in 0..bl {
-                    let w = c * wt[row + j];
-                    for q in 0..al {
-                        let dzeta =
-                            dsg * l.gate[i * al + q] * za[cc] + if q == cc { sg } else { 0.0 };
-                        dt[j * al + q] += w * dzeta;
-                    }
-                }
-            }
-        }
+        l.st_jacobian(&self.theta, za, ds, dt);
     }
 
     /// Jacobian `dG/dx` at `x` (row-major `dim x dim`), by forward-mode through the layers.
@@ -422,8 +309,8 @@ impl Flow {
                     row[col] = v;
                 }
                 jac[(l.b_off + j) * d..(l.b_off + j) * d + d].copy_from_slice(&row[..d]);
-                z[l.b_off + j] = zb * es + t[j];
             }
+            l.step(&mut z[..d], &s, &t, false);
         }
     }
 }
@@ -469,9 +356,7 @@ impl FastTables {
                 }
                 let zac: Vec<f64> = za.to_vec();
                 flow.layer_st(l, &zac, &mut s, &mut t);
-                for j in 0..l.b_len {
-                    z[l.b_off + j] = z[l.b_off + j] * s[j].exp() + t[j];
-                }
+                l.step(&mut z, &s, &t, false);
             }
         }
         let layers = flow
@@ -669,8 +554,8 @@ impl MotionModel {
             self.latent_at(&y0[..d], t, &mut y[..d]);
             let row = &mut out[k * d..k * d + d];
             self.from_latent(&y[..d], row);
-            for a in 0..d {
-                row[a] += self.meta.goal[a];
+            for (r, g) in row.iter_mut().zip(&self.meta.goal) {
+                *r += g;
             }
         }
     }
@@ -951,10 +836,7 @@ impl LatentMotion for MotionModel {
         for (k, l) in self.flow.layers.iter().enumerate() {
             za[..l.a_len].copy_from_slice(&y[l.a_off..l.a_off + l.a_len]);
             self.st(k, &za[..l.a_len], &mut s, &mut t);
-            for j in 0..l.b_len {
-                let zb = &mut y[l.b_off + j];
-                *zb = *zb * s[j].exp() + t[j];
-            }
+            l.step(y, &s, &t, false);
         }
     }
 
@@ -968,10 +850,7 @@ impl LatentMotion for MotionModel {
         for (k, l) in self.flow.layers.iter().enumerate().rev() {
             za[..l.a_len].copy_from_slice(&x[l.a_off..l.a_off + l.a_len]);
             self.st(k, &za[..l.a_len], &mut s, &mut t);
-            for j in 0..l.b_len {
-                let zb = &mut x[l.b_off + j];
-                *zb = (*zb - t[j]) * (-s[j]).exp();
-            }
+            l.step(x, &s, &t, true);
         }
         for v in &mut x[..d] {
             *v *= self.meta.scale;

@@ -48,7 +48,7 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
-use super::baseline::{
+use super::coupling::{
     LayerRec, coupling_backward, coupling_forward, exp_fast, sin_cos_fast,
     solve_transposed_with_tangents, solve_with_tangents,
 };
@@ -300,7 +300,7 @@ pub fn prepare(shape: &LasaShape) -> Result<ReferenceData, TrainError> {
         let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
             (l.min(v), h.max(v))
         });
-        if !(hi > lo) {
+        if hi.partial_cmp(&lo) != Some(std::cmp::Ordering::Greater) {
             return Err(bad(format!("axis {a} has no extent")));
         }
         scaling[a] = 1.0 / (hi - lo);

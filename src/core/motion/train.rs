@@ -33,6 +33,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+use super::coupling::{FeatureSink, StdMath};
 use super::model::{DataInfo, Flow, FlowConfig, ModelError, ModelKind, ModelMeta, MotionModel};
 use crate::lasa::LasaShape;
 
@@ -482,70 +483,46 @@ impl Tape {
     }
 }
 
+/// The tape's share of [`super::coupling::Coupling::st`]: every feature's `cos`, `sin` and `sigmoid`.
+struct TapeFeatures<'a> {
+    cos: &'a mut [f64],
+    sin: &'a mut [f64],
+    sigmoid: &'a mut [f64],
+}
+
+impl FeatureSink for TapeFeatures<'_> {
+    const SIN: bool = true;
+    #[inline(always)]
+    fn put(&mut self, i: usize, cos: f64, sin: f64, sigmoid: f64) {
+        self.cos[i] = cos;
+        self.sin[i] = sin;
+        self.sigmoid[i] = sigmoid;
+    }
+}
+
 /// Runs layer `l` on `z` in place (forward or inverse), recording into `rec`.
 #[inline]
 fn layer_recorded(flow: &Flow, k: usize, z: &mut [f64], rec: &mut [f64], inverse: bool) {
     let l = &flow.layers[k];
     let d = flow.dim();
     let m = l.phase.len();
-    let (al, bl) = (l.a_len, l.b_len);
-    let c = flow.feature_scale();
+    let bl = l.b_len;
     rec[..d].copy_from_slice(&z[..d]);
     let (head, feats) = rec.split_at_mut(2 * d);
-    let (cs, rest) = feats.split_at_mut(m);
-    let (sn, sg) = rest.split_at_mut(m);
-    let za = &z[l.a_off..l.a_off + al];
-    let ws = &flow.theta[l.ws_off..l.ws_off + m * bl];
-    let wt = &flow.theta[l.wt_off..l.wt_off + m * al * bl];
+    let (cos, rest) = feats.split_at_mut(m);
+    let (sin, sigmoid) = rest.split_at_mut(m);
     let mut s = [0.0; super::model::MAX_DIM];
     let mut t = [0.0; super::model::MAX_DIM];
-    if al == 1 && bl == 1 {
-        let z0 = za[0];
-        let (mut ss, mut tt) = (0.0, 0.0);
-        for i in 0..m {
-            let (si, ci) = (l.freq[i] * z0 + l.phase[i]).sin_cos();
-            let g = 1.0 / (1.0 + (-l.gate[i] * z0).exp());
-            cs[i] = ci;
-            sn[i] = si;
-            sg[i] = g;
-            ss += ci * ws[i];
-            tt += g * wt[i];
-        }
-        s[0] = c * ss;
-        t[0] = c * tt * z0;
-    } else {
-        for i in 0..m {
-            let mut arg = l.phase[i];
-            let mut garg = 0.0;
-            for q in 0..al {
-                arg += l.freq[i * al + q] * za[q];
-                garg += l.gate[i * al + q] * za[q];
-            }
-            let (si, ci) = arg.sin_cos();
-            let g = 1.0 / (1.0 + (-garg).exp());
-            cs[i] = ci;
-            sn[i] = si;
-            sg[i] = g;
-            for j in 0..bl {
-                s[j] += c * ci * ws[i * bl + j];
-            }
-            for q in 0..al {
-                let zeta = c * g * za[q];
-                for j in 0..bl {
-                    t[j] += zeta * wt[(q * m + i) * bl + j];
-                }
-            }
-        }
-    }
+    let mut sink = TapeFeatures { cos, sin, sigmoid };
+    l.st::<StdMath, _>(
+        &flow.theta,
+        &z[l.a_off..l.a_off + l.a_len],
+        &mut s,
+        &mut t,
+        &mut sink,
+    );
     head[d..d + bl].copy_from_slice(&s[..bl]);
-    for j in 0..bl {
-        let zb = &mut z[l.b_off + j];
-        *zb = if inverse {
-            (*zb - t[j]) * (-s[j]).exp()
-        } else {
-            *zb * s[j].exp() + t[j]
-        };
-    }
+    l.step(z, &s, &t, inverse);
 }
 
 /// Backward through layer `k`: `gz` holds dL/d(layer output) on entry and dL/d(layer input)
@@ -1034,7 +1011,7 @@ pub fn sample_batch(demos: &Demos, batch: usize, rng: &mut impl Rng) -> Vec<Samp
 pub fn mean_start_radius(flow: &Flow, demos: &Demos) -> f64 {
     let d = demos.dim;
     let mut tape = Tape::new(flow);
-    let mean_r0 = demos
+    demos
         .pos
         .iter()
         .map(|p| {
@@ -1042,8 +1019,7 @@ pub fn mean_start_radius(flow: &Flow, demos: &Demos) -> f64 {
             tape.out[..d].iter().map(|v| v * v).sum::<f64>().sqrt()
         })
         .sum::<f64>()
-        / demos.pos.len() as f64;
-    mean_r0
+        / demos.pos.len() as f64
 }
 
 /// Trains the modified SDS-EF on `demos`. `progress(step, loss)` is called after every step.

@@ -1,0 +1,583 @@
+//! The affine coupling layer of `G` (eq. 6-10), written once for every engine that runs it.
+//!
+//! One layer reads the coordinates `z^a` and writes `z^b`:
+//!
+//! ```text
+//! z^b <- z^b * exp(s(z^a)) + t(z^a),   s(z) = c phi(z)^T W_s,   t(z) = c zeta(z)^T W_t
+//! ```
+//!
+//! with the random Fourier features `phi_i(z) = cos(a_i^T z + b_i)` (eq. 7-8), the swish
+//! features `zeta_{i,c}(z) = sigmoid(g_i^T z) z_c` (eq. 9-10) and `c = sqrt(2 / m)`.
+//!
+//! Here are the features ([`feature_1d`], [`Coupling::feature`]), the one evaluator of `s`
+//! and `t` ([`Coupling::st`], which the exact flow and the training tape share; the tape
+//! records the features through a [`FeatureSink`]), their Jacobian ([`Coupling::st_jacobian`],
+//! for `dG/dx` and the inference tables), the coupling step and its inverse ([`couple`],
+//! [`uncouple`], [`Coupling::step`]), and for 2-D the tangent form the velocity engines use
+//! ([`Coupling::st_derivatives_1d`] up to `s''`, `t''`, its weight gradient, and
+//! [`coupling_forward`] / [`coupling_backward`]). Every function is generic over the
+//! [`Elementary`] functions it runs on (the std library's, or the branch-free [`FastMath`]
+//! that vectorises), and inlined, so the engines cost what their hand-written copies did.
+//! The adjoint of `s, t` with respect to `z^a` and the weights (the training's backward
+//! pass, [`super::train`]) is written against the features recorded here. The candle
+//! graphs of [`super::train::reference`] and [`super::baseline::reference`] stay apart: they
+//! are the independent oracle of the tests.
+
+/// One affine coupling layer: which coordinates it reads (`a`) and writes (`b`), its fixed
+/// random features and the offsets of its trained weights in the flow's `theta`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Coupling {
+    pub a_off: usize,
+    pub a_len: usize,
+    pub b_off: usize,
+    pub b_len: usize,
+    /// RFF frequencies `a_i`, row-major `m x a_len`.
+    pub freq: Vec<f64>,
+    /// RFF phases `b_i`, `m`.
+    pub phase: Vec<f64>,
+    /// Swish gate directions `g_i`, row-major `m x a_len`.
+    pub gate: Vec<f64>,
+    /// Offset of `W_s` (`m x b_len`, row-major) in `theta`.
+    pub ws_off: usize,
+    /// Offset of `W_t` (`(a_len * m) x b_len`, row `c * m + i`) in `theta`.
+    pub wt_off: usize,
+}
+
+/// The logistic sigmoid.
+#[inline]
+pub fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// The elementary functions a layer is evaluated with.
+pub trait Elementary {
+    /// `(sin x, cos x)`.
+    fn sin_cos(x: f64) -> (f64, f64);
+    /// `cos x`.
+    fn cos(x: f64) -> f64;
+    /// `e^x`.
+    fn exp(x: f64) -> f64;
+    /// `1 / (1 + e^{-x})`.
+    #[inline(always)]
+    fn sigmoid(x: f64) -> f64 {
+        1.0 / (1.0 + Self::exp(-x))
+    }
+}
+
+/// The std library's functions (the flow, its tables and the training).
+#[derive(Debug, Clone, Copy)]
+pub struct StdMath;
+
+impl Elementary for StdMath {
+    #[inline(always)]
+    fn sin_cos(x: f64) -> (f64, f64) {
+        x.sin_cos()
+    }
+    #[inline(always)]
+    fn cos(x: f64) -> f64 {
+        x.cos()
+    }
+    #[inline(always)]
+    fn exp(x: f64) -> f64 {
+        x.exp()
+    }
+}
+
+/// [`sin_cos_fast`] and [`exp_fast`]: branch-free, so loops over them vectorise (the
+/// velocity engines).
+#[derive(Debug, Clone, Copy)]
+pub struct FastMath;
+
+impl Elementary for FastMath {
+    #[inline(always)]
+    fn sin_cos(x: f64) -> (f64, f64) {
+        sin_cos_fast(x)
+    }
+    #[inline(always)]
+    fn cos(x: f64) -> f64 {
+        sin_cos_fast(x).1
+    }
+    #[inline(always)]
+    fn exp(x: f64) -> f64 {
+        exp_fast(x)
+    }
+}
+
+/// Feature `i` of a layer with a one-dimensional `a` half at `z`, from its frequency,
+/// phase and gate: `(sin, cos)` of `freq z + phase` and `sigmoid(gate z)`.
+#[inline(always)]
+pub fn feature_1d<E: Elementary>(freq: f64, phase: f64, gate: f64, z: f64) -> (f64, f64, f64) {
+    let (sin, cos) = E::sin_cos(freq * z + phase);
+    (sin, cos, E::sigmoid(gate * z))
+}
+
+/// Where [`Coupling::st`] puts each feature it evaluates: nowhere (`()`), or the training
+/// tape. `SIN`: the sink needs the sines too.
+pub trait FeatureSink {
+    const SIN: bool;
+    /// Feature `i`: `cos(a_i^T z + b_i)`, its sine (0 unless `SIN`), `sigmoid(g_i^T z)`.
+    fn put(&mut self, i: usize, cos: f64, sin: f64, sigmoid: f64);
+}
+
+impl FeatureSink for () {
+    const SIN: bool = false;
+    #[inline(always)]
+    fn put(&mut self, _: usize, _: f64, _: f64, _: f64) {}
+}
+
+/// `z^b e^s + t`, the coupling step of one coordinate (`e_s = e^s`).
+#[inline(always)]
+pub fn couple(zb: f64, e_s: f64, t: f64) -> f64 {
+    zb * e_s + t
+}
+
+/// `(z^b - t) e^{-s}`, the inverse of [`couple`].
+#[inline(always)]
+pub fn uncouple(zb: f64, s: f64, t: f64) -> f64 {
+    (zb - t) * (-s).exp()
+}
+
+impl Coupling {
+    /// Number of entries of `W_s`.
+    pub fn ws_len(&self) -> usize {
+        self.phase.len() * self.b_len
+    }
+    /// Number of entries of `W_t`.
+    pub fn wt_len(&self) -> usize {
+        self.phase.len() * self.a_len * self.b_len
+    }
+
+    /// Feature normaliser `c = sqrt(2 / m)` of eq. (8) and (10).
+    #[inline]
+    pub fn feature_scale(&self) -> f64 {
+        (2.0 / self.phase.len() as f64).sqrt()
+    }
+
+    /// This layer's `W_s` and `W_t` in `theta`.
+    #[inline(always)]
+    pub fn weights<'a>(&self, theta: &'a [f64]) -> (&'a [f64], &'a [f64]) {
+        let m = self.phase.len();
+        (
+            &theta[self.ws_off..self.ws_off + m * self.b_len],
+            &theta[self.wt_off..self.wt_off + m * self.a_len * self.b_len],
+        )
+    }
+
+    /// Feature `i` at `za` (any `a_len`): `(sin, cos)` of `a_i^T z + b_i` and
+    /// `sigmoid(g_i^T z)`; the sine is 0 unless `with_sin`.
+    #[inline(always)]
+    pub fn feature<E: Elementary>(&self, i: usize, za: &[f64], with_sin: bool) -> (f64, f64, f64) {
+        let al = self.a_len;
+        let mut arg = self.phase[i];
+        let mut garg = 0.0;
+        for (q, &zq) in za[..al].iter().enumerate() {
+            arg += self.freq[i * al + q] * zq;
+            garg += self.gate[i * al + q] * zq;
+        }
+        let (sin, cos) = if with_sin {
+            E::sin_cos(arg)
+        } else {
+            (0.0, E::cos(arg))
+        };
+        (sin, cos, E::sigmoid(garg))
+    }
+
+    /// `s(z^a)` and `t(z^a)` (exact sums) written to `s`, `t` (`b_len` each), every feature
+    /// handed to `sink` on the way: the one evaluator of eq. (7-10).
+    #[inline(always)]
+    pub fn st<E: Elementary, F: FeatureSink>(
+        &self,
+        theta: &[f64],
+        za: &[f64],
+        s: &mut [f64],
+        t: &mut [f64],
+        sink: &mut F,
+    ) {
+        let m = self.phase.len();
+        let (al, bl) = (self.a_len, self.b_len);
+        let (ws, wt) = self.weights(theta);
+        let c = self.feature_scale();
+        s[..bl].fill(0.0);
+        t[..bl].fill(0.0);
+        if al == 1 && bl == 1 {
+            // The 2-D case, written out so it vectorises: `c` outside the sums.
+            let z = za[0];
+            let (mut ss, mut tt) = (0.0, 0.0);
+            for i in 0..m {
+                let arg = self.freq[i] * z + self.phase[i];
+                let (sin, cos) = if F::SIN {
+                    E::sin_cos(arg)
+                } else {
+                    (0.0, E::cos(arg))
+                };
+                let sg = E::sigmoid(self.gate[i] * z);
+                sink.put(i, cos, sin, sg);
+                ss += cos * ws[i];
+                tt += sg * wt[i];
+            }
+            s[0] = c * ss;
+            t[0] = c * tt * z;
+            return;
+        }
+        for i in 0..m {
+            let (sin, cos, sg) = self.feature::<E>(i, za, F::SIN);
+            sink.put(i, cos, sin, sg);
+            for j in 0..bl {
+                s[j] += c * cos * ws[i * bl + j];
+            }
+            for q in 0..al {
+                let zeta = c * sg * za[q];
+                for j in 0..bl {
+                    t[j] += zeta * wt[(q * m + i) * bl + j];
+                }
+            }
+        }
+    }
+
+    /// `ds/dz^a` and `dt/dz^a` at `za` (exact), row-major `b_len x a_len`.
+    pub fn st_jacobian(&self, theta: &[f64], za: &[f64], ds: &mut [f64], dt: &mut [f64]) {
+        let m = self.phase.len();
+        let (al, bl) = (self.a_len, self.b_len);
+        let (ws, wt) = self.weights(theta);
+        ds[..al * bl].fill(0.0);
+        dt[..al * bl].fill(0.0);
+        let c = self.feature_scale();
+        for i in 0..m {
+            let (sn, _, sg) = self.feature::<StdMath>(i, za, true);
+            let dsg = sg * (1.0 - sg);
+            for j in 0..bl {
+                for q in 0..al {
+                    ds[j * al + q] -= c * sn * self.freq[i * al + q] * ws[i * bl + j];
+                }
+            }
+            for (cc, &zc) in za[..al].iter().enumerate() {
+                let row = (cc * m + i) * bl;
+                for j in 0..bl {
+                    let w = c * wt[row + j];
+                    for q in 0..al {
+                        let dzeta =
+                            dsg * self.gate[i * al + q] * zc + if q == cc { sg } else { 0.0 };
+                        dt[j * al + q] += w * dzeta;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The coupling step on the point `z` (in place) given `s`, `t` at its `a` half:
+    /// [`couple`] forward, [`uncouple`] if `inverse`.
+    #[inline(always)]
+    pub fn step(&self, z: &mut [f64], s: &[f64], t: &[f64], inverse: bool) {
+        for j in 0..self.b_len {
+            let zb = &mut z[self.b_off + j];
+            *zb = if inverse {
+                uncouple(*zb, s[j], t[j])
+            } else {
+                couple(*zb, s[j].exp(), t[j])
+            };
+        }
+    }
+
+    /// A layer with one-dimensional halves (2-D) at `za`: `[s, s', s'', t, t', t'']`
+    /// (derivatives with respect to `z^a`), the features written to `cs` (cos), `sf`
+    /// (sin * freq), `sg` (sigmoid), `hg` (sigmoid' * gate) for
+    /// [`Coupling::weight_grad_1d`]. The sums run in four lanes (a fixed order, so
+    /// deterministic) to vectorise.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    // The lane index walks six accumulators in lockstep.
+    #[allow(clippy::needless_range_loop)]
+    pub fn st_derivatives_1d<E: Elementary>(
+        &self,
+        theta: &[f64],
+        za: f64,
+        cs: &mut [f64],
+        sf: &mut [f64],
+        sg: &mut [f64],
+        hg: &mut [f64],
+    ) -> [f64; 6] {
+        let m = self.phase.len();
+        let (ws_w, wt_w) = self.weights(theta);
+        // Equal lengths let the compiler drop the bounds checks and vectorise.
+        let (freq, phase, gate) = (&self.freq[..m], &self.phase[..m], &self.gate[..m]);
+        let (ws_w, wt_w) = (&ws_w[..m], &wt_w[..m]);
+        let (cs, sf, sg, hg) = (&mut cs[..m], &mut sf[..m], &mut sg[..m], &mut hg[..m]);
+        for i in 0..m {
+            let (f, gam) = (freq[i], gate[i]);
+            let (sn, co, g) = feature_1d::<E>(f, phase[i], gam, za);
+            cs[i] = co;
+            sf[i] = sn * f;
+            sg[i] = g;
+            hg[i] = g * (1.0 - g) * gam;
+        }
+        // Six sums, four lanes each (a fixed order: deterministic).
+        let mut acc = [[0.0f64; 4]; 6];
+        let full = m - m % 4;
+        for base in (0..full).step_by(4) {
+            for lane in 0..4 {
+                let i = base + lane;
+                let (a, b) = (ws_w[i], wt_w[i]);
+                let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
+                acc[0][lane] += cs[i] * a;
+                acc[1][lane] += sf[i] * a;
+                acc[2][lane] += cs[i] * f * f * a;
+                acc[3][lane] += g * b;
+                acc[4][lane] += b * (hgi * za + g);
+                acc[5][lane] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
+            }
+        }
+        for i in full..m {
+            let (a, b) = (ws_w[i], wt_w[i]);
+            let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
+            acc[0][0] += cs[i] * a;
+            acc[1][0] += sf[i] * a;
+            acc[2][0] += cs[i] * f * f * a;
+            acc[3][0] += g * b;
+            acc[4][0] += b * (hgi * za + g);
+            acc[5][0] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
+        }
+        let total = |k: usize| (acc[k][0] + acc[k][1]) + (acc[k][2] + acc[k][3]);
+        let c = self.feature_scale();
+        [
+            c * total(0),
+            -c * total(1),
+            -c * total(2),
+            c * total(3) * za,
+            c * total(4),
+            c * total(5),
+        ]
+    }
+
+    /// The weight gradient of [`Coupling::st_derivatives_1d`]: given the adjoints `[gs, gs',
+    /// gt, gt']` of `s, s', t, t'` at `za` and the features it recorded, adds `dL/dW_s` to
+    /// `gws` and `dL/dW_t` to `gwt` (`m` each). (`s = c sum cos w_s`, `s' = -c sum sin f w_s`,
+    /// `t = c za sum sig w_t`, `t' = c sum (sig' gate za + sig) w_t`.)
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    pub fn weight_grad_1d(
+        &self,
+        za: f64,
+        [cs, sf, sg, hg]: [&[f64]; 4],
+        [gs, gsp, gt, gtp]: [f64; 4],
+        gws: &mut [f64],
+        gwt: &mut [f64],
+    ) {
+        let m = self.phase.len();
+        let c = self.feature_scale();
+        let (a_cos, a_sf) = (c * gs, -c * gsp);
+        let (a_sig, a_hg) = (c * (gt * za + gtp), c * gtp * za);
+        let (cs, sf, sg, hg) = (&cs[..m], &sf[..m], &sg[..m], &hg[..m]);
+        let (gws, gwt) = (&mut gws[..m], &mut gwt[..m]);
+        for i in 0..m {
+            gws[i] += a_cos * cs[i] + a_sf * sf[i];
+            gwt[i] += a_sig * sg[i] + a_hg * hg[i];
+        }
+    }
+}
+
+/// Per-layer record of one sample's tangent-form forward pass, for the backward pass (2-D:
+/// one `a` and one `b` coordinate per layer).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LayerRec {
+    pub za: f64,
+    pub zb: f64,
+    /// `a` and `b` components of the two tangents entering the layer.
+    pub ua: [f64; 2],
+    pub ub: [f64; 2],
+    /// `e^s`, `s'`, `s''`, `t'`, `t''` (derivatives with respect to `z^a`).
+    pub e: f64,
+    pub sp: f64,
+    pub spp: f64,
+    pub tp: f64,
+    pub tpp: f64,
+}
+
+/// One 2-D coupling layer's forward step on the point `z` and its two tangents `u`
+/// (`u[e]` is `dz/dx_e`): `z^b <- z^b e^s + t(z^a)` ([`couple`]), the tangents by the chain
+/// rule, with `e = e^s`, `sp = s'`, `tp = t'` at `z^a`. [`coupling_backward`] is its adjoint.
+#[inline(always)]
+pub fn coupling_forward(
+    z: &mut [f64; 2],
+    u: &mut [[f64; 2]; 2],
+    p: usize,
+    q: usize,
+    [e, sp, t, tp]: [f64; 4],
+) {
+    let coef = z[q] * e * sp + tp;
+    for ue in u.iter_mut() {
+        ue[q] = ue[q] * e + coef * ue[p];
+    }
+    z[q] = couple(z[q], e, t);
+}
+
+/// `J^-1 v` for the 2-D flow Jacobian `J` whose columns are the tangents `u`
+/// (`J[r][e] = u[e][r]`).
+#[inline(always)]
+pub fn solve_with_tangents(u: &[[f64; 2]; 2], v: [f64; 2]) -> [f64; 2] {
+    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
+    let det = j00 * j11 - j01 * j10;
+    [
+        (j11 * v[0] - j01 * v[1]) / det,
+        (j00 * v[1] - j10 * v[0]) / det,
+    ]
+}
+
+/// `J^-T v` for the same `J` as [`solve_with_tangents`] (the backward pass's adjoint).
+#[inline(always)]
+pub fn solve_transposed_with_tangents(u: &[[f64; 2]; 2], v: [f64; 2]) -> [f64; 2] {
+    let (j00, j10, j01, j11) = (u[0][0], u[0][1], u[1][0], u[1][1]);
+    let det = j00 * j11 - j01 * j10;
+    [
+        (j11 * v[0] - j10 * v[1]) / det,
+        (j00 * v[1] - j01 * v[0]) / det,
+    ]
+}
+
+/// One 2-D coupling layer's reverse step (`z^b <- z^b e^s + t`, tangents `u^b <- u^b e^s +
+/// (z^b e^s s' + t') u^a`), shared by both velocity engines: from the adjoints `gz`, `gu` of
+/// the layer's output point and tangents, those of its input (in place); returns the
+/// adjoints of `s, s', t, t'`.
+#[inline(always)]
+pub fn coupling_backward(
+    r: &LayerRec,
+    p: usize,
+    q: usize,
+    gz: &mut [f64; 2],
+    gu: &mut [[f64; 2]; 2],
+) -> [f64; 4] {
+    let coef = r.zb * r.e * r.sp + r.tp;
+    let gzb = gz[q];
+    let (mut pp, mut qq) = (0.0, 0.0);
+    for (e, gue) in gu.iter().enumerate() {
+        pp += gue[q] * r.ua[e];
+        qq += gue[q] * r.ub[e];
+    }
+    let gs = r.e * (gzb * r.zb + qq + pp * r.zb * r.sp);
+    let gt = gzb;
+    let gsp = pp * r.zb * r.e;
+    let gtp = pp;
+    gz[q] = gzb * r.e + pp * r.e * r.sp;
+    gz[p] += gs * r.sp + gt * r.tp + gsp * r.spp + gtp * r.tpp;
+    for ue in gu.iter_mut() {
+        let gb = ue[q];
+        ue[q] = gb * r.e;
+        ue[p] += gb * coef;
+    }
+    [gs, gsp, gt, gtp]
+}
+
+/// `(sin x, cos x)` without branches (so loops over it vectorise): Cody-Waite reduction by
+/// `pi/2` with a three-part constant (exact products for `|x| < 2^20`), fdlibm's kernel
+/// polynomials on `[-pi/4, pi/4]`, quadrant by bit operations. Within a few ulp of
+/// `f64::sin_cos` for the feature arguments here (`|x|` below about 1e5; tested).
+#[inline(always)]
+#[allow(clippy::excessive_precision)] // fdlibm's constants, as published
+pub fn sin_cos_fast(x: f64) -> (f64, f64) {
+    // 1.5 * 2^52: adding it rounds to an integer, whose low bits the mantissa then holds.
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    const PIO2_1: f64 = 1.570_796_326_734_125_614_17;
+    const PIO2_2: f64 = 6.077_100_506_303_965_976_6e-11;
+    const PIO2_2T: f64 = 2.022_266_248_795_950_631_54e-21;
+    const S: [f64; 6] = [
+        -1.666_666_666_666_663_243_48e-1,
+        8.333_333_333_322_489_461_24e-3,
+        -1.984_126_982_985_794_931_34e-4,
+        2.755_731_370_707_006_767_89e-6,
+        -2.505_076_025_340_686_341_95e-8,
+        1.589_690_995_211_550_102_21e-10,
+    ];
+    const C: [f64; 6] = [
+        4.166_666_666_666_660_190_37e-2,
+        -1.388_888_888_887_410_957_49e-3,
+        2.480_158_728_947_672_941_78e-5,
+        -2.755_731_435_139_066_330_35e-7,
+        2.087_572_321_298_174_827_90e-9,
+        -1.135_964_755_778_819_482_65e-11,
+    ];
+    let kf = x * std::f64::consts::FRAC_2_PI + MAGIC;
+    let q = kf.to_bits();
+    let k = kf - MAGIC;
+    let r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_2T;
+    let z = r * r;
+    let sp = S[0] + z * (S[1] + z * (S[2] + z * (S[3] + z * (S[4] + z * S[5]))));
+    let sin = r + r * z * sp;
+    let cp = C[0] + z * (C[1] + z * (C[2] + z * (C[3] + z * (C[4] + z * C[5]))));
+    let cos = (1.0 - 0.5 * z) + z * z * cp;
+    // Quadrant q mod 4: (s, c), (c, -s), (-s, -c), (-c, s).
+    let swap = 0u64.wrapping_sub(q & 1);
+    let (sb, cb) = (sin.to_bits(), cos.to_bits());
+    let out_s = (sb & !swap) | (cb & swap);
+    let out_c = (cb & !swap) | (sb & swap);
+    (
+        f64::from_bits(out_s ^ ((q & 2) << 62)),
+        f64::from_bits(out_c ^ ((q.wrapping_add(1) & 2) << 62)),
+    )
+}
+
+/// `e^x` without branches, `x` clamped to `[-700, 700]`: reduction by `ln 2` (two-part
+/// constant), degree-12 Taylor polynomial on `|r| <= ln(2) / 2`, scaling by building
+/// `2^n`. Within a few ulp of `f64::exp` (tested).
+#[inline(always)]
+#[allow(clippy::excessive_precision)]
+// fdlibm's constants, as published
+// `max` / `min` rather than `clamp`: a NaN argument gives `e^{-700}`, not NaN, as always.
+#[allow(clippy::manual_clamp)]
+pub fn exp_fast(x: f64) -> f64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    let x = x.max(-700.0).min(700.0);
+    let nf = x * std::f64::consts::LOG2_E + MAGIC;
+    let n = nf - MAGIC;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 479_001_600.0;
+    for d in [
+        39_916_800.0,
+        3_628_800.0,
+        362_880.0,
+        40_320.0,
+        5040.0,
+        720.0,
+        120.0,
+        24.0,
+        6.0,
+        2.0,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + 1.0 / d;
+    }
+    // The low 12 bits of nf's mantissa are n mod 4096; n + 1023 lies in [1, 2046].
+    let scale = f64::from_bits((nf.to_bits().wrapping_add(1023) & 0x7ff) << 52);
+    p * scale
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn fast_sin_cos_and_exp_agree_with_std() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let ulp = |a: f64, b: f64| (a - b).abs() / b.abs().max(f64::MIN_POSITIVE) / f64::EPSILON;
+        let (mut worst_sc, mut worst_e) = (0.0f64, 0.0f64);
+        for k in 0..200_000 {
+            let x = if k % 2 == 0 {
+                rng.random_range(-60.0..60.0)
+            } else {
+                rng.random_range(-1e5..1e5)
+            };
+            let (s, c) = sin_cos_fast(x);
+            let (s0, c0) = x.sin_cos();
+            worst_sc = worst_sc.max((s - s0).abs()).max((c - c0).abs());
+            let y = rng.random_range(-700.0..700.0);
+            worst_e = worst_e.max(ulp(exp_fast(y), y.exp()));
+        }
+        assert!(worst_sc < 4.0 * f64::EPSILON, "sin/cos error {worst_sc:e}");
+        assert!(worst_e < 8.0, "exp error {worst_e} ulp");
+        assert_eq!(exp_fast(0.0), 1.0);
+        assert_eq!(sin_cos_fast(0.0), (0.0, 1.0));
+        assert!(exp_fast(-1e4) > 0.0 && exp_fast(1e4).is_finite());
+    }
+}
