@@ -331,44 +331,11 @@ fn sample_loss_grad(
 /// candle graph of the velocity loss: the autograd reference of [`VelocityEngine`] (tests)
 /// and the optional candle training path ([`BaselineGradient::Candle`]).
 pub mod reference {
-    use candle_core::{DType, Device, Result as CResult, Tensor};
+    use candle_core::{Result as CResult, Tensor};
 
-    use super::super::model::{Coupling, Flow};
-
-    /// Constant feature tensors of one layer.
-    pub struct LayerConsts {
-        freq_t: Tensor,
-        phase: Tensor,
-        gate_t: Tensor,
-    }
-
-    /// The constant tensors of every layer of `flow`, in `dtype`.
-    pub fn consts(flow: &Flow, dtype: DType, dev: &Device) -> CResult<Vec<LayerConsts>> {
-        flow.layers
-            .iter()
-            .map(|l| layer_consts(l, dtype, dev))
-            .collect()
-    }
-
-    fn layer_consts(l: &Coupling, dtype: DType, dev: &Device) -> CResult<LayerConsts> {
-        let m = l.phase.len();
-        let t = |v: &[f64], shape: (usize, usize)| -> CResult<Tensor> {
-            Tensor::from_slice(v, shape, dev)?.to_dtype(dtype)
-        };
-        Ok(LayerConsts {
-            freq_t: t(&l.freq, (m, l.a_len))?.t()?.contiguous()?,
-            phase: t(&l.phase, (1, m))?,
-            gate_t: t(&l.gate, (m, l.a_len))?.t()?.contiguous()?,
-        })
-    }
-
-    fn join(l: &Coupling, za: Tensor, zb: Tensor) -> CResult<Tensor> {
-        if l.a_off == 0 {
-            Tensor::cat(&[za, zb], 1)
-        } else {
-            Tensor::cat(&[zb, za], 1)
-        }
-    }
+    use super::super::model::Flow;
+    pub use super::super::train::reference::{LayerConsts, consts};
+    use super::super::train::reference::{join, layer_terms};
 
     /// The velocity loss (SmoothL1, mean over samples and axes) on a batch: positions `x`
     /// and velocities `v`, `n x 2`, normalised units, in the dtype of `theta`.
@@ -399,12 +366,10 @@ pub mod reference {
                 .reshape((al * m, bl))?;
             let za = z.narrow(1, l.a_off, al)?;
             let zb = z.narrow(1, l.b_off, bl)?;
-            let arg = za.matmul(&k.freq_t)?.broadcast_add(&k.phase)?;
-            let s = (arg.cos()? * c)?.matmul(&ws)?;
-            let sin = arg.sin()?;
-            let sig = candle_nn::ops::sigmoid(&za.matmul(&k.gate_t)?)?;
+            let terms = layer_terms(l, k, theta, &za)?;
+            let (s, sig, t) = (terms.s, terms.sigmoid, terms.t);
+            let sin = terms.arg.sin()?;
             let dsig = (&sig * sig.affine(-1.0, 1.0)?)?;
-            let t = (sig.broadcast_mul(&za)? * c)?.matmul(&wt)?;
             let es = s.exp()?;
             for tan in tangents.iter_mut() {
                 let va = tan.narrow(1, l.a_off, al)?;

@@ -18,8 +18,9 @@
 //! [`coupling_forward`] / [`coupling_backward`]). Every function is generic over the
 //! [`Elementary`] functions it runs on (the std library's, or the branch-free [`FastMath`]
 //! that vectorises), and inlined, so the engines cost what their hand-written copies did.
-//! The adjoint of `s, t` with respect to `z^a` and the weights (the training's backward
-//! pass, [`super::train`]) is written against the features recorded here. The candle
+//! The reverse mode of the training ([`super::train`]'s tape) is here too: the adjoints of
+//! the step ([`Coupling::step_backward`]) and of `s, t` with respect to `z^a` and the
+//! weights ([`Coupling::st_backward`], from the features the tape recorded). The candle
 //! graphs of [`super::train::reference`] and [`super::baseline::reference`] stay apart: they
 //! are the independent oracle of the tests.
 
@@ -275,6 +276,102 @@ impl Coupling {
             } else {
                 couple(*zb, s[j].exp(), t[j])
             };
+        }
+    }
+
+    /// The adjoint of [`Coupling::step`] from the input point `zin`, the output `zout` and
+    /// `s`: `gz` holds dL/d(output) on entry and, in its `b` half, dL/d(input) on exit
+    /// (the `a` half passes through; [`Coupling::st_backward`] adds its share); writes
+    /// dL/ds and dL/dt (`b_len` each).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    pub fn step_backward(
+        &self,
+        zin: &[f64],
+        zout: &[f64],
+        s: &[f64],
+        gz: &mut [f64],
+        gs: &mut [f64],
+        gt: &mut [f64],
+        inverse: bool,
+    ) {
+        for j in 0..self.b_len {
+            let g = gz[self.b_off + j];
+            if inverse {
+                // z' = (z - t) e^{-s}
+                let e = (-s[j]).exp();
+                gs[j] = -g * zout[self.b_off + j];
+                gt[j] = -g * e;
+                gz[self.b_off + j] = g * e;
+            } else {
+                // z' = z e^{s} + t
+                let e = s[j].exp();
+                gs[j] = g * zin[self.b_off + j] * e;
+                gt[j] = g;
+                gz[self.b_off + j] = g * e;
+            }
+        }
+    }
+
+    /// The adjoint of [`Coupling::st`] at `za` from the features it recorded (`cos`, `sin`,
+    /// `sigmoid`, `m` each) and dL/ds, dL/dt (`gs`, `gt`): adds dL/dW_s and dL/dW_t to
+    /// `grad` (indexed like `theta`) and dL/dz^a to `gza` (`a_len`).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    pub fn st_backward(
+        &self,
+        theta: &[f64],
+        za: &[f64],
+        [cs, sn, sg]: [&[f64]; 3],
+        gs: &[f64],
+        gt: &[f64],
+        grad: &mut [f64],
+        gza: &mut [f64],
+    ) {
+        let m = self.phase.len();
+        let (al, bl) = (self.a_len, self.b_len);
+        let c = self.feature_scale();
+        let (ws_off, wt_off) = (self.ws_off, self.wt_off);
+        if al == 1 && bl == 1 {
+            let z0 = za[0];
+            let (gs0, gt0) = (gs[0], gt[0]);
+            let mut acc = 0.0;
+            for i in 0..m {
+                let ws = theta[ws_off + i];
+                let wt = theta[wt_off + i];
+                grad[ws_off + i] += c * cs[i] * gs0;
+                grad[wt_off + i] += c * sg[i] * z0 * gt0;
+                let g = sg[i];
+                acc += -sn[i] * self.freq[i] * ws * gs0
+                    + wt * gt0 * (g * (1.0 - g) * self.gate[i] * z0 + g);
+            }
+            gza[0] = c * acc;
+            return;
+        }
+        for i in 0..m {
+            let mut gsi = 0.0;
+            for j in 0..bl {
+                grad[ws_off + i * bl + j] += c * cs[i] * gs[j];
+                gsi += gs[j] * theta[ws_off + i * bl + j];
+            }
+            let g = sg[i];
+            let dg = g * (1.0 - g);
+            let mut gate_dot = 0.0; // sum_cc gti_cc * za_cc
+            let mut gti = [0.0; super::model::MAX_DIM];
+            for cc in 0..al {
+                let row = wt_off + (cc * m + i) * bl;
+                for j in 0..bl {
+                    grad[row + j] += c * g * za[cc] * gt[j];
+                    gti[cc] += gt[j] * theta[row + j];
+                }
+                gate_dot += gti[cc] * za[cc];
+            }
+            for q in 0..al {
+                gza[q] += c
+                    * (-sn[i] * self.freq[i * al + q] * gsi
+                        + dg * self.gate[i * al + q] * gate_dot
+                        + g * gti[q]);
+            }
         }
     }
 

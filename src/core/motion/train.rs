@@ -541,7 +541,6 @@ fn layer_backward(
     let d = flow.dim();
     let m = l.phase.len();
     let (al, bl) = (l.a_len, l.b_len);
-    let c = flow.feature_scale();
     let zin = &rec[..d];
     let s = &rec[d..d + bl];
     let cs = &rec[2 * d..2 * d + m];
@@ -550,64 +549,9 @@ fn layer_backward(
     let za = &zin[l.a_off..l.a_off + al];
     let mut gs = [0.0; super::model::MAX_DIM];
     let mut gt = [0.0; super::model::MAX_DIM];
-    for j in 0..bl {
-        let g = gz[l.b_off + j];
-        if inverse {
-            // z' = (z - t) e^{-s}
-            let e = (-s[j]).exp();
-            gs[j] = -g * zout[l.b_off + j];
-            gt[j] = -g * e;
-            gz[l.b_off + j] = g * e;
-        } else {
-            // z' = z e^{s} + t
-            let e = s[j].exp();
-            gs[j] = g * zin[l.b_off + j] * e;
-            gt[j] = g;
-            gz[l.b_off + j] = g * e;
-        }
-    }
-    let (ws_off, wt_off) = (l.ws_off, l.wt_off);
+    l.step_backward(zin, zout, s, gz, &mut gs, &mut gt, inverse);
     let mut gza = [0.0; super::model::MAX_DIM];
-    if al == 1 && bl == 1 {
-        let z0 = za[0];
-        let (gs0, gt0) = (gs[0], gt[0]);
-        let mut acc = 0.0;
-        for i in 0..m {
-            let ws = flow.theta[ws_off + i];
-            let wt = flow.theta[wt_off + i];
-            grad[ws_off + i] += c * cs[i] * gs0;
-            grad[wt_off + i] += c * sg[i] * z0 * gt0;
-            let g = sg[i];
-            acc += -sn[i] * l.freq[i] * ws * gs0 + wt * gt0 * (g * (1.0 - g) * l.gate[i] * z0 + g);
-        }
-        gza[0] = c * acc;
-    } else {
-        for i in 0..m {
-            let mut gsi = 0.0;
-            for j in 0..bl {
-                grad[ws_off + i * bl + j] += c * cs[i] * gs[j];
-                gsi += gs[j] * flow.theta[ws_off + i * bl + j];
-            }
-            let g = sg[i];
-            let dg = g * (1.0 - g);
-            let mut gate_dot = 0.0; // sum_cc gti_cc * za_cc
-            let mut gti = [0.0; super::model::MAX_DIM];
-            for cc in 0..al {
-                let row = wt_off + (cc * m + i) * bl;
-                for j in 0..bl {
-                    grad[row + j] += c * g * za[cc] * gt[j];
-                    gti[cc] += gt[j] * flow.theta[row + j];
-                }
-                gate_dot += gti[cc] * za[cc];
-            }
-            for q in 0..al {
-                gza[q] += c
-                    * (-sn[i] * l.freq[i * al + q] * gsi
-                        + dg * l.gate[i * al + q] * gate_dot
-                        + g * gti[q]);
-            }
-        }
-    }
+    l.st_backward(&flow.theta, za, [cs, sn, sg], &gs, &gt, grad, &mut gza);
     for q in 0..al {
         gz[l.a_off + q] += gza[q];
     }
@@ -1173,40 +1117,87 @@ pub fn score_lasa_rollout(
 /// candle versions of `G`, `G^{-1}` and the trajectory loss: the autograd reference for the
 /// hand-written gradients (tests) and the building blocks of the velocity baseline.
 pub mod reference {
-    use candle_core::{D, Result, Tensor};
+    use candle_core::{D, DType, Device, Result, Tensor};
 
     use super::super::model::{Coupling, Flow};
 
-    /// `s(z^a)`, `t(z^a)` of layer `l` with weights taken from the flat `theta` tensor.
-    pub fn layer_st(
-        flow: &Flow,
+    /// Constant feature tensors of one layer: frequencies and gates transposed
+    /// (`a_len x m`), phases (`1 x m`).
+    pub struct LayerConsts {
+        pub freq_t: Tensor,
+        pub phase: Tensor,
+        pub gate_t: Tensor,
+    }
+
+    /// The constant tensors of layer `l`, in `dtype`.
+    pub fn layer_consts(l: &Coupling, dtype: DType, dev: &Device) -> Result<LayerConsts> {
+        let m = l.phase.len();
+        let t = |v: &[f64], shape: (usize, usize)| -> Result<Tensor> {
+            Tensor::from_slice(v, shape, dev)?.to_dtype(dtype)
+        };
+        Ok(LayerConsts {
+            freq_t: t(&l.freq, (m, l.a_len))?.t()?.contiguous()?,
+            phase: t(&l.phase, (1, m))?,
+            gate_t: t(&l.gate, (m, l.a_len))?.t()?.contiguous()?,
+        })
+    }
+
+    /// The constant tensors of every layer of `flow`, in `dtype`.
+    pub fn consts(flow: &Flow, dtype: DType, dev: &Device) -> Result<Vec<LayerConsts>> {
+        flow.layers
+            .iter()
+            .map(|l| layer_consts(l, dtype, dev))
+            .collect()
+    }
+
+    /// One layer's graph at `z^a` (`n x a_len`): the feature arguments `a_i^T z + b_i`,
+    /// `s`, the gates `sigmoid(g_i^T z)` and `t` (`s`, `t`: `n x b_len`), weights from the flat
+    /// `theta` tensor. The candle twin of [`super::super::coupling::Coupling::st`].
+    pub struct LayerTerms {
+        pub arg: Tensor,
+        pub s: Tensor,
+        pub sigmoid: Tensor,
+        pub t: Tensor,
+    }
+
+    /// [`LayerTerms`] of layer `l` with its constants `k`.
+    pub fn layer_terms(
         l: &Coupling,
+        k: &LayerConsts,
         theta: &Tensor,
         za: &Tensor,
-    ) -> Result<(Tensor, Tensor)> {
-        let dev = za.device();
+    ) -> Result<LayerTerms> {
         let m = l.phase.len();
         let (al, bl) = (l.a_len, l.b_len);
-        let c = flow.feature_scale();
-        let freq = Tensor::from_slice(&l.freq, (m, al), dev)?;
-        let phase = Tensor::from_slice(&l.phase, (1, m), dev)?;
-        let gate = Tensor::from_slice(&l.gate, (m, al), dev)?;
+        let c = l.feature_scale();
         let ws = theta.narrow(0, l.ws_off, m * bl)?.reshape((m, bl))?;
         let wt = theta
             .narrow(0, l.wt_off, m * al * bl)?
             .reshape((al * m, bl))?;
-        let phi = (za.matmul(&freq.t()?)?.broadcast_add(&phase)?.cos()? * c)?;
-        let s = phi.matmul(&ws)?;
-        let sig = candle_nn::ops::sigmoid(&za.matmul(&gate.t()?)?)?;
+        let arg = za.matmul(&k.freq_t)?.broadcast_add(&k.phase)?;
+        let s = (arg.cos()? * c)?.matmul(&ws)?;
+        let sigmoid = candle_nn::ops::sigmoid(&za.matmul(&k.gate_t)?)?;
         let parts: Vec<Tensor> = (0..al)
-            .map(|q| sig.broadcast_mul(&za.narrow(D::Minus1, q, 1)?))
+            .map(|q| sigmoid.broadcast_mul(&za.narrow(D::Minus1, q, 1)?))
             .collect::<Result<_>>()?;
-        let zeta = (Tensor::cat(&parts, 1)? * c)?;
-        let t = zeta.matmul(&wt)?;
-        Ok((s, t))
+        let t = (Tensor::cat(&parts, 1)? * c)?.matmul(&wt)?;
+        Ok(LayerTerms { arg, s, sigmoid, t })
     }
 
-    fn join(l: &Coupling, za: Tensor, zb: Tensor) -> Result<Tensor> {
+    /// `s(z^a)`, `t(z^a)` of layer `l` with weights taken from the flat `theta` tensor.
+    pub fn layer_st(
+        _flow: &Flow,
+        l: &Coupling,
+        theta: &Tensor,
+        za: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let k = layer_consts(l, theta.dtype(), za.device())?;
+        let terms = layer_terms(l, &k, theta, za)?;
+        Ok((terms.s, terms.t))
+    }
+
+    /// `z^a` and the new `z^b` of layer `l` side by side again.
+    pub fn join(l: &Coupling, za: Tensor, zb: Tensor) -> Result<Tensor> {
         if l.a_off == 0 {
             Tensor::cat(&[za, zb], 1)
         } else {
