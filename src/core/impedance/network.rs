@@ -167,7 +167,7 @@ pub type EncoderActivations<H, O, N> = (OMatrix<f64, H, N>, OMatrix<f64, H, N>, 
 /// `(h1, h2, o)`. The one definition of the MLP: generic over nalgebra's dimensions, so the
 /// trainer runs it on its dynamic batch and [`super::realtime`] on one fixed-size column
 /// (the products are nalgebra's for each storage, so each path rounds as it always did).
-#[inline]
+#[inline(always)]
 pub fn encoder_forward<I: Dim, H: Dim, O: Dim, N: Dim>(
     w1: &OMatrix<f64, H, I>,
     b1: &OVector<f64, H>,
@@ -187,22 +187,29 @@ where
         + Allocator<H, N>
         + Allocator<O, N>,
 {
-    let relu = |v: f64| v.max(0.0);
-    let mut z1 = w1 * u;
-    for mut col in z1.column_iter_mut() {
-        col += b1;
-    }
-    let h1 = z1.map(relu);
-    let mut z2 = w2 * &h1;
-    for mut col in z2.column_iter_mut() {
-        col += b2;
-    }
-    let h2 = z2.map(relu);
+    let mut h1 = w1 * u;
+    add_bias(&mut h1, b1, true);
+    let mut h2 = w2 * &h1;
+    add_bias(&mut h2, b2, true);
     let mut o = w3 * &h2;
-    for mut col in o.column_iter_mut() {
-        col += b3;
-    }
+    add_bias(&mut o, b3, false);
     (h1, h2, o)
+}
+
+/// `z + b` on every column of `z` in place, then `relu` if asked (fused: a separate `map`
+/// costs the real-time evaluator 15 % more instructions).
+#[inline(always)]
+fn add_bias<R: Dim, N: Dim>(z: &mut OMatrix<f64, R, N>, b: &OVector<f64, R>, relu: bool)
+where
+    DefaultAllocator: Allocator<R, N> + Allocator<R>,
+{
+    let b = b.as_slice();
+    for col in z.as_mut_slice().chunks_exact_mut(b.len()) {
+        for (v, bias) in col.iter_mut().zip(b) {
+            let sum = *v + bias;
+            *v = if relu { sum.max(0.0) } else { sum };
+        }
+    }
 }
 
 /// Forward pass of the head for one sample: raw outputs `o` to `(L, K)`.
