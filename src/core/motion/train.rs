@@ -483,7 +483,8 @@ impl Tape {
     }
 }
 
-/// The tape's share of [`super::coupling::Coupling::st`]: every feature's `cos`, `sin` and `sigmoid`.
+/// The tape's share of [`super::coupling::Coupling::st`]: every feature's `cos`, `sin` and
+/// `sigmoid`.
 struct TapeFeatures<'a> {
     cos: &'a mut [f64],
     sin: &'a mut [f64],
