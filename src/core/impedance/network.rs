@@ -20,7 +20,8 @@
 
 use std::time::Instant;
 
-use nalgebra::{DMatrix, DVector, SMatrix, SVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{DMatrix, DVector, DefaultAllocator, Dim, OMatrix, OVector, SMatrix, SVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -159,6 +160,59 @@ pub struct StiffnessNet {
     pub zeta: f64,
 }
 
+/// The activations `(h1, h2, o)` of [`encoder_forward`] on `N` columns.
+pub type EncoderActivations<H, O, N> = (OMatrix<f64, H, N>, OMatrix<f64, H, N>, OMatrix<f64, O, N>);
+
+/// The encoder's three layers on the columns of `u` (standardised inputs, `3 D x N`):
+/// `h1 = relu(W1 u + b1)`, `h2 = relu(W2 h1 + b2)`, `o = W3 h2 + b3`, returned as
+/// `(h1, h2, o)`. The one definition of the MLP: generic over nalgebra's dimensions, so the
+/// trainer runs it on its dynamic batch and [`super::realtime`] on one fixed-size column
+/// (the products are nalgebra's for each storage, so each path rounds as it always did).
+#[inline(always)]
+pub fn encoder_forward<I: Dim, H: Dim, O: Dim, N: Dim>(
+    w1: &OMatrix<f64, H, I>,
+    b1: &OVector<f64, H>,
+    w2: &OMatrix<f64, H, H>,
+    b2: &OVector<f64, H>,
+    w3: &OMatrix<f64, O, H>,
+    b3: &OVector<f64, O>,
+    u: &OMatrix<f64, I, N>,
+) -> EncoderActivations<H, O, N>
+where
+    DefaultAllocator: Allocator<H, I>
+        + Allocator<H>
+        + Allocator<H, H>
+        + Allocator<O, H>
+        + Allocator<O>
+        + Allocator<I, N>
+        + Allocator<H, N>
+        + Allocator<O, N>,
+{
+    let mut h1 = w1 * u;
+    add_bias(&mut h1, b1, true);
+    let mut h2 = w2 * &h1;
+    add_bias(&mut h2, b2, true);
+    let mut o = w3 * &h2;
+    add_bias(&mut o, b3, false);
+    (h1, h2, o)
+}
+
+/// `z + b` on every column of `z` in place, then `relu` if asked (fused: a separate `map`
+/// costs the real-time evaluator 15 % more instructions).
+#[inline(always)]
+fn add_bias<R: Dim, N: Dim>(z: &mut OMatrix<f64, R, N>, b: &OVector<f64, R>, relu: bool)
+where
+    DefaultAllocator: Allocator<R, N> + Allocator<R>,
+{
+    let b = b.as_slice();
+    for col in z.as_mut_slice().chunks_exact_mut(b.len()) {
+        for (v, bias) in col.iter_mut().zip(b) {
+            let sum = *v + bias;
+            *v = if relu { sum.max(0.0) } else { sum };
+        }
+    }
+}
+
 /// Forward pass of the head for one sample: raw outputs `o` to `(L, K)`.
 pub fn head_forward<const D: usize>(
     o: &[f64],
@@ -290,18 +344,8 @@ impl StiffnessNet {
     /// Raw encoder outputs for a batch of standardised inputs (`3 D x N`), with the
     /// pre-activations needed by the backward pass.
     fn forward_batch(&self, u: &DMatrix<f64>) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
-        let add_bias = |mut z: DMatrix<f64>, b: &DVector<f64>| {
-            for mut col in z.column_iter_mut() {
-                col += b;
-            }
-            z
-        };
-        let z1 = add_bias(&self.mlp.w1 * u, &self.mlp.b1);
-        let h1 = z1.map(|v| v.max(0.0));
-        let z2 = add_bias(&self.mlp.w2 * &h1, &self.mlp.b2);
-        let h2 = z2.map(|v| v.max(0.0));
-        let o = add_bias(&self.mlp.w3 * &h2, &self.mlp.b3);
-        (h1, h2, o)
+        let mlp = &self.mlp;
+        encoder_forward(&mlp.w1, &mlp.b1, &mlp.w2, &mlp.b2, &mlp.w3, &mlp.b3, u)
     }
 
     /// Standardised input of one raw `(x, xd, f_e)` row.
