@@ -19,13 +19,13 @@ use bevy::prelude::*;
 use impedance_lfd::app::robot::RobotArm;
 use impedance_lfd::app::state::RobotControl;
 use impedance_lfd::app::{headless_app, prime_headless};
-use impedance_lfd::core_lib::recording::{SceneObstacle, TaskScene};
-use impedance_lfd::core_lib::robot::{
+use impedance_lfd_core::recording::{SceneObstacle, TaskScene};
+use impedance_lfd_core::robot::{
     ArmSim, CartesianGains, Chain, ConstantImpedance, ControlInput, ControllerKind, Integrator,
     LearnedParts, PANDA_READY, PenaltyContact, PlaneContact, SafeController, SafetyLimits,
     SphereModulation, StraightLineReference, build_controller, panda,
 };
-use impedance_lfd::core_lib::skill::Skill;
+use impedance_lfd_core::skill::Skill;
 use nalgebra::{Matrix3, Vector3};
 
 /// Counts every allocation (alloc, alloc_zeroed, realloc) of the process.

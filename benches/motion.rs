@@ -7,9 +7,9 @@
 
 use std::time::Instant;
 
-use impedance_lfd::core_lib::lasa;
-use impedance_lfd::core_lib::motion::LatentMotion;
-use impedance_lfd::core_lib::motion::train::{self, Demos, TrainConfig};
+use impedance_lfd_core::lasa;
+use impedance_lfd_core::motion::LatentMotion;
+use impedance_lfd_core::motion::train::{self, Demos, TrainConfig};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);

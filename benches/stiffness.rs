@@ -10,12 +10,12 @@ use std::hint::black_box;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
-use impedance_lfd::core_lib::impedance::Demonstration;
-use impedance_lfd::core_lib::impedance::network::{TrainOptions, train_encoder_decoder};
-use impedance_lfd::core_lib::impedance::realtime::{
+use impedance_lfd_core::impedance::Demonstration;
+use impedance_lfd_core::impedance::network::{TrainOptions, train_encoder_decoder};
+use impedance_lfd_core::impedance::realtime::{
     RealtimeStiffness, RealtimeStiffness2, RealtimeStiffness3,
 };
-use impedance_lfd::core_lib::impedance::synthetic::{SyntheticConfig, SyntheticSet};
+use impedance_lfd_core::impedance::synthetic::{SyntheticConfig, SyntheticSet};
 use nalgebra::SVector;
 
 /// Counts heap allocations, to show the real-time path makes none.

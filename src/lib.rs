@@ -1,11 +1,10 @@
 //! impedance-lfd: the Bevy teleoperation simulator on top of the core library.
 //!
-//! `core_lib` (the `impedance-lfd-core` crate, `src/core`) holds the math and learning
-//! code and never names Bevy; `app` holds the Bevy plugins.
+//! `impedance_lfd_core` (the `impedance-lfd-core` crate, `src/core`) holds the math and
+//! learning code and never names Bevy; `app` holds the Bevy plugins. Everything outside
+//! `src/core` names the core by that one crate path.
 
 pub mod app;
-
-pub use impedance_lfd_core as core_lib;
 
 use std::path::PathBuf;
 

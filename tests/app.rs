@@ -163,7 +163,7 @@ mod robot {
     use impedance_lfd::app::robot::{ArmLink, RobotArm};
     use impedance_lfd::app::state::RobotControl;
     use impedance_lfd::app::{headless_app, prime_headless};
-    use impedance_lfd::core_lib::robot::{ControllerKind, PANDA_READY};
+    use impedance_lfd_core::robot::{ControllerKind, PANDA_READY};
 
     fn run_seconds(app: &mut App, seconds: u32) {
         // 100 physics steps per update: 10 updates per simulated second.
@@ -235,11 +235,9 @@ mod robot {
     #[test]
     fn another_urdf_arm_holds_its_ready_pose_under_zero_gravity() {
         let path = format!("{}/assets/robots/cad_arm.urdf", env!("CARGO_MANIFEST_DIR"));
-        let chain = impedance_lfd::core_lib::robot::Chain::from_urdf_file(
-            std::path::Path::new(&path),
-            None,
-        )
-        .unwrap();
+        let chain =
+            impedance_lfd_core::robot::Chain::from_urdf_file(std::path::Path::new(&path), None)
+                .unwrap();
         let mut app = headless_app(100);
         app.insert_resource(RobotArm::for_chain(chain).unwrap());
         prime_headless(&mut app);
@@ -415,7 +413,7 @@ mod robot {
 fn the_fixed_schedule_orders_every_conflicting_pair_of_our_systems() {
     use bevy::ecs::schedule::ScheduleBuildSettings;
     use impedance_lfd::app::state::ControlMode;
-    use impedance_lfd::core_lib::robot::ControllerKind;
+    use impedance_lfd_core::robot::ControllerKind;
 
     #[derive(Resource, Default)]
     struct Probe(u32);

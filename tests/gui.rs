@@ -8,10 +8,8 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use impedance_lfd::core_lib::recording::{
-    Recording, RecordingSample, load_recording, read_samples,
-};
-use impedance_lfd::core_lib::{fsutil, plot};
+use impedance_lfd_core::recording::{Recording, RecordingSample, load_recording, read_samples};
+use impedance_lfd_core::{fsutil, plot};
 
 mod common;
 use common::teaching::{
@@ -523,7 +521,7 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
         return;
     };
     let demos = fsutil::scratch_dir("gui-teaching").unwrap();
-    let scene = impedance_lfd::core_lib::recording::transport_scene();
+    let scene = impedance_lfd_core::recording::transport_scene();
     let started = Instant::now();
     let window = DrivenWindow::open(&demos);
     // The takes are made at the keyboard hand's default speed (KEY_SPEED_M_PER_S): T before
@@ -572,7 +570,7 @@ fn a_session_taught_by_keys_in_the_window_is_recorded_judged_and_run() {
         log.contains("skill: trained and installed")
     });
     let skill_dir = demos.join("skill");
-    let skill = impedance_lfd::core_lib::skill::Skill::load(&skill_dir)
+    let skill = impedance_lfd_core::skill::Skill::load(&skill_dir)
         .expect("a skill was written from the takes");
     assert_eq!(skill.meta.recordings, ["demo-001", "demo-002", "demo-003"]);
     eprintln!(

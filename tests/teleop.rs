@@ -26,8 +26,8 @@ use impedance_lfd::app::state::{
     SceneLayout,
 };
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
-use impedance_lfd::core_lib::fsutil::scratch_dir;
-use impedance_lfd::core_lib::recording::{
+use impedance_lfd_core::fsutil::scratch_dir;
+use impedance_lfd_core::recording::{
     FLUSH_INTERVAL, load_recording, read_samples, recover_partial,
 };
 
@@ -517,7 +517,7 @@ fn assert_close3(a: [f64; 3], b: [f64; 3], tolerance: f64, what: &str) {
 /// Checks recorded samples against the per-step log, `first_step` being the step at which
 /// the recording started: sample `i` is step `first_step + 10 i`.
 fn check_samples_against_log(
-    samples: &[impedance_lfd::core_lib::recording::RecordingSample],
+    samples: &[impedance_lfd_core::recording::RecordingSample],
     seen: &Seen,
     first_step: usize,
 ) {
@@ -804,7 +804,7 @@ fn clicking_the_table_places_an_obstacle_dragging_moves_it_delete_removes_it() {
 fn learned_avoid_app(plan_in_background: bool) -> App {
     use impedance_lfd::app::skill::PlanInBackground;
     use impedance_lfd::app::state::ControlMode;
-    use impedance_lfd::core_lib::robot::ControllerKind;
+    use impedance_lfd_core::robot::ControllerKind;
 
     let mut app = headless_app(10);
     app.insert_resource(PlanInBackground(plan_in_background));
@@ -1064,7 +1064,7 @@ fn scene_edits_re_plan_the_learned_reference_and_the_controller() {
     use impedance_lfd::app::scene_edit::ObstacleBody;
     use impedance_lfd::app::state::ControlMode;
     use impedance_lfd::app::state::{ActiveSkill, PlannedReference};
-    use impedance_lfd::core_lib::robot::ControllerKind;
+    use impedance_lfd_core::robot::ControllerKind;
 
     let mut app = headless_app(10);
     prime_headless(&mut app);
@@ -1150,7 +1150,7 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     use impedance_lfd::app::robot::RobotArm;
     use impedance_lfd::app::state::ActiveSkill;
     use impedance_lfd::app::state::{ControlMode, LimiterStatus};
-    use impedance_lfd::core_lib::robot::ControllerKind;
+    use impedance_lfd_core::robot::ControllerKind;
 
     let dir = scratch_dir("teleop-teaching").unwrap();
     let mut app = headless_app(100);
@@ -1228,7 +1228,7 @@ fn a_teaching_session_by_keys_records_is_judged_and_runs_the_learned_skill() {
     app.update();
     assert!(saw_progress, "no progress was reported");
     assert_eq!(trained, dir.join("skill"));
-    let skill = impedance_lfd::core_lib::skill::Skill::load(&trained).unwrap();
+    let skill = impedance_lfd_core::skill::Skill::load(&trained).unwrap();
     assert_eq!(skill.meta.recordings, ["demo-001", "demo-002", "demo-003"]);
     eprintln!("trained: {}", skill.meta.training);
     let active = app.world().resource::<ActiveSkill>();
@@ -1378,7 +1378,7 @@ fn home_resets_the_arm_at_the_start_and_number_keys_select_the_mode() {
     assert!(still.distance(start) < 1e-3, "after Home it stays: {still}");
 
     use impedance_lfd::app::state::ControlMode;
-    use impedance_lfd::core_lib::robot::ControllerKind;
+    use impedance_lfd_core::robot::ControllerKind;
     for (key, digit, kind) in [
         (KeyCode::Digit3, "3", ControllerKind::Learned),
         (KeyCode::Digit4, "4", ControllerKind::LearnedAvoid),
@@ -1500,8 +1500,8 @@ fn a_detour_keeps_out_of_the_spheres_and_never_goes_under_one() {
 #[test]
 fn the_partner_and_the_wrap_pass_an_obstacle_on_the_same_side() {
     use impedance_lfd::app::human::detour_path;
-    use impedance_lfd::core_lib::recording::transport_scene;
-    use impedance_lfd::core_lib::skill::{PlanRequest, Skill};
+    use impedance_lfd_core::recording::transport_scene;
+    use impedance_lfd_core::skill::{PlanRequest, Skill};
     use nalgebra::Vector3;
     let skill = Skill::load(std::path::Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),

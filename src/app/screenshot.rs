@@ -8,7 +8,7 @@ use bevy::render::view::screenshot::{Screenshot, ScreenshotCaptured};
 use super::recording::Recorder;
 use super::state::UiCapture;
 use super::{FrameSystems, ScreenshotRequest};
-use crate::core_lib::fsutil;
+use impedance_lfd_core::fsutil;
 
 /// The screenshot still to take, and the frames rendered so far.
 #[derive(Resource, Debug)]

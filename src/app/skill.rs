@@ -12,9 +12,9 @@ use bevy::gizmos::config::GizmoConfigStore;
 use bevy::prelude::*;
 use nalgebra::Vector3;
 
-use crate::core_lib::recording::{TaskScene, load_recordings};
-use crate::core_lib::robot::ControllerKind;
-use crate::core_lib::skill::{PlanRequest, Skill, SkillOptions, plan_points, train_skill};
+use impedance_lfd_core::recording::{TaskScene, load_recordings};
+use impedance_lfd_core::robot::ControllerKind;
+use impedance_lfd_core::skill::{PlanRequest, Skill, SkillOptions, plan_points, train_skill};
 
 use super::frame;
 use super::palette;

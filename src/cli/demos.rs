@@ -25,8 +25,8 @@ use impedance_lfd::app::human::{
 };
 use impedance_lfd::app::scene_edit::transport_scene;
 use impedance_lfd::app::state::HumanChannel;
-use impedance_lfd::core_lib::recording::TaskScene;
-use impedance_lfd::core_lib::robot::ControllerKind;
+use impedance_lfd_core::recording::TaskScene;
+use impedance_lfd_core::robot::ControllerKind;
 
 use super::output::{Table, print_json};
 use super::sim::{ScriptedRun, run_scripted};

@@ -4,7 +4,7 @@
 use clap::Subcommand;
 use serde::Serialize;
 
-use impedance_lfd::core_lib::lasa::{self, LasaShape, ShapeSummary};
+use impedance_lfd_core::lasa::{self, LasaShape, ShapeSummary};
 
 use super::motion::MotionCommand;
 use super::output::{Table, print_json};

@@ -8,18 +8,18 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use serde::Serialize;
 
-use impedance_lfd::core_lib::lasa::{self, LASA_SHAPES, LasaShape};
-use impedance_lfd::core_lib::metrics::ShapeScores;
-use impedance_lfd::core_lib::motion::baseline::{self, BaselineConfig};
-use impedance_lfd::core_lib::motion::figures;
-use impedance_lfd::core_lib::motion::kmp::{self, DemoKmp, KmpDemoOptions};
-use impedance_lfd::core_lib::motion::model::MotionModel;
-use impedance_lfd::core_lib::motion::modulation::{
+use impedance_lfd_core::lasa::{self, LASA_SHAPES, LasaShape};
+use impedance_lfd_core::metrics::ShapeScores;
+use impedance_lfd_core::motion::baseline::{self, BaselineConfig};
+use impedance_lfd_core::motion::figures;
+use impedance_lfd_core::motion::kmp::{self, DemoKmp, KmpDemoOptions};
+use impedance_lfd_core::motion::model::MotionModel;
+use impedance_lfd_core::motion::modulation::{
     self, ModulationOptions, RegionPolicy, ReproduceReport, ReproduceRequest, RolloutOptions,
 };
-use impedance_lfd::core_lib::motion::reference_ef::{self, ReferenceConfig};
-use impedance_lfd::core_lib::motion::train::{self, Demos, LossKind, TrainConfig};
-use impedance_lfd::core_lib::protocol::{self, ProtocolMean, ProtocolScores, SplitScores};
+use impedance_lfd_core::motion::reference_ef::{self, ReferenceConfig};
+use impedance_lfd_core::motion::train::{self, Demos, LossKind, TrainConfig};
+use impedance_lfd_core::protocol::{self, ProtocolMean, ProtocolScores, SplitScores};
 
 use super::output::{Table, print_json};
 
@@ -149,8 +149,8 @@ fn refuse_to_replace_model(dir: &std::path::Path, force: bool) -> anyhow::Result
         return Ok(());
     }
     let existing: Vec<PathBuf> = [
-        impedance_lfd::core_lib::motion::model::SIDECAR_FILE,
-        impedance_lfd::core_lib::motion::model::WEIGHTS_FILE,
+        impedance_lfd_core::motion::model::SIDECAR_FILE,
+        impedance_lfd_core::motion::model::WEIGHTS_FILE,
     ]
     .iter()
     .map(|f| dir.join(f))
@@ -1116,7 +1116,7 @@ fn figures_command(
     let table =
         figures::table1(model, shape, 4).with_context(|| format!("Table 1 on {}", shape.name))?;
     let table_path = out.join("table1.md");
-    impedance_lfd::core_lib::fsutil::write_atomic(&table_path, table.to_markdown().as_bytes())
+    impedance_lfd_core::fsutil::write_atomic(&table_path, table.to_markdown().as_bytes())
         .with_context(|| format!("writing {}", table_path.display()))?;
     if json {
         return print_json(&FiguresOutput {

@@ -9,7 +9,7 @@ use clap::Subcommand;
 use nalgebra::{DMatrix, Matrix3, Vector3};
 use serde::Serialize;
 
-use impedance_lfd::core_lib::robot::{
+use impedance_lfd_core::robot::{
     ArmSim, CartesianGains, Chain, ConstantImpedance, ControllerKind, InertiaPolicy, Integrator,
     LearnedParts, SafeController, SafetyLimits, SphereModulation, StraightLineReference,
     UrdfOptions, build_controller, default_ready_pose,
@@ -65,7 +65,7 @@ pub enum RobotCommand {
         integrator: String,
         /// Reflected rotor inertia on every joint (kg m^2; URDF cannot carry it). The
         /// default is the MuJoCo Menagerie Panda's; 0 simulates the bare URDF.
-        #[arg(long, default_value_t = impedance_lfd::core_lib::robot::PANDA_ARMATURE_KG_M2, allow_hyphen_values = true)]
+        #[arg(long, default_value_t = impedance_lfd_core::robot::PANDA_ARMATURE_KG_M2, allow_hyphen_values = true)]
         armature: f64,
         #[arg(long)]
         json: bool,
@@ -405,9 +405,9 @@ fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
     );
     let goal_offset = parse_vec3("--goal-offset", &args.goal_offset)?;
     anyhow::ensure!(
-        goal_offset.norm() <= impedance_lfd::core_lib::limits::WORKSPACE_RADIUS_M,
+        goal_offset.norm() <= impedance_lfd_core::limits::WORKSPACE_RADIUS_M,
         "--goal-offset {goal_offset:?}: more than {} m away",
-        impedance_lfd::core_lib::limits::WORKSPACE_RADIUS_M
+        impedance_lfd_core::limits::WORKSPACE_RADIUS_M
     );
     anyhow::ensure!(
         args.payload_kg.is_finite() && (0.0..=MAX_PAYLOAD_KG).contains(&args.payload_kg),
@@ -421,7 +421,7 @@ fn simulate(args: SimulateArgs) -> anyhow::Result<()> {
     );
     chain.set_armature(args.armature)?;
     if args.payload_kg > 0.0 {
-        chain.set_payload(Some(impedance_lfd::core_lib::robot::Payload::solid_box(
+        chain.set_payload(Some(impedance_lfd_core::robot::Payload::solid_box(
             args.payload_kg,
             Vector3::repeat(0.08),
             Vector3::new(0.0, 0.0, 0.04),

@@ -19,12 +19,12 @@ use impedance_lfd::app::state::{
     LimiterStatus, RobotControl, SceneLayout,
 };
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
-use impedance_lfd::core_lib::comanipulation_figure::write_comanipulation_figure;
-use impedance_lfd::core_lib::phase_reference::distance_to_polyline;
-use impedance_lfd::core_lib::recording::{Recording, TaskScene, load_recording};
-use impedance_lfd::core_lib::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
-use impedance_lfd::core_lib::robot::{Chain, ControllerKind, position_ik};
-use impedance_lfd::core_lib::skill::{PlanRequest, Skill, plan_points};
+use impedance_lfd_core::comanipulation_figure::write_comanipulation_figure;
+use impedance_lfd_core::phase_reference::distance_to_polyline;
+use impedance_lfd_core::recording::{Recording, TaskScene, load_recording};
+use impedance_lfd_core::robot::control::LEARNED_ORIENTATION_HOLD_NM_PER_RAD;
+use impedance_lfd_core::robot::{Chain, ControllerKind, position_ik};
+use impedance_lfd_core::skill::{PlanRequest, Skill, plan_points};
 use serde::{Deserialize, Serialize};
 
 use super::output::{Table, print_json};
@@ -179,7 +179,7 @@ impl Scenario {
     /// Checks every field against its practical range (`core_lib::limits`); the error
     /// names the field. New fields get their check here.
     fn validate(&self) -> anyhow::Result<()> {
-        use impedance_lfd::core_lib::limits::{
+        use impedance_lfd_core::limits::{
             MAX_DURATION_S, check_file_name, check_range, check_scene,
         };
         check_file_name("name", &self.name)?;
@@ -202,15 +202,15 @@ impl Scenario {
             1e3,
             "N s/m",
         )?;
-        if self.human_waypoints_m.len() > impedance_lfd::core_lib::limits::MAX_SCENE_ITEMS {
+        if self.human_waypoints_m.len() > impedance_lfd_core::limits::MAX_SCENE_ITEMS {
             anyhow::bail!(
                 "field `human_waypoints_m`: {} points, at most {}",
                 self.human_waypoints_m.len(),
-                impedance_lfd::core_lib::limits::MAX_SCENE_ITEMS
+                impedance_lfd_core::limits::MAX_SCENE_ITEMS
             );
         }
         for (i, p) in self.human_waypoints_m.iter().enumerate() {
-            impedance_lfd::core_lib::limits::check_point(&format!("human_waypoints_m[{i}]"), p)?;
+            impedance_lfd_core::limits::check_point(&format!("human_waypoints_m[{i}]"), p)?;
         }
         if let Some(release) = self.human_release_s {
             check_range("human_release_s", release, 0.0, MAX_DURATION_S, "s")?;
@@ -636,7 +636,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
     };
     let out = match args.out {
         Some(dir) => dir,
-        None => impedance_lfd::core_lib::fsutil::scratch_dir(&format!("sim-{}", scenario.name))
+        None => impedance_lfd_core::fsutil::scratch_dir(&format!("sim-{}", scenario.name))
             .context("cannot create a directory for the recordings")?,
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;

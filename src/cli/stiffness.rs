@@ -6,11 +6,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 
-use impedance_lfd::core_lib::impedance::benchmark::{
-    BenchmarkOptions, BenchmarkOutcome, run_benchmark,
-};
-use impedance_lfd::core_lib::impedance::figures::write_figures;
-use impedance_lfd::core_lib::impedance::realtime::save_net;
+use impedance_lfd_core::impedance::benchmark::{BenchmarkOptions, BenchmarkOutcome, run_benchmark};
+use impedance_lfd_core::impedance::figures::write_figures;
+use impedance_lfd_core::impedance::realtime::save_net;
 
 use super::output::{Table, print_json};
 

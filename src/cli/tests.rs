@@ -3,7 +3,7 @@
 //! parsers are checked as properties over generated values (exact round trip inside the
 //! range, an error naming the option outside it).
 
-use impedance_lfd::core_lib::mutation::{SplitMix64, mutate};
+use impedance_lfd_core::mutation::{SplitMix64, mutate};
 
 use super::motion::{MAX_COORDINATE_MM, parse_numbers};
 use super::robot::{parse_list, parse_vec3};
@@ -108,7 +108,7 @@ fn joint_and_vector_lists_read_back_exactly_and_name_the_bad_entry() {
 
 #[test]
 fn mutated_scenario_files_give_scenarios_or_errors_naming_the_file() {
-    let dir = impedance_lfd::core_lib::fsutil::scratch_dir("fuzz-scenario").unwrap();
+    let dir = impedance_lfd_core::fsutil::scratch_dir("fuzz-scenario").unwrap();
     let valid = serde_json::to_vec_pretty(&Scenario::transport()).unwrap();
     let path = dir.join("scenario.json");
     let mut rng = SplitMix64::new(13);

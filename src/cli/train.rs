@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use impedance_lfd::core_lib::recording::load_recordings;
-use impedance_lfd::core_lib::skill::{PlanRequest, Skill, SkillOptions, train_skill};
+use impedance_lfd_core::recording::load_recordings;
+use impedance_lfd_core::skill::{PlanRequest, Skill, SkillOptions, train_skill};
 
 use super::motion::progress_bar;
 use super::output::{Table, print_json};

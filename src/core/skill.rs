@@ -444,8 +444,8 @@ fn on_the_plan_clock(d: &TrimmedDemo, duration_s: f64, end_ratio: f64) -> Trimme
         return out;
     }
     let alpha = -end_ratio.ln() / duration_s;
-    for k in 0..n {
-        let share = (ahead[k] / length).max(end_ratio);
+    for (k, ahead_m) in ahead.iter().enumerate() {
+        let share = (ahead_m / length).max(end_ratio);
         out.t[k] = duration_s * share.ln() / end_ratio.ln();
         let (a, b) = (d.x[k.saturating_sub(1)], d.x[(k + 1).min(n - 1)]);
         let step = b - a;
@@ -630,7 +630,7 @@ pub struct SkillReport {
     pub stiffness_min_n_per_m: f64,
     pub stiffness_max_n_per_m: f64,
     /// The partner's mean push along the motion over the trimmed recordings' moving
-    /// samples, N ([`mean_push_along_motion_n`]).
+    /// samples, N (`mean_push_along_motion_n`).
     pub mean_push_n: f64,
 }
 

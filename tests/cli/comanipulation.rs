@@ -8,8 +8,8 @@
 //! direction with the margin measured.
 
 use super::common::run_json;
-use impedance_lfd::core_lib::fsutil::scratch_dir;
-use impedance_lfd::core_lib::recording::load_recording;
+use impedance_lfd_core::fsutil::scratch_dir;
+use impedance_lfd_core::recording::load_recording;
 
 /// Runs `sim --headless` on a shipped scenario; returns its runs.
 fn runs_of(scenario: &str) -> Vec<serde_json::Value> {

@@ -9,9 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use impedance_lfd::core_lib::fsutil::{copy_tree, scratch_dir};
-use impedance_lfd::core_lib::matfile::MatValue;
-use impedance_lfd::core_lib::matfile::test_writer::{encode, raw_array, tagged, zlib};
+use impedance_lfd_core::fsutil::{copy_tree, scratch_dir};
+use impedance_lfd_core::matfile::MatValue;
+use impedance_lfd_core::matfile::test_writer::{encode, raw_array, tagged, zlib};
 
 /// Longest a case may run.
 const TIMEOUT: Duration = Duration::from_secs(60);
@@ -800,7 +800,7 @@ fn ctrl_c_during_a_run_leaves_a_complete_recording() {
     assert_eq!(status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("interrupted"), "{stderr}");
     let csv = out.join("adversarial-zero-gravity.csv");
-    let recording = impedance_lfd::core_lib::recording::load_recording(&csv).unwrap();
+    let recording = impedance_lfd_core::recording::load_recording(&csv).unwrap();
     assert!(!recording.samples.is_empty());
     assert!(!part.exists());
 }

@@ -132,7 +132,7 @@ fn inspect_fixture_with_a_prismatic_joint_and_a_finger_branch() {
 
 #[test]
 fn inspect_rejects_bad_input_cleanly() {
-    let dir = impedance_lfd::core_lib::fsutil::scratch_dir("robot-cli").unwrap();
+    let dir = impedance_lfd_core::fsutil::scratch_dir("robot-cli").unwrap();
     let not_xml = dir.join("not_xml.urdf");
     std::fs::write(&not_xml, "robot: panda\njoints: 7\n").unwrap();
     let err = run_failing(&["robot", "inspect", "--urdf", not_xml.to_str().unwrap()]);
@@ -259,7 +259,7 @@ fn fixture(path: &str) -> String {
 /// tip, the limiter's torque limits from its file.
 #[test]
 fn sim_runs_the_transport_on_a_vendor_urdf() {
-    let out = impedance_lfd::core_lib::fsutil::scratch_dir("cli-sim-urdf").unwrap();
+    let out = impedance_lfd_core::fsutil::scratch_dir("cli-sim-urdf").unwrap();
     let iiwa = fixture("vendor/kuka_iiwa/model.urdf");
     for (mode, within_m) in [("zero-gravity", 0.02), ("fixed", 1.0)] {
         let v = run_json(&[
@@ -277,7 +277,7 @@ fn sim_runs_the_transport_on_a_vendor_urdf() {
         let goal = r["final_goal_distance_m"].as_f64().unwrap();
         assert!(goal < within_m, "{mode}: {goal} m from the goal");
         assert_eq!(r["limiter_clips"], 0, "{r}");
-        let recording = impedance_lfd::core_lib::recording::load_recording(std::path::Path::new(
+        let recording = impedance_lfd_core::recording::load_recording(std::path::Path::new(
             r["recording"].as_str().unwrap(),
         ))
         .unwrap();

@@ -1,8 +1,8 @@
 //! `impedance-lfd sim --headless`: scripted co-manipulation runs and their summary.
 
 use super::common::{run_failing, run_json};
-use impedance_lfd::core_lib::fsutil::scratch_dir;
-use impedance_lfd::core_lib::recording::load_recording;
+use impedance_lfd_core::fsutil::scratch_dir;
+use impedance_lfd_core::recording::load_recording;
 
 /// In zero-gravity mode the arm only follows the virtual human, who walks the carried
 /// object from the scene's start to its goal: the run ends near the goal, the human has
@@ -246,7 +246,7 @@ fn the_figure_is_drawn_and_never_replaced_without_force() {
     };
     let first = args(false);
     run_json(&first.iter().map(String::as_str).collect::<Vec<_>>());
-    let (w, h, _) = impedance_lfd::core_lib::plot::read_png_rgb(&figure).unwrap();
+    let (w, h, _) = impedance_lfd_core::plot::read_png_rgb(&figure).unwrap();
     assert!(w > 500 && h > 500, "{w} x {h}");
     let err = run_failing(&first.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(err.contains("fig.png") && err.contains("--force"), "{err}");

@@ -89,7 +89,7 @@ fn bad_input_fails_cleanly() {
 /// `stiffness figures` refuses to write over the figures already in `--out` unless told.
 #[test]
 fn stiffness_figures_keep_existing_figures_without_force() {
-    let out = impedance_lfd::core_lib::fsutil::scratch_dir("cli-stiffness-figures-keep").unwrap();
+    let out = impedance_lfd_core::fsutil::scratch_dir("cli-stiffness-figures-keep").unwrap();
     std::fs::write(out.join("mine.png"), b"not a figure").unwrap();
     let err = super::common::run_failing(&["stiffness", "figures", "--out", out.to_str().unwrap()]);
     assert!(err.contains("mine.png") && err.contains("--force"), "{err}");

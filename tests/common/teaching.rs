@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use impedance_lfd::core_lib::recording::{Recording, RecordingSample, TaskScene};
+use impedance_lfd_core::recording::{Recording, RecordingSample, TaskScene};
 
 /// An arrow key of the keyboard's hand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

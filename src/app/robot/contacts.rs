@@ -16,7 +16,7 @@ use nalgebra::Vector3;
 use super::{ArmCollider, RobotArm};
 use crate::app::frame;
 use crate::app::state::{PHYSICS_HZ, RapierWork};
-use crate::core_lib::robot::ExternalWrench;
+use impedance_lfd_core::robot::ExternalWrench;
 
 /// The arm's colliders: entity, body, pose in the body, shape.
 type ArmColliders<'w, 's> = Query<
@@ -382,7 +382,7 @@ fn dynamic_body_contacts(
 
 /// The fixed colliders whose boxes an arm collider's overlaps, by pair (arm collider,
 /// fixed collider): their contact manifolds and friction (see
-/// [`Friction`](crate::core_lib::robot::Friction)).
+/// [`Friction`](impedance_lfd_core::robot::Friction)).
 #[derive(Default)]
 pub(super) struct FixedPairs {
     pairs: HashMap<(Entity, Entity), FixedPair>,

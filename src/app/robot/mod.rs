@@ -1,17 +1,17 @@
 //! The robot in the app: the arm (the shipped Panda or any URDF) spawned with one
-//! primitive or mesh per visual and collision shape ([`spawn`]), its torque dynamics
+//! primitive or mesh per visual and collision shape (`spawn.rs`), its torque dynamics
 //! stepped by the core at 1 kHz under the selected controller behind the safety limiter
-//! ([`step`]: the controller in `SimSystems::Control`, the integration in
+//! (`step.rs`: the controller in `SimSystems::Control`, the integration in
 //! `SimSystems::Integrate`), and its links mirrored as rapier kinematic bodies so they
-//! touch the table, the obstacles and anything else with a collider ([`contacts`], then
-//! [`publish`], in `SimSystems::Writeback`). The plugin reads only the shared state
+//! touch the table, the obstacles and anything else with a collider (`contacts.rs`, then
+//! `publish.rs`, in `SimSystems::Writeback`). The plugin reads only the shared state
 //! ([`super::state`]) and names no other plugin.
 //!
 //! Coupling with rapier (our choice; a rapier multibody takes no joint torques,
 //! docs/method.md#rapier-joint-torques): the core integrates the arm (RNEA/CRBA, one
 //! semi-implicit Euler step per 1 ms); rapier only detects contacts of the arm's link
 //! colliders. After each physics step
-//! [`contacts::read_arm_contacts`] turns every contact point
+//! `contacts::read_arm_contacts` turns every contact point
 //! into an external wrench on the touching link for the next step:
 //! - against a *dynamic* body (a box the arm pushes), rapier's solver impulse (from its
 //!   narrow phase, the only contacts it computes for the arm), divided by
@@ -24,7 +24,7 @@
 //!   collider at its current pose and the fixed collider, after a bounding-box test, plus
 //!   Coulomb friction at each point with a stick spring between the link's point that
 //!   first touched there and the point of the fixed body it stuck to
-//!   ([`Friction`](crate::core_lib::robot::Friction)). (rapier's own narrow phase
+//!   ([`Friction`](impedance_lfd_core::robot::Friction)). (rapier's own narrow phase
 //!   reported kinematic-fixed pairs only intermittently here: a box pressed on the table
 //!   sank 2 cm before a contact showed up; the link colliders therefore keep rapier's
 //!   default collision types and its narrow phase skips them.)
@@ -47,8 +47,8 @@ use bevy::platform::cell::SyncCell;
 use bevy::prelude::*;
 use nalgebra::Vector3;
 
-use crate::core_lib::recording::TaskScene;
-use crate::core_lib::robot::{
+use impedance_lfd_core::recording::TaskScene;
+use impedance_lfd_core::robot::{
     ArmSim, CartesianGains, Chain, ClipStats, ControllerKind, ExternalWrench, Integrator,
     LearnedParts, PANDA_ARMATURE_KG_M2, PANDA_READY, Payload, PenaltyContact, SafeController,
     SafetyLimits, build_controller,
@@ -97,11 +97,11 @@ impl RobotArm {
     /// The shipped Panda at its ready pose, holding the carried object, under
     /// zero-gravity.
     pub fn panda() -> Self {
-        Self::new(crate::core_lib::robot::panda(), &PANDA_READY).expect("the Panda is valid")
+        Self::new(impedance_lfd_core::robot::panda(), &PANDA_READY).expect("the Panda is valid")
     }
 
     /// Any arm loaded from URDF, at its ready pose
-    /// ([`default_ready_pose`](crate::core_lib::robot::default_ready_pose)). Joints
+    /// ([`default_ready_pose`](impedance_lfd_core::robot::default_ready_pose)). Joints
     /// without a reflected rotor inertia get the Menagerie
     /// Panda's (URDF cannot carry it; without it a light wrist joint limit-cycles under
     /// the 1 kHz damping).
@@ -109,7 +109,7 @@ impl RobotArm {
         if chain.joints.iter().all(|j| j.armature == 0.0) {
             chain.set_armature(PANDA_ARMATURE_KG_M2)?;
         }
-        let ready_q = crate::core_lib::robot::default_ready_pose(&chain).map_err(|source| {
+        let ready_q = impedance_lfd_core::robot::default_ready_pose(&chain).map_err(|source| {
             ArmError::ReadyPointOutOfReach {
                 arm: chain.name.clone(),
                 joints: chain.dof(),
@@ -243,28 +243,28 @@ impl RobotArm {
 /// Why the arm could not be built, placed or switched.
 #[derive(Debug, thiserror::Error)]
 pub enum ArmError {
-    #[error("the arm '{arm}' ({joints} joints) cannot reach its ready point {point:?}: {source}", point = crate::core_lib::robot::READY_POINT_M)]
+    #[error("the arm '{arm}' ({joints} joints) cannot reach its ready point {point:?}: {source}", point = impedance_lfd_core::robot::READY_POINT_M)]
     ReadyPointOutOfReach {
         arm: String,
         joints: usize,
-        source: crate::core_lib::robot::IkError,
+        source: impedance_lfd_core::robot::IkError,
     },
     #[error(transparent)]
-    Model(#[from] crate::core_lib::robot::RobotError),
+    Model(#[from] impedance_lfd_core::robot::RobotError),
     #[error(transparent)]
-    Dynamics(#[from] crate::core_lib::robot::DynamicsError),
+    Dynamics(#[from] impedance_lfd_core::robot::DynamicsError),
     #[error(transparent)]
-    Control(#[from] crate::core_lib::robot::ControlError),
+    Control(#[from] impedance_lfd_core::robot::ControlError),
     #[error(transparent)]
-    Safety(#[from] crate::core_lib::robot::SafetyError),
+    Safety(#[from] impedance_lfd_core::robot::SafetyError),
     #[error(transparent)]
-    Ik(#[from] crate::core_lib::robot::IkError),
+    Ik(#[from] impedance_lfd_core::robot::IkError),
     #[error("the learned skill: {0}")]
-    Skill(Box<crate::core_lib::skill::SkillError>),
+    Skill(Box<impedance_lfd_core::skill::SkillError>),
 }
 
-impl From<crate::core_lib::skill::SkillError> for ArmError {
-    fn from(e: crate::core_lib::skill::SkillError) -> Self {
+impl From<impedance_lfd_core::skill::SkillError> for ArmError {
+    fn from(e: impedance_lfd_core::skill::SkillError) -> Self {
         Self::Skill(Box::new(e))
     }
 }
@@ -273,7 +273,7 @@ impl From<crate::core_lib::skill::SkillError> for ArmError {
 /// pose, orientation kept); warns and leaves it where it is if the start is out of reach.
 pub fn place_arm_at_start(arm: &mut RobotArm, scene: &TaskScene) -> bool {
     let start = Vector3::from(scene.start_m);
-    let placed = crate::core_lib::robot::position_ik(&arm.sim.chain, &start, &arm.ready_q, 1e-5)
+    let placed = impedance_lfd_core::robot::position_ik(&arm.sim.chain, &start, &arm.ready_q, 1e-5)
         .map_err(ArmError::from)
         .and_then(|q| arm.place_at(&q));
     if let Err(e) = &placed {

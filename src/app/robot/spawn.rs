@@ -12,8 +12,8 @@ use nalgebra::{Isometry3, Vector3};
 use super::{ArmCollider, ArmLink, CARRIED_SIZE_M, CarriedObject, RobotArm};
 use crate::app::frame;
 use crate::app::palette;
-use crate::core_lib::robot::Shape;
-use crate::core_lib::robot::model::LinkGeometry;
+use impedance_lfd_core::robot::Shape;
+use impedance_lfd_core::robot::model::LinkGeometry;
 
 /// Spawns the base (fixed) and one kinematic body per moving joint, each with its link
 /// shapes as children: colliders from `<collision>`, meshes from `<visual>` when the
@@ -162,7 +162,7 @@ impl LoadedMeshes {
         );
         self.0
             .entry(key)
-            .or_insert_with(|| match crate::core_lib::robot::mesh::load_mesh(path) {
+            .or_insert_with(|| match impedance_lfd_core::robot::mesh::load_mesh(path) {
                 Ok(mesh) => Some(assets.add(bevy_mesh_of(&mesh, scale))),
                 Err(e) => {
                     warn!("robot: {e}; drawing a primitive stand-in");
@@ -174,7 +174,10 @@ impl LoadedMeshes {
 }
 
 /// A Bevy mesh of a file's triangles, scaled per axis (normals by the inverse scale).
-fn bevy_mesh_of(mesh: &crate::core_lib::robot::mesh::TriangleMesh, scale: &Vector3<f64>) -> Mesh {
+fn bevy_mesh_of(
+    mesh: &impedance_lfd_core::robot::mesh::TriangleMesh,
+    scale: &Vector3<f64>,
+) -> Mesh {
     use bevy::asset::RenderAssetUsages;
     use bevy::mesh::{Indices, PrimitiveTopology};
     let s = [scale.x as f32, scale.y as f32, scale.z as f32];
@@ -259,7 +262,7 @@ mod tests {
     /// (COLLADA) falls back to the primitive stand-in.
     #[test]
     fn visual_meshes_load_once_scaled_and_dae_falls_back() {
-        let dir = crate::core_lib::fsutil::scratch_dir("app-meshes").unwrap();
+        let dir = impedance_lfd_core::fsutil::scratch_dir("app-meshes").unwrap();
         let obj = dir.join("part.obj");
         std::fs::write(&obj, "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n").unwrap();
         let dae = dir.join("part.dae");

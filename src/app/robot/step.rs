@@ -5,7 +5,7 @@
 use bevy::prelude::*;
 use nalgebra::Vector3;
 
-use crate::core_lib::robot::{
+use impedance_lfd_core::robot::{
     ConstantImpedance, ControllerKind, ExternalWrench, LearnedParts, StraightLineReference,
 };
 

@@ -284,7 +284,10 @@ impl Coupling {
     /// (the `a` half passes through; [`Coupling::st_backward`] adds its share); writes
     /// dL/ds and dL/dt (`b_len` each).
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the layer's inputs, its recorded features and the gradients it adds to are separate slices"
+    )]
     pub fn step_backward(
         &self,
         zin: &[f64],
@@ -317,7 +320,10 @@ impl Coupling {
     /// `sigmoid`, `m` each) and dL/ds, dL/dt (`gs`, `gt`): adds dL/dW_s and dL/dW_t to
     /// `grad` (indexed like `theta`) and dL/dz^a to `gza` (`a_len`).
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the layer's inputs, its recorded features and the gradients it adds to are separate slices"
+    )]
     pub fn st_backward(
         &self,
         theta: &[f64],
@@ -381,9 +387,10 @@ impl Coupling {
     /// [`Coupling::weight_grad_1d`]. The sums run in four lanes (a fixed order, so
     /// deterministic) to vectorise.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    // The lane index walks six accumulators in lockstep.
-    #[allow(clippy::needless_range_loop)]
+    #[expect(
+        clippy::needless_range_loop,
+        reason = "the lane index walks six accumulators in lockstep"
+    )]
     pub fn st_derivatives_1d<E: Elementary>(
         &self,
         theta: &[f64],
@@ -450,7 +457,6 @@ impl Coupling {
     /// `gws` and `dL/dW_t` to `gwt` (`m` each). (`s = c sum cos w_s`, `s' = -c sum sin f w_s`,
     /// `t = c za sum sig w_t`, `t' = c sum (sig' gate za + sig) w_t`.)
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     pub fn weight_grad_1d(
         &self,
         za: f64,
@@ -568,7 +574,10 @@ pub fn coupling_backward(
 /// polynomials on `[-pi/4, pi/4]`, quadrant by bit operations. Within a few ulp of
 /// `f64::sin_cos` for the feature arguments here (`|x|` below about 1e5; tested).
 #[inline(always)]
-#[allow(clippy::excessive_precision)] // fdlibm's constants, as published
+#[expect(
+    clippy::excessive_precision,
+    reason = "fdlibm's constants, as published"
+)]
 pub fn sin_cos_fast(x: f64) -> (f64, f64) {
     // 1.5 * 2^52: adding it rounds to an integer, whose low bits the mantissa then holds.
     const MAGIC: f64 = 6_755_399_441_055_744.0;
@@ -615,10 +624,14 @@ pub fn sin_cos_fast(x: f64) -> (f64, f64) {
 /// constant), degree-12 Taylor polynomial on `|r| <= ln(2) / 2`, scaling by building
 /// `2^n`. Within a few ulp of `f64::exp` (tested).
 #[inline(always)]
-#[allow(clippy::excessive_precision)]
-// fdlibm's constants, as published
-// `max` / `min` rather than `clamp`: a NaN argument gives `e^{-700}`, not NaN, as always.
-#[allow(clippy::manual_clamp)]
+#[expect(
+    clippy::excessive_precision,
+    reason = "fdlibm's constants, as published"
+)]
+#[expect(
+    clippy::manual_clamp,
+    reason = "max / min rather than clamp: a NaN argument gives e^-700, not NaN, as always"
+)]
 pub fn exp_fast(x: f64) -> f64 {
     const MAGIC: f64 = 6_755_399_441_055_744.0;
     const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;

@@ -595,7 +595,10 @@ impl SpeedParts {
     }
 
     /// Adds `gf * df/dtheta` to `grad`; `g2` is scratch (`h`).
-    #[allow(clippy::too_many_arguments)]
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the weights, the point, the two hidden activations, the upstream gradient, the scratch and the gradient are separate"
+    )]
     fn backward(
         &self,
         th: &[f64],

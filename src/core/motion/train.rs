@@ -813,7 +813,10 @@ impl LossEngine<'_> {
     /// at the neighbouring sample times `t-`, `t+` (one-sided at a demo's ends), its
     /// difference quotient against the demonstrated velocity. Adds the gradients to `grad`
     /// and to `gy0` (this demo's latent start first); returns the loss share.
-    #[allow(clippy::too_many_arguments)]
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the sample, its latent start, the blend, the step and the three gradients it adds to are separate"
+    )]
     fn velocity_term(
         &self,
         s: &Sample,

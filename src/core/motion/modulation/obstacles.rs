@@ -428,10 +428,6 @@ fn angle_roots(f: &dyn Fn(f64) -> f64, n: usize) -> Vec<f64> {
 
 /// Solves eq. (14) on the inflated boundary and returns the wrap's via points (entry tangent,
 /// arc points, exit tangent), or `None` if no tangent points exist on the circle.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "eq. (14)'s inputs: the model, the rollout, the obstacle, the two latent anchors, the refinement level and the settings"
-)]
 fn plan_wrap(
     model: &dyn LatentMotion,
     trajectory: &Trajectory,
