@@ -56,11 +56,10 @@ mod architecture_tests {
     /// Functions still longer than [`MAX_FUNCTION_LINES`], by file and name, each to be
     /// split by its owner. Remove an entry once its function is split: the test fails on
     /// an entry whose function is short enough, or gone, so the list only shrinks.
-    const LONG_FUNCTIONS_TO_SPLIT: [(&str, &str); 3] = [
-        // The motion learners', being reworked in parallel.
+    const LONG_FUNCTIONS_TO_SPLIT: [(&str, &str); 1] = [
+        // The velocity baseline's training loop (issue 16: split it without changing its
+        // rounding).
         ("src/core/motion/baseline.rs", "train_velocity"),
-        ("src/core/motion/train.rs", "loss_and_grad"),
-        ("src/core/motion/model.rs", "load"),
     ];
 
     /// The functions of one Rust source, formatted by rustfmt, as (name, first line

@@ -643,146 +643,9 @@ impl MotionModel {
     /// every tensor matches the sidecar's architecture.
     pub fn load(dir: &Path) -> Result<Self, ModelError> {
         let sidecar = dir.join(SIDECAR_FILE);
-        let text = std::fs::read(&sidecar).map_err(|source| ModelError::Io {
-            path: sidecar.clone(),
-            source,
-        })?;
-        // Check the version before the rest of the schema, so an old or new file says so.
-        let raw: serde_json::Value =
-            serde_json::from_slice(&text).map_err(|source| ModelError::Json {
-                path: sidecar.clone(),
-                source,
-            })?;
-        let found = raw
-            .get("format_version")
-            .and_then(serde_json::Value::as_u64)
-            .unwrap_or(0) as u32;
-        if found != FORMAT_VERSION {
-            return Err(ModelError::FormatVersion {
-                path: sidecar,
-                found,
-                expected: FORMAT_VERSION,
-            });
-        }
-        let meta: ModelMeta = serde_json::from_value(raw).map_err(|source| ModelError::Json {
-            path: sidecar.clone(),
-            source,
-        })?;
-        meta.flow.validate()?;
-        let d = meta.flow.dim;
-        if meta.goal.len() != d || meta.data.bbox_min.len() != d || meta.data.bbox_max.len() != d {
-            return Err(ModelError::Mismatch {
-                path: sidecar,
-                what: "dimension of goal / bounding box",
-                expected: d.to_string(),
-                found: meta.goal.len().to_string(),
-            });
-        }
-        let coordinates = meta
-            .goal
-            .iter()
-            .chain(&meta.data.bbox_min)
-            .chain(&meta.data.bbox_max);
-        if let Some(v) = coordinates.copied().find(|v| !v.is_finite()) {
-            return Err(ModelError::BadConfig {
-                field: "goal / data.bbox_min / data.bbox_max",
-                value: format!("{}: {v}", sidecar.display()),
-                reason: "every coordinate must be finite",
-            });
-        }
-        if !(meta.scale.is_finite()
-            && meta.scale > 0.0
-            && meta.alpha.is_finite()
-            && meta.alpha > 0.0)
-        {
-            return Err(ModelError::BadConfig {
-                field: "scale / alpha",
-                value: format!("{} / {}", meta.scale, meta.alpha),
-                reason: "must be finite and positive",
-            });
-        }
-        if !(meta.latent_offset.is_finite() && meta.latent_offset >= 0.0) {
-            return Err(ModelError::BadConfig {
-                field: "latent_offset",
-                value: format!("{}: {}", sidecar.display(), meta.latent_offset),
-                reason: "must be finite and >= 0",
-            });
-        }
-        let weights = dir.join(WEIGHTS_FILE);
-        let tensors = candle_core::safetensors::load(&weights, &candle_core::Device::Cpu).map_err(
-            |source| ModelError::Weights {
-                path: weights.clone(),
-                source,
-            },
-        )?;
-        let mut flow = Flow::new(meta.flow.clone())?;
-        let m = meta.flow.features;
-        let get = |name: String, shape: Vec<usize>| -> Result<Vec<f64>, ModelError> {
-            let t = tensors
-                .get(&name)
-                .ok_or_else(|| ModelError::MissingTensor {
-                    path: weights.clone(),
-                    name: name.clone(),
-                })?;
-            if t.dims() != shape.as_slice() {
-                return Err(ModelError::TensorShape {
-                    path: weights.clone(),
-                    name,
-                    expected: shape,
-                    found: t.dims().to_vec(),
-                });
-            }
-            t.flatten_all()
-                .and_then(|t| t.to_dtype(candle_core::DType::F64))
-                .and_then(|t| t.to_vec1::<f64>())
-                .map_err(|source| ModelError::Weights {
-                    path: weights.clone(),
-                    source,
-                })
-        };
-        let expected_layers = meta.flow.layers;
-        let extra = format!("layer{expected_layers}.ws");
-        if tensors.contains_key(&extra) {
-            return Err(ModelError::Mismatch {
-                path: weights.clone(),
-                what: "number of layers",
-                expected: expected_layers.to_string(),
-                found: format!("more than {expected_layers}"),
-            });
-        }
-        let mut theta = std::mem::take(&mut flow.theta);
-        for (k, l) in flow.layers.iter_mut().enumerate() {
-            l.freq = get(format!("layer{k}.freq"), vec![m, l.a_len])?;
-            l.phase = get(format!("layer{k}.phase"), vec![m])?;
-            l.gate = get(format!("layer{k}.gate"), vec![m, l.a_len])?;
-            let ws = get(format!("layer{k}.ws"), vec![m, l.b_len])?;
-            let wt = get(format!("layer{k}.wt"), vec![l.a_len * m, l.b_len])?;
-            theta[l.ws_off..l.ws_off + ws.len()].copy_from_slice(&ws);
-            theta[l.wt_off..l.wt_off + wt.len()].copy_from_slice(&wt);
-        }
-        for (k, l) in flow.layers.iter().enumerate() {
-            for (name, values) in [("freq", &l.freq), ("phase", &l.phase), ("gate", &l.gate)] {
-                if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                    return Err(ModelError::BadConfig {
-                        field: "weights",
-                        value: format!(
-                            "{}: layer{k}.{name} entry {i} = {}",
-                            weights.display(),
-                            values[i]
-                        ),
-                        reason: "every weight must be finite",
-                    });
-                }
-            }
-        }
-        if let Some(bad) = theta.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::BadConfig {
-                field: "weights",
-                value: format!("entry {bad} = {}", theta[bad]),
-                reason: "every weight must be finite",
-            });
-        }
-        flow.theta = theta;
+        let meta = read_model_meta(&sidecar)?;
+        check_model_meta(&meta, &sidecar)?;
+        let flow = read_flow_weights(&dir.join(WEIGHTS_FILE), &meta)?;
         Ok(Self::new(flow, meta))
     }
 
@@ -808,6 +671,159 @@ impl MotionModel {
         }
         Ok(model)
     }
+}
+
+/// The sidecar `model.json` at `sidecar`, its format version checked before the rest of
+/// the schema (so an old or new file says so).
+fn read_model_meta(sidecar: &Path) -> Result<ModelMeta, ModelError> {
+    let text = std::fs::read(sidecar).map_err(|source| ModelError::Io {
+        path: sidecar.to_path_buf(),
+        source,
+    })?;
+    let raw: serde_json::Value =
+        serde_json::from_slice(&text).map_err(|source| ModelError::Json {
+            path: sidecar.to_path_buf(),
+            source,
+        })?;
+    let found = raw
+        .get("format_version")
+        .and_then(serde_json::Value::as_u64)
+        .unwrap_or(0) as u32;
+    if found != FORMAT_VERSION {
+        return Err(ModelError::FormatVersion {
+            path: sidecar.to_path_buf(),
+            found,
+            expected: FORMAT_VERSION,
+        });
+    }
+    let meta: ModelMeta = serde_json::from_value(raw).map_err(|source| ModelError::Json {
+        path: sidecar.to_path_buf(),
+        source,
+    })?;
+    Ok(meta)
+}
+
+/// The sidecar's values: a valid flow, the goal and the data box in its dimension, every
+/// coordinate finite, a positive scale and rate, a non-negative latent offset.
+fn check_model_meta(meta: &ModelMeta, sidecar: &Path) -> Result<(), ModelError> {
+    meta.flow.validate()?;
+    let d = meta.flow.dim;
+    if meta.goal.len() != d || meta.data.bbox_min.len() != d || meta.data.bbox_max.len() != d {
+        return Err(ModelError::Mismatch {
+            path: sidecar.to_path_buf(),
+            what: "dimension of goal / bounding box",
+            expected: d.to_string(),
+            found: meta.goal.len().to_string(),
+        });
+    }
+    let coordinates = meta
+        .goal
+        .iter()
+        .chain(&meta.data.bbox_min)
+        .chain(&meta.data.bbox_max);
+    if let Some(v) = coordinates.copied().find(|v| !v.is_finite()) {
+        return Err(ModelError::BadConfig {
+            field: "goal / data.bbox_min / data.bbox_max",
+            value: format!("{}: {v}", sidecar.display()),
+            reason: "every coordinate must be finite",
+        });
+    }
+    if !(meta.scale.is_finite() && meta.scale > 0.0 && meta.alpha.is_finite() && meta.alpha > 0.0) {
+        return Err(ModelError::BadConfig {
+            field: "scale / alpha",
+            value: format!("{} / {}", meta.scale, meta.alpha),
+            reason: "must be finite and positive",
+        });
+    }
+    if !(meta.latent_offset.is_finite() && meta.latent_offset >= 0.0) {
+        return Err(ModelError::BadConfig {
+            field: "latent_offset",
+            value: format!("{}: {}", sidecar.display(), meta.latent_offset),
+            reason: "must be finite and >= 0",
+        });
+    }
+    Ok(())
+}
+
+/// The flow of `meta`, its weights read from the safetensors file at `weights`, every
+/// tensor checked for its name, shape and finiteness.
+fn read_flow_weights(weights: &Path, meta: &ModelMeta) -> Result<Flow, ModelError> {
+    let tensors =
+        candle_core::safetensors::load(weights, &candle_core::Device::Cpu).map_err(|source| {
+            ModelError::Weights {
+                path: weights.to_path_buf(),
+                source,
+            }
+        })?;
+    let mut flow = Flow::new(meta.flow.clone())?;
+    let m = meta.flow.features;
+    let get = |name: String, shape: Vec<usize>| -> Result<Vec<f64>, ModelError> {
+        let t = tensors
+            .get(&name)
+            .ok_or_else(|| ModelError::MissingTensor {
+                path: weights.to_path_buf(),
+                name: name.clone(),
+            })?;
+        if t.dims() != shape.as_slice() {
+            return Err(ModelError::TensorShape {
+                path: weights.to_path_buf(),
+                name,
+                expected: shape,
+                found: t.dims().to_vec(),
+            });
+        }
+        t.flatten_all()
+            .and_then(|t| t.to_dtype(candle_core::DType::F64))
+            .and_then(|t| t.to_vec1::<f64>())
+            .map_err(|source| ModelError::Weights {
+                path: weights.to_path_buf(),
+                source,
+            })
+    };
+    let expected_layers = meta.flow.layers;
+    let extra = format!("layer{expected_layers}.ws");
+    if tensors.contains_key(&extra) {
+        return Err(ModelError::Mismatch {
+            path: weights.to_path_buf(),
+            what: "number of layers",
+            expected: expected_layers.to_string(),
+            found: format!("more than {expected_layers}"),
+        });
+    }
+    let mut theta = std::mem::take(&mut flow.theta);
+    for (k, l) in flow.layers.iter_mut().enumerate() {
+        l.freq = get(format!("layer{k}.freq"), vec![m, l.a_len])?;
+        l.phase = get(format!("layer{k}.phase"), vec![m])?;
+        l.gate = get(format!("layer{k}.gate"), vec![m, l.a_len])?;
+        let ws = get(format!("layer{k}.ws"), vec![m, l.b_len])?;
+        let wt = get(format!("layer{k}.wt"), vec![l.a_len * m, l.b_len])?;
+        theta[l.ws_off..l.ws_off + ws.len()].copy_from_slice(&ws);
+        theta[l.wt_off..l.wt_off + wt.len()].copy_from_slice(&wt);
+    }
+    for (k, l) in flow.layers.iter().enumerate() {
+        for (name, values) in [("freq", &l.freq), ("phase", &l.phase), ("gate", &l.gate)] {
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(ModelError::BadConfig {
+                    field: "weights",
+                    value: format!(
+                        "{}: layer{k}.{name} entry {i} = {}",
+                        weights.display(),
+                        values[i]
+                    ),
+                    reason: "every weight must be finite",
+                });
+            }
+        }
+    }
+    if let Some(bad) = theta.iter().position(|v| !v.is_finite()) {
+        return Err(ModelError::BadConfig {
+            field: "weights",
+            value: format!("entry {bad} = {}", theta[bad]),
+            reason: "every weight must be finite",
+        });
+    }
+    flow.theta = theta;
+    Ok(flow)
 }
 
 impl LatentMotion for MotionModel {

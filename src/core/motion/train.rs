@@ -745,46 +745,16 @@ impl LossEngine<'_> {
             }
         }
         // End term: the rollout at each demo's last time against its last sample.
-        let mut end = 0.0;
         if self.end_weight > 0.0 && self.loss == LossKind::Trajectory {
-            let mut tape = Tape::new(flow);
-            for n in 0..nd {
-                let (pos, t) = (&self.demos.pos[n], &self.demos.t[n]);
-                let last = t.len() - 1;
-                let y0n = &y0[n * d..n * d + d];
-                let scale = RolloutScale::at(self.alpha, eps, y0n, t[last]);
-                let mut y = [0.0; super::model::MAX_DIM];
-                for a in 0..d {
-                    y[a] = y0n[a] * scale.c;
-                }
-                pass_recorded(flow, &y[..d], &mut tape, true);
-                let mut g = [0.0; super::model::MAX_DIM];
-                for a in 0..d {
-                    let r = tape.out[a] - pos[last * d + a];
-                    end += r * r / nd as f64;
-                    g[a] = self.end_weight * 2.0 * r / nd as f64;
-                }
-                pass_backward(flow, &tape, &mut g[..d], grad, true);
-                g_eps += scale.add_start_gradient(y0n, &g[..d], &mut gy0[n * d..n * d + d]);
-            }
+            let end = self.end_term(&y0, eps, grad, &mut gy0, &mut g_eps);
             fit += self.end_weight * end;
         }
         // Start-energy constraint: mean (V_n - Vbar)^2 / Vbar^2.
-        let mut energy = 0.0;
-        if self.energy_weight > 0.0 && nd > 1 {
-            let v: Vec<f64> = norms.iter().map(|q| 0.5 * q).collect();
-            let vbar = v.iter().sum::<f64>() / nd as f64;
-            let spread = v.iter().map(|x| (x - vbar).powi(2)).sum::<f64>() / nd as f64;
-            energy = spread / (vbar * vbar);
-            for n in 0..nd {
-                let dl_dv = 2.0 * (v[n] - vbar) / nd as f64 / (vbar * vbar)
-                    - 2.0 * spread / (vbar * vbar * vbar) / nd as f64;
-                for a in 0..d {
-                    // dV_n/dy0_n = y0_n
-                    gy0[n * d + a] += self.energy_weight * dl_dv * y0[n * d + a];
-                }
-            }
-        }
+        let energy = if self.energy_weight > 0.0 && nd > 1 {
+            self.start_energy_term(&norms, &y0, &mut gy0)
+        } else {
+            0.0
+        };
         // eps = ratio * mean_n |y0_n|: d eps / d y0_n = ratio y0_n / (|y0_n| nd).
         if eps > 0.0 {
             for n in 0..nd {
@@ -807,6 +777,65 @@ impl LossEngine<'_> {
             fit,
             energy,
         }
+    }
+
+    /// The end term of [`Self::loss_and_grad`]: the mean squared distance of the rollout
+    /// at each demo's last time from its last sample. Adds `end_weight` times its gradient
+    /// to `grad` and, through the rollout's start, to `gy0` and `g_eps`.
+    fn end_term(
+        &self,
+        y0: &[f64],
+        eps: f64,
+        grad: &mut [f64],
+        gy0: &mut [f64],
+        g_eps: &mut f64,
+    ) -> f64 {
+        let flow = self.flow;
+        let d = flow.dim();
+        let nd = self.demos.pos.len();
+        let mut end = 0.0;
+        let mut tape = Tape::new(flow);
+        for n in 0..nd {
+            let (pos, t) = (&self.demos.pos[n], &self.demos.t[n]);
+            let last = t.len() - 1;
+            let y0n = &y0[n * d..n * d + d];
+            let scale = RolloutScale::at(self.alpha, eps, y0n, t[last]);
+            let mut y = [0.0; super::model::MAX_DIM];
+            for a in 0..d {
+                y[a] = y0n[a] * scale.c;
+            }
+            pass_recorded(flow, &y[..d], &mut tape, true);
+            let mut g = [0.0; super::model::MAX_DIM];
+            for a in 0..d {
+                let r = tape.out[a] - pos[last * d + a];
+                end += r * r / nd as f64;
+                g[a] = self.end_weight * 2.0 * r / nd as f64;
+            }
+            pass_backward(flow, &tape, &mut g[..d], grad, true);
+            *g_eps += scale.add_start_gradient(y0n, &g[..d], &mut gy0[n * d..n * d + d]);
+        }
+        end
+    }
+
+    /// The start-energy term of [`Self::loss_and_grad`], `mean (V_n - Vbar)^2 / Vbar^2`
+    /// with `V_n = |y0_n|^2 / 2` (`norms` holds `|y0_n|^2`); adds `energy_weight` times
+    /// its gradient to `gy0`.
+    fn start_energy_term(&self, norms: &[f64], y0: &[f64], gy0: &mut [f64]) -> f64 {
+        let d = self.flow.dim();
+        let nd = self.demos.pos.len();
+        let v: Vec<f64> = norms.iter().map(|q| 0.5 * q).collect();
+        let vbar = v.iter().sum::<f64>() / nd as f64;
+        let spread = v.iter().map(|x| (x - vbar).powi(2)).sum::<f64>() / nd as f64;
+        let energy = spread / (vbar * vbar);
+        for n in 0..nd {
+            let dl_dv = 2.0 * (v[n] - vbar) / nd as f64 / (vbar * vbar)
+                - 2.0 * spread / (vbar * vbar * vbar) / nd as f64;
+            for a in 0..d {
+                // dV_n/dy0_n = y0_n
+                gy0[n * d + a] += self.energy_weight * dl_dv * y0[n * d + a];
+            }
+        }
+        energy
     }
 
     /// The velocity term of sample `s` (see [`TrainConfig::velocity_weight`]): the rollout
