@@ -53,14 +53,10 @@ mod architecture_tests {
     /// brace (issue 16).
     const MAX_FUNCTION_LINES: usize = 120;
 
-    /// Functions still longer than [`MAX_FUNCTION_LINES`], by file and name, each to be
-    /// split by its owner. Remove an entry once its function is split: the test fails on
-    /// an entry whose function is short enough, or gone, so the list only shrinks.
-    const LONG_FUNCTIONS_TO_SPLIT: [(&str, &str); 1] = [
-        // The velocity baseline's training loop (issue 16: split it without changing its
-        // rounding).
-        ("src/core/motion/baseline.rs", "train_velocity"),
-    ];
+    /// Functions allowed to stay longer than [`MAX_FUNCTION_LINES`] for now, by file and
+    /// name (none today). The test fails on an entry whose function is short enough, or
+    /// gone, so the list only shrinks.
+    const LONG_FUNCTIONS_TO_SPLIT: [(&str, &str); 0] = [];
 
     /// The functions of one Rust source, formatted by rustfmt, as (name, first line
     /// (1-based), lines): a function runs from its `fn` line to the first line holding

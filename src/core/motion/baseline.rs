@@ -402,12 +402,9 @@ pub mod reference {
     }
 }
 
-/// Trains the velocity baseline on `demos` (2-D). `progress(epoch, loss)` after each epoch.
-pub fn train_velocity(
-    demos: &Demos,
-    config: &BaselineConfig,
-    mut progress: impl FnMut(usize, f64),
-) -> Result<(MotionModel, TrainReport), TrainError> {
+/// The velocity baseline's options: a valid 2-D flow on 2-D demonstrations, 1-64
+/// threads, a positive stride, epoch count and learning rate.
+fn check_baseline_options(demos: &Demos, config: &BaselineConfig) -> Result<(), TrainError> {
     config.flow.validate()?;
     if demos.dim != 2 || config.flow.dim != 2 {
         return Err(TrainError::BadOption {
@@ -430,6 +427,48 @@ pub fn train_velocity(
             reason: "must be positive",
         });
     }
+    Ok(())
+}
+
+/// The sidecar of a velocity-baseline model trained on `demos` (rescaled) with `config`.
+fn velocity_model_meta(
+    demos: &Demos,
+    config: &BaselineConfig,
+    alpha: f64,
+    final_loss: f64,
+    seconds: f64,
+) -> ModelMeta {
+    let mut info = demos.info.clone();
+    info.samples_used = demos
+        .t
+        .iter()
+        .map(|t| t.len().div_ceil(config.stride))
+        .max()
+        .unwrap_or(0);
+    ModelMeta {
+        format_version: super::model::FORMAT_VERSION,
+        kind: ModelKind::SdsefVelocity,
+        flow: config.flow.clone(),
+        goal: demos.goal.clone(),
+        scale: demos.scale,
+        alpha,
+        latent_offset: 0.0,
+        data: info,
+        training: serde_json::json!({
+            "config": config,
+            "final_loss": final_loss,
+            "seconds": seconds,
+        }),
+    }
+}
+
+/// Trains the velocity baseline on `demos` (2-D). `progress(epoch, loss)` after each epoch.
+pub fn train_velocity(
+    demos: &Demos,
+    config: &BaselineConfig,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<(MotionModel, TrainReport), TrainError> {
+    check_baseline_options(demos, config)?;
     let started = Instant::now();
     let dev = Device::Cpu;
     // Rescale into [-0.5, 0.5].
@@ -517,28 +556,7 @@ pub fn train_velocity(
         }
     }
     let seconds = started.elapsed().as_secs_f64();
-    let mut info = demos.info.clone();
-    info.samples_used = demos
-        .t
-        .iter()
-        .map(|t| t.len().div_ceil(config.stride))
-        .max()
-        .unwrap_or(0);
-    let meta = ModelMeta {
-        format_version: super::model::FORMAT_VERSION,
-        kind: ModelKind::SdsefVelocity,
-        flow: config.flow.clone(),
-        goal: demos.goal.clone(),
-        scale: demos.scale,
-        alpha,
-        latent_offset: 0.0,
-        data: info,
-        training: serde_json::json!({
-            "config": config,
-            "final_loss": last,
-            "seconds": seconds,
-        }),
-    };
+    let meta = velocity_model_meta(&demos, config, alpha, last, seconds);
     Ok((
         MotionModel::new(flow, meta),
         TrainReport {
