@@ -25,7 +25,7 @@ use impedance_lfd_core::robot::{
     LearnedParts, PANDA_READY, PenaltyContact, PlaneContact, SafeController, SafetyLimits,
     SphereModulation, StraightLineReference, build_controller, panda,
 };
-use impedance_lfd_core::skill::Skill;
+use impedance_lfd_core::skill::{PolicyOptions, Skill};
 use nalgebra::{Matrix3, Vector3};
 
 /// Counts every allocation (alloc, alloc_zeroed, realloc) of the process.
@@ -69,6 +69,7 @@ fn controller(
     x0: &Vector3<f64>,
     skill: Option<&Arc<Skill>>,
     gains: CartesianGains,
+    policy: &PolicyOptions,
 ) -> SafeController {
     let goal = x0 + Vector3::new(0.0, 0.15, -0.05);
     let parts = match skill {
@@ -88,7 +89,7 @@ fn controller(
             let plan = skill
                 .plan_points_from(&scene, *x0, kind == ControllerKind::LearnedAvoid)
                 .expect("skill plan");
-            skill.parts(&plan, *x0).expect("skill parts")
+            skill.parts(&plan, *x0, policy).expect("skill parts")
         }
         None => LearnedParts {
             reference: Box::new(StraightLineReference::new(goal, 0.1)),
@@ -113,6 +114,7 @@ fn recorded_states(chain: &Chain) -> Vec<(Vec<f64>, Vec<f64>, Vector3<f64>)> {
         &x0,
         None,
         CartesianGains::default(),
+        &PolicyOptions::default(),
     );
     (0..2000)
         .map(|k| {
@@ -138,10 +140,11 @@ fn bench_tick(
     states: &[(Vec<f64>, Vec<f64>, Vector3<f64>)],
     skill: Option<&Arc<Skill>>,
     gains: CartesianGains,
+    policy: &PolicyOptions,
 ) -> TickFigures {
     let mut ws = chain.workspace();
     let x0 = chain.kinematics(&PANDA_READY, &mut ws).translation.vector;
-    let mut c = controller(kind, chain, &x0, skill, gains);
+    let mut c = controller(kind, chain, &x0, skill, gains, policy);
     let ticks = 50_000usize;
     let mut times = Vec::with_capacity(ticks);
     let tick = |c: &mut SafeController, k: usize| {
@@ -258,6 +261,72 @@ fn app_sim_speed() -> (f64, usize, Vec<f64>) {
     )
 }
 
+/// The controller-tick rows: every controller on the stand-ins, the learned ones on the
+/// shipped skill (with its tank; the gripper free; without the tank).
+fn print_tick_rows(chain: &Chain, states: &[(Vec<f64>, Vec<f64>, Vector3<f64>)]) {
+    let skill = Arc::new(
+        Skill::load(&impedance_lfd::assets_dir().join("skills").join("transport"))
+            .expect("the shipped skill"),
+    );
+    // The orientation hold (`orientation_hold_nm_per_rad`, on by default) adds a CRBA, a
+    // Cholesky factorisation and four solves per tick; the `free` row turns it off. The
+    // skill's rows run its energy tank (on by default); the last row turns it off.
+    let free_hand = CartesianGains {
+        learned_orientation_nm_per_rad: 0.0,
+        ..CartesianGains::default()
+    };
+    let with_tank = PolicyOptions::default();
+    let without_tank = PolicyOptions {
+        energy_tank: false,
+        ..with_tank
+    };
+    let runs = ControllerKind::ALL
+        .into_iter()
+        .map(|kind| {
+            (
+                kind.name().to_owned(),
+                kind,
+                None,
+                CartesianGains::default(),
+                with_tank,
+            )
+        })
+        .chain(
+            [ControllerKind::Learned, ControllerKind::LearnedAvoid].map(|kind| {
+                (
+                    format!("{} (skill)", kind.name()),
+                    kind,
+                    Some(&skill),
+                    CartesianGains::default(),
+                    with_tank,
+                )
+            }),
+        )
+        .chain([
+            (
+                "learned (skill, free)".to_owned(),
+                ControllerKind::Learned,
+                Some(&skill),
+                free_hand,
+                with_tank,
+            ),
+            (
+                "learned (skill, no tank)".to_owned(),
+                ControllerKind::Learned,
+                Some(&skill),
+                CartesianGains::default(),
+                without_tank,
+            ),
+        ]);
+    for (name, kind, skill, gains, policy) in runs {
+        let f = bench_tick(kind, chain, states, skill, gains, &policy);
+        println!(
+            "{:<22} {:>11.3} {:>9.3} {:>9.2} {:>13.4} {:>8}",
+            name, f.median_us, f.p99_us, f.max_us, f.allocations_per_tick, f.clips
+        );
+    }
+}
+
 fn main() {
     // `cargo bench --bench controller -- app` runs only the headless-app figure (to profile it).
     if std::env::args().skip(1).any(|a| a == "app") {
@@ -282,49 +351,7 @@ fn main() {
         "{:<22} {:>11} {:>9} {:>9} {:>13} {:>8}",
         "controller", "median_us", "p99_us", "max_us", "allocs/tick", "clips"
     );
-    let skill = Arc::new(
-        Skill::load(&impedance_lfd::assets_dir().join("skills").join("transport"))
-            .expect("the shipped skill"),
-    );
-    // The orientation hold (`orientation_hold_nm_per_rad`, on by default) adds a CRBA, a
-    // Cholesky factorisation and four solves per tick; the last row turns it off.
-    let free_hand = CartesianGains {
-        learned_orientation_nm_per_rad: 0.0,
-        ..CartesianGains::default()
-    };
-    let runs = ControllerKind::ALL
-        .into_iter()
-        .map(|kind| {
-            (
-                kind.name().to_owned(),
-                kind,
-                None,
-                CartesianGains::default(),
-            )
-        })
-        .chain(
-            [ControllerKind::Learned, ControllerKind::LearnedAvoid].map(|kind| {
-                (
-                    format!("{} (skill)", kind.name()),
-                    kind,
-                    Some(&skill),
-                    CartesianGains::default(),
-                )
-            }),
-        )
-        .chain([(
-            "learned (skill, free)".to_owned(),
-            ControllerKind::Learned,
-            Some(&skill),
-            free_hand,
-        )]);
-    for (name, kind, skill, gains) in runs {
-        let f = bench_tick(kind, &chain, &states, skill, gains);
-        println!(
-            "{:<22} {:>11.3} {:>9.3} {:>9.2} {:>13.4} {:>8}",
-            name, f.median_us, f.p99_us, f.max_us, f.allocations_per_tick, f.clips
-        );
-    }
+    print_tick_rows(&chain, &states);
     // This 2-core VM's speed varies by up to 1.5x between runs a second apart (the same
     // binary gave 120-200x for the core RK4 run), so each figure is the median of
     // `REPEATS` runs, with the slowest and fastest beside it.

@@ -173,7 +173,7 @@ pub struct ScreenshotRequest {
 }
 
 /// Options of the windowed app.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct WindowOptions {
     /// Render N frames, save a PNG and exit.
     pub screenshot: Option<ScreenshotRequest>,
@@ -181,8 +181,22 @@ pub struct WindowOptions {
     pub mode: Option<impedance_lfd_core::robot::ControllerKind>,
     /// Start the virtual human (partner channel) along the scene.
     pub virtual_human: bool,
+    /// The learned modes' energy tank (on by default).
+    pub energy_tank: bool,
     /// The arm (default: the shipped Panda).
     pub arm: Option<impedance_lfd_core::robot::Chain>,
+}
+
+impl Default for WindowOptions {
+    fn default() -> Self {
+        Self {
+            screenshot: None,
+            mode: None,
+            virtual_human: false,
+            energy_tank: true,
+            arm: None,
+        }
+    }
 }
 
 /// What the window starts with, applied once after start-up.
@@ -190,6 +204,7 @@ pub struct WindowOptions {
 struct InitialSetup {
     mode: Option<impedance_lfd_core::robot::ControllerKind>,
     virtual_human: bool,
+    energy_tank: bool,
 }
 
 /// The window starts with the arm at rest at the scene's start (when it can reach it),
@@ -200,8 +215,10 @@ fn apply_initial_setup(
     mut arm: ResMut<robot::RobotArm>,
     mut end_effector: ResMut<state::EndEffectorState>,
     mut mode: ResMut<state::ControlMode>,
+    mut control: ResMut<state::RobotControl>,
     mut human: ResMut<human::VirtualHuman>,
 ) {
+    control.energy_tank = setup.energy_tank;
     if robot::place_arm_at_start(&mut arm, &layout.scene) {
         // The sources of the first physics step read where the tip is now.
         end_effector.position = arm.tip_world();
@@ -241,6 +258,7 @@ pub fn windowed_app(options: WindowOptions) -> App {
         .insert_resource(InitialSetup {
             mode: options.mode,
             virtual_human: options.virtual_human,
+            energy_tank: options.energy_tank,
         })
         .add_systems(PostStartup, apply_initial_setup);
     if let Some(request) = options.screenshot {

@@ -19,8 +19,8 @@ use impedance_lfd_core::recording::{
 use super::frame::{base_from_world, base_vector_from_world};
 use super::state::PHYSICS_HZ;
 use super::state::{
-    ControlMode, EndEffectorState, ForceSource, HumanEffort, HumanIntent, JointState, SceneLayout,
-    UiCapture,
+    ControlMode, EndEffectorState, ForceSource, HumanEffort, HumanIntent, JointState,
+    PassivityStatus, SceneLayout, UiCapture,
 };
 use super::{FrameSystems, SimSystems};
 
@@ -180,6 +180,7 @@ impl Recorder {
         end_effector: &EndEffectorState,
         intent: &HumanIntent,
         joints: &JointState,
+        passivity: &PassivityStatus,
         mode: &str,
     ) {
         let Some(session) = self.session.as_mut() else {
@@ -206,6 +207,11 @@ impl Recorder {
             f_c: base_vector_from_world(end_effector.f_c),
             x_r: base_from_world(end_effector.reference.unwrap_or(end_effector.position)),
             k: stiffness_eigenvalues(&end_effector.stiffness),
+            tank_j: passivity.0.tank.map(|t| t.level_j),
+            injected_j: passivity
+                .0
+                .variable
+                .then_some(passivity.0.energy_injected_j),
             q: joints.q.clone(),
             qd: joints.qd.clone(),
             tau: joints.tau.clone(),
@@ -352,11 +358,12 @@ fn sample_recording(
     end_effector: Res<EndEffectorState>,
     intent: Res<HumanIntent>,
     joints: Res<JointState>,
+    passivity: Res<PassivityStatus>,
     mode: Res<ControlMode>,
     mut recorder: ResMut<Recorder>,
 ) {
     if recorder.is_recording() {
-        recorder.step(&end_effector, &intent, &joints, mode.0.name());
+        recorder.step(&end_effector, &intent, &joints, &passivity, mode.0.name());
     }
 }
 

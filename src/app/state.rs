@@ -11,6 +11,7 @@ use std::sync::Arc;
 
 use bevy::prelude::*;
 use impedance_lfd_core::recording::TaskScene;
+use impedance_lfd_core::robot::PassivityReading;
 use impedance_lfd_core::robot::control::{ControllerKind, LEARNED_ORIENTATION_HOLD_NM_PER_RAD};
 use impedance_lfd_core::skill::{Skill, SkillError};
 use nalgebra::Vector3;
@@ -170,6 +171,10 @@ pub struct RobotControl {
     /// default, [`LEARNED_ORIENTATION_HOLD_NM_PER_RAD`]; 0: none, the paper's position-only
     /// control; see `CartesianGains::learned_orientation_nm_per_rad`).
     pub orientation_hold_nm_per_rad: f64,
+    /// `learned` / `learned-avoid` with a skill: pay the stiffness above its floor from
+    /// the skill's energy tank (on by default; off to compare,
+    /// `impedance_lfd_core::robot::passivity`).
+    pub energy_tank: bool,
 }
 
 impl Default for RobotControl {
@@ -178,6 +183,7 @@ impl Default for RobotControl {
             kind: ControllerKind::ZeroGravity,
             target_world: None,
             orientation_hold_nm_per_rad: LEARNED_ORIENTATION_HOLD_NM_PER_RAD,
+            energy_tank: true,
         }
     }
 }
@@ -291,6 +297,12 @@ pub struct LimiterStatus {
     pub reason: String,
 }
 
+/// The passivity monitor's reading of the running controller (since it was built),
+/// written by the robot plugin after each physics step: the energy its variable stiffness
+/// injected, the energy tank and the Kronander-Billard margin.
+#[derive(Resource, Debug, Clone, Default)]
+pub struct PassivityStatus(pub PassivityReading);
+
 /// The human's effort: the integral of `|f_e|` over time (section 4.3 of the paper), N s,
 /// accumulated after every physics step.
 #[derive(Resource, Debug, Clone, Default)]
@@ -339,6 +351,7 @@ pub(super) fn plugin(app: &mut App) {
         .init_resource::<PlannedReference>()
         .init_resource::<JointState>()
         .init_resource::<LimiterStatus>()
+        .init_resource::<PassivityStatus>()
         .init_resource::<HumanEffort>()
         .init_resource::<PointerRay>()
         .init_resource::<UiCapture>();

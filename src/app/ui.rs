@@ -10,6 +10,7 @@ use bevy::prelude::*;
 use bevy_egui::input::EguiWantsInput;
 use bevy_egui::{EguiContexts, EguiPlugin, EguiPrimaryContextPass, egui};
 use egui_plot::{Legend, Line, Plot};
+use impedance_lfd_core::robot::PassivityReading;
 use impedance_lfd_core::robot::control::{ControllerKind, LEARNED_ORIENTATION_HOLD_NM_PER_RAD};
 use nalgebra::Matrix3;
 
@@ -23,7 +24,7 @@ use super::scene_edit::{SceneEditor, SceneTool, load_scene_now, save_scene_now};
 use super::skill::{SkillTraining, TrainingProgress, start_training_on_recordings};
 use super::state::{
     ActiveSkill, ControlMode, EndEffectorState, HumanChannel, HumanEffort, HumanIntent, JointState,
-    LimiterStatus, PlannedReference, RobotControl, SceneLayout, UiCapture,
+    LimiterStatus, PassivityStatus, PlannedReference, RobotControl, SceneLayout, UiCapture,
 };
 use super::{FrameSystems, SimSystems};
 
@@ -42,6 +43,10 @@ pub struct TraceSample {
     /// Principal stiffnesses, N/m, ascending.
     pub stiffness_n_per_m: [f64; 3],
     pub effort_ns: f64,
+    /// The energy tank's level and the variable stiffness's injected energy, J (`None`:
+    /// no tank / no variable stiffness).
+    pub tank_j: Option<f64>,
+    pub injected_j: Option<f64>,
 }
 
 /// The last [`PLOT_WINDOW_S`] seconds of readouts.
@@ -83,6 +88,7 @@ fn collect_traces(
     effort: Res<HumanEffort>,
     end_effector: Res<EndEffectorState>,
     intent: Res<HumanIntent>,
+    passivity: Res<PassivityStatus>,
     mut traces: ResMut<LiveTraces>,
 ) {
     let t = effort.elapsed_s;
@@ -100,6 +106,11 @@ fn collect_traces(
         f_teacher_n: intent.teacher_force.length() as f64,
         stiffness_n_per_m: principal_stiffnesses(&end_effector.stiffness),
         effort_ns: effort.effort_ns,
+        tank_j: passivity.0.tank.map(|t| t.level_j),
+        injected_j: passivity
+            .0
+            .variable
+            .then_some(passivity.0.energy_injected_j),
     });
     while traces
         .samples
@@ -228,6 +239,7 @@ struct PanelResources<'w> {
     end_effector: Res<'w, EndEffectorState>,
     effort: Res<'w, HumanEffort>,
     limiter: Res<'w, LimiterStatus>,
+    passivity: Res<'w, PassivityStatus>,
     traces: Res<'w, LiveTraces>,
     skill: Res<'w, ActiveSkill>,
     training: ResMut<'w, SkillTraining>,
@@ -377,10 +389,50 @@ fn readouts_section(ui: &mut egui::Ui, p: &PanelResources) {
         ui.label("stiffness");
         ui.monospace(format!("{:.0} / {:.0} / {:.0} N/m", k[0], k[1], k[2]));
         ui.end_row();
+        passivity_rows(ui, &p.passivity.0);
     });
     if !p.limiter.reason.is_empty() {
         ui.small(format!("limited: {}", p.limiter.reason));
     }
+}
+
+/// The passivity monitor's rows of the readouts: the energy the variable stiffness
+/// injected, the tank and the Kronander-Billard margin (now and worst).
+fn passivity_rows(ui: &mut egui::Ui, reading: &PassivityReading) {
+    if !reading.variable {
+        ui.label("passivity");
+        ui.monospace("constant stiffness");
+        ui.end_row();
+        return;
+    }
+    ui.label("injected");
+    ui.monospace(match reading.tank {
+        Some(tank) => format!(
+            "{:.4} J of {:.3} J budget",
+            reading.energy_injected_j, tank.budget_j
+        ),
+        None => format!("{:.4} J (no tank)", reading.energy_injected_j),
+    });
+    ui.end_row();
+    if let Some(tank) = reading.tank {
+        ui.label("tank");
+        ui.monospace(format!(
+            "{:.3} J (min {:.3}), K_var x{:.2}",
+            tank.level_j,
+            reading.tank_energy_min_j.unwrap_or(tank.level_j),
+            tank.scale
+        ));
+        ui.end_row();
+    }
+    ui.label("KB margin");
+    let or_dash = |m: Option<f64>| m.map_or("-".to_owned(), |m| format!("{m:+.1}"));
+    ui.monospace(format!(
+        "{} /s (worst {}, {:.2} s < 0)",
+        or_dash(reading.kb_margin_per_s),
+        or_dash(reading.kb_margin_min_per_s),
+        reading.kb_violation_s
+    ));
+    ui.end_row();
 }
 
 /// The channel, the keyboard hand's speed and the virtual companion.
@@ -513,6 +565,22 @@ fn live_plots(ui: &mut egui::Ui, traces: &LiveTraces) {
             live_plot("effort plot", 60.0, 0.1).show(ui, |plot| {
                 plot.line(Line::new("effort", series(&|s| s.effort_ns)));
             });
+            if traces.samples.iter().any(|s| s.injected_j.is_some()) {
+                let optional = |f: &dyn Fn(&TraceSample) -> Option<f64>| -> Vec<[f64; 2]> {
+                    traces
+                        .samples
+                        .iter()
+                        .filter_map(|s| f(s).map(|v| [s.t_s, v]))
+                        .collect()
+                };
+                ui.label("energy (J): tank and injected by K_var");
+                live_plot("energy plot", 60.0, 0.01)
+                    .legend(Legend::default())
+                    .show(ui, |plot| {
+                        plot.line(Line::new("tank", optional(&|s| s.tank_j)));
+                        plot.line(Line::new("injected", optional(&|s| s.injected_j)));
+                    });
+            }
         });
 }
 

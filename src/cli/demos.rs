@@ -230,6 +230,7 @@ pub fn run(command: DemosCommand) -> anyhow::Result<()> {
                 out: &args.out,
                 skill: None,
                 orientation_hold_nm_per_rad: 0.0,
+                energy_tank: true,
             })?);
             continue;
         }
@@ -264,6 +265,7 @@ pub fn run(command: DemosCommand) -> anyhow::Result<()> {
             out: &args.out,
             skill: None,
             orientation_hold_nm_per_rad: 0.0,
+            energy_tank: true,
         })?;
         runs.push(summary);
     }

@@ -4,6 +4,7 @@ mod demos;
 mod lasa;
 mod motion;
 mod output;
+mod randomised;
 mod robot;
 mod sim;
 mod stiffness;
@@ -42,6 +43,9 @@ pub struct WindowArgs {
     /// Start the virtual human pushing the object along the scene (as H does).
     #[arg(long)]
     pub virtual_human: bool,
+    /// Start with the learned modes' energy tank off (the panel switches it).
+    #[arg(long)]
+    pub no_energy_tank: bool,
     /// The arm (default: the shipped Panda).
     #[command(flatten)]
     pub robot: robot::RobotArgs,

@@ -16,7 +16,7 @@ use impedance_lfd::app::scene_edit::transport_scene;
 use impedance_lfd::app::skill::{SkillSource, default_skill_dir};
 use impedance_lfd::app::state::{
     ActiveSkill, ControlMode, EndEffectorState, HumanChannel, HumanEffort, JointState,
-    LimiterStatus, RobotControl, SceneLayout,
+    LimiterStatus, PassivityStatus, RobotControl, SceneLayout,
 };
 use impedance_lfd::app::{SimSystems, headless_app, prime_headless};
 use impedance_lfd_core::comanipulation_figure::write_comanipulation_figure;
@@ -61,6 +61,17 @@ pub struct SimArgs {
     /// Replace recordings of the same names in --out.
     #[arg(long)]
     force: bool,
+    /// Run the learned modes without the energy tank (to compare; README "Passivity").
+    #[arg(long)]
+    no_energy_tank: bool,
+    /// Instead of --scenario: N transports drawn at random (partner pace and arm, start and
+    /// goal, an obstacle or none), each in zero-gravity, learned and, with an obstacle,
+    /// learned-avoid, with their totals (tank budget, safety stops, effort ordering).
+    #[arg(long, value_name = "N", conflicts_with_all = ["scenario", "mode", "figure"])]
+    randomised: Option<usize>,
+    /// The seed of --randomised.
+    #[arg(long, default_value_t = 1, requires = "randomised")]
+    seed: u64,
 }
 
 /// A scripted co-manipulation: the task scene, the modes to compare and the virtual
@@ -319,6 +330,18 @@ pub struct RunSummary {
     pub recording: PathBuf,
     /// What `learned` / `learned-avoid` ran: the skill's directory or the stand-ins.
     pub learned_parts: String,
+    /// The energy the variable stiffness injected over the run, `int P_var dt`, J (net;
+    /// `null` for a mode without a variable stiffness: zero-gravity, fixed, the stand-ins).
+    pub energy_injected_j: Option<f64>,
+    /// The energy tank's initial energy plus all it stored, J: the most the variable part
+    /// may inject (`null` without a tank).
+    pub tank_budget_j: Option<f64>,
+    /// The tank's lowest level over the run, J (`null` without a tank).
+    pub tank_energy_min_j: Option<f64>,
+    /// The worst Kronander-Billard margin, 1/s, and the time with a negative one, s
+    /// (`null` without a variable stiffness).
+    pub kb_margin_min: Option<f64>,
+    pub kb_violation_s: Option<f64>,
 }
 
 /// Per-step tracking of the run's clearances, travel, deviation and forces.
@@ -434,6 +457,8 @@ pub struct ScriptedRun<'a> {
     pub skill: Option<PathBuf>,
     /// The learned modes' orientation hold, N m/rad (0: none).
     pub orientation_hold_nm_per_rad: f64,
+    /// The learned modes' energy tank (on by default).
+    pub energy_tank: bool,
 }
 
 /// The headless app of a scripted run, primed: `arm` (default: the shipped Panda) at
@@ -445,9 +470,12 @@ fn scripted_app(run: &ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Result<Ap
         let arm = RobotArm::for_chain(chain.clone()).map_err(|e| anyhow::anyhow!(e))?;
         app.insert_resource(arm);
     }
-    app.world_mut()
-        .resource_mut::<RobotControl>()
-        .orientation_hold_nm_per_rad = run.orientation_hold_nm_per_rad;
+    {
+        let world = app.world_mut();
+        let mut control = world.resource_mut::<RobotControl>();
+        control.orientation_hold_nm_per_rad = run.orientation_hold_nm_per_rad;
+        control.energy_tank = run.energy_tank;
+    }
     app.insert_resource(Recorder::new(run.out.to_owned(), 100.0))
         .insert_resource(SkillSource(run.skill.clone()))
         .insert_resource(RunTracker {
@@ -539,6 +567,8 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
     let limiter = world.resource::<LimiterStatus>();
     let tracker = world.resource::<RunTracker>();
     let has_obstacles = !tracker.obstacles.is_empty();
+    let passivity = world.resource::<PassivityStatus>().0;
+    let variable = passivity.variable.then_some(passivity);
     Ok(RunSummary {
         scenario: run.scenario,
         mode: run.kind.name().into(),
@@ -567,6 +597,11 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
         } else {
             "-".into()
         },
+        energy_injected_j: variable.map(|p| p.energy_injected_j),
+        tank_budget_j: passivity.tank.map(|t| t.budget_j),
+        tank_energy_min_j: passivity.tank_energy_min_j,
+        kb_margin_min: variable.and_then(|p| p.kb_margin_min_per_s),
+        kb_violation_s: variable.map(|p| p.kb_violation_s),
     })
 }
 
@@ -575,12 +610,19 @@ fn recording_name(scenario: &Scenario, kind: ControllerKind) -> String {
     format!("{}-{}", scenario.name, kind.name())
 }
 
-fn run_mode(
+/// What a scenario's runs use besides the scenario: the recordings' directory, the skill
+/// (`None`: the stand-ins), the arm (`None`: the shipped Panda) and the energy tank.
+pub struct RunSetup<'a> {
+    pub out: &'a Path,
+    pub skill: Option<PathBuf>,
+    pub arm: Option<&'a Chain>,
+    pub energy_tank: bool,
+}
+
+pub(super) fn run_mode(
     scenario: &Scenario,
     kind: ControllerKind,
-    out: &Path,
-    skill: Option<PathBuf>,
-    arm: Option<&Chain>,
+    setup: &RunSetup<'_>,
 ) -> anyhow::Result<RunSummary> {
     let channel = scenario.channel()?;
     let mut human = VirtualHuman::new(
@@ -611,11 +653,63 @@ fn run_mode(
         human,
         teacher: None,
         duration_s: script_s + scenario.settle_s,
-        out,
-        skill,
+        out: setup.out,
+        skill: setup.skill.clone(),
         orientation_hold_nm_per_rad: scenario.orientation_hold_nm_per_rad,
+        energy_tank: setup.energy_tank,
     };
-    run_scripted_on(run, arm)
+    run_scripted_on(run, setup.arm)
+}
+
+/// The recordings' directory: `--out`, or a fresh one under the system's temp named after
+/// `name`; created if missing.
+fn recordings_dir(args: &SimArgs, name: &str) -> anyhow::Result<PathBuf> {
+    let out = match &args.out {
+        Some(dir) => dir.clone(),
+        None => impedance_lfd_core::fsutil::scratch_dir(&format!("sim-{name}"))
+            .context("cannot create a directory for the recordings")?,
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    Ok(out)
+}
+
+/// The skill the learned modes run: `--skill`, the shipped one, or none with `--stand-ins`.
+fn chosen_skill(args: &SimArgs) -> Option<PathBuf> {
+    (!args.stand_ins).then(|| args.skill.clone().unwrap_or_else(default_skill_dir))
+}
+
+/// The most scenarios `--randomised` draws.
+const MAX_RANDOMISED: usize = 10_000;
+
+/// `sim --headless --randomised N`: the drawn scenarios' recordings go where a scenario's
+/// would (replaced only with --force).
+fn run_randomised(args: &SimArgs, count: usize) -> anyhow::Result<()> {
+    if count == 0 || count > MAX_RANDOMISED {
+        anyhow::bail!("--randomised: {count} scenarios, expected 1 to {MAX_RANDOMISED}");
+    }
+    let scenarios = super::randomised::draw_scenarios(count, args.seed);
+    let out = recordings_dir(args, "randomised")?;
+    let names: Vec<String> = scenarios
+        .iter()
+        .flat_map(|s| {
+            s.modes
+                .iter()
+                .filter_map(|m| m.parse().ok())
+                .map(move |kind| recording_name(s, kind))
+        })
+        .collect();
+    super::output::clear_recordings(&out, &names, args.force)?;
+    let arm = args.robot.load_chosen()?;
+    let setup = RunSetup {
+        out: &out,
+        skill: chosen_skill(args),
+        arm: arm.as_ref(),
+        energy_tank: !args.no_energy_tank,
+    };
+    if !args.json {
+        println!("recordings in {}", out.display());
+    }
+    super::randomised::run(scenarios, args.seed, &setup, args.json)
 }
 
 pub fn run(args: SimArgs) -> anyhow::Result<()> {
@@ -623,6 +717,9 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         anyhow::bail!(
             "sim runs headless only (pass --headless); the bare command opens the window"
         );
+    }
+    if let Some(count) = args.randomised {
+        return run_randomised(&args, count);
     }
     let scenario = Scenario::resolve(&args.scenario)?;
     let modes: Vec<ControllerKind> = match &args.mode {
@@ -634,12 +731,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
             .collect::<Result<_, _>>()
             .map_err(|e| anyhow::anyhow!("scenario modes: {e}"))?,
     };
-    let out = match args.out {
-        Some(dir) => dir,
-        None => impedance_lfd_core::fsutil::scratch_dir(&format!("sim-{}", scenario.name))
-            .context("cannot create a directory for the recordings")?,
-    };
-    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let out = recordings_dir(&args, &scenario.name)?;
     let names: Vec<String> = modes
         .iter()
         .map(|k| recording_name(&scenario, *k))
@@ -651,21 +743,16 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         super::output::replace_or_refuse(std::slice::from_ref(figure), false)?;
     }
     super::output::clear_recordings(&out, &names, args.force)?;
-    let skill = if args.stand_ins {
-        None
-    } else {
-        Some(args.skill.clone().unwrap_or_else(default_skill_dir))
-    };
     let arm = args.robot.load_chosen()?;
+    let setup = RunSetup {
+        out: &out,
+        skill: chosen_skill(&args),
+        arm: arm.as_ref(),
+        energy_tank: !args.no_energy_tank,
+    };
     let mut runs = Vec::new();
     for kind in modes {
-        runs.push(run_mode(
-            &scenario,
-            kind,
-            &out,
-            skill.clone(),
-            arm.as_ref(),
-        )?);
+        runs.push(run_mode(&scenario, kind, &setup)?);
     }
     if let Some(figure) = &args.figure {
         let recordings = runs
@@ -689,6 +776,9 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         "peak_tau_nm",
         "clips",
         "K_mean/peak",
+        "injected_J",
+        "tank_min_J",
+        "kb_min_1/s",
         "x_real_time",
         "first_update_ms",
     ]);
@@ -706,6 +796,11 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
                 "{:.0}/{:.0}",
                 r.mean_stiffness_n_per_m, r.peak_stiffness_n_per_m
             ),
+            r.energy_injected_j
+                .map_or("-".into(), |e| format!("{e:.4}")),
+            r.tank_energy_min_j
+                .map_or("-".into(), |e| format!("{e:.3}")),
+            r.kb_margin_min.map_or("-".into(), |m| format!("{m:.1}")),
             format!("{:.1}", r.real_time_factor),
             format!("{:.1}", r.first_update_ms),
         ]);

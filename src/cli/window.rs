@@ -20,6 +20,7 @@ pub fn open(args: &WindowArgs) -> anyhow::Result<()> {
         arm,
         mode,
         virtual_human: args.virtual_human,
+        energy_tank: !args.no_energy_tank,
         screenshot: args
             .screenshot
             .clone()

@@ -263,6 +263,10 @@ pub fn check_skill_meta(meta: &SkillMeta) -> Result<(), FieldError> {
         }
     }
     check_count("recordings", meta.recordings.len(), 100_000)?;
+    if let Some(tank) = &meta.energy_tank {
+        tank.check()
+            .map_err(|reason| FieldError::new("energy_tank", reason))?;
+    }
     check_scene("scene", &meta.scene)
 }
 

@@ -17,8 +17,13 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 /// Version of the recording format written by this build (2 adds the controller's `f_c`,
-/// its reference `x_r` and the stiffness eigenvalues `k1..k3`); version 1 files still load.
-pub const RECORDING_FORMAT_VERSION: u32 = 2;
+/// its reference `x_r` and the stiffness eigenvalues `k1..k3`; 3 the energy tank's level
+/// `tank_j` and the variable stiffness's injected energy `injected_j`); versions 1 and 2
+/// still load.
+pub const RECORDING_FORMAT_VERSION: u32 = 3;
+/// The columns of format 3 that may be empty: the controller has no tank, or no variable
+/// stiffness.
+const OPTIONAL_COLUMNS: [&str; 2] = ["tank_j", "injected_j"];
 /// Longest wall time between two flushes of a recording in progress.
 pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
 
@@ -129,6 +134,11 @@ pub struct RecordingSample {
     /// The commanded stiffness's eigenvalues, largest first, N/m (format 2; zero when read
     /// from version 1 or for zero-gravity).
     pub k: [f64; 3],
+    /// The energy tank's level, J (format 3; `None` without a tank, as in older formats).
+    pub tank_j: Option<f64>,
+    /// The energy the variable stiffness injected so far, J (format 3; `None` for a
+    /// controller without a variable stiffness).
+    pub injected_j: Option<f64>,
     pub q: Vec<f64>,
     pub qd: Vec<f64>,
     pub tau: Vec<f64>,
@@ -140,7 +150,7 @@ pub fn columns(joints: usize) -> Vec<String> {
     columns_of_version(RECORDING_FORMAT_VERSION, joints)
 }
 
-/// The CSV column names of format `version` (1 or 2).
+/// The CSV column names of format `version` (1 to 3).
 fn columns_of_version(version: u32, joints: usize) -> Vec<String> {
     let mut cols = vec!["t_s".to_owned()];
     let groups: &[&str] = if version >= 2 {
@@ -155,6 +165,9 @@ fn columns_of_version(version: u32, joints: usize) -> Vec<String> {
     }
     if version >= 2 {
         cols.extend(["k1", "k2", "k3"].map(String::from));
+    }
+    if version >= 3 {
+        cols.extend(OPTIONAL_COLUMNS.map(String::from));
     }
     for group in ["q", "qd", "tau"] {
         for j in 0..joints {
@@ -284,9 +297,21 @@ impl RecordingWriter {
                 sample.tau.len()
             )));
         }
-        let values = sample_values(sample);
-        if let Some((i, v)) = values.clone().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(bad(format!("column '{}' is {v}", columns(self.joints)[i])));
+        let names = columns(self.joints);
+        let numbers = names
+            .iter()
+            .filter(|n| !OPTIONAL_COLUMNS.contains(&n.as_str()));
+        let optional = OPTIONAL_COLUMNS
+            .iter()
+            .zip([sample.tank_j, sample.injected_j])
+            .filter_map(|(n, v)| v.map(|v| (*n, v)));
+        if let Some((name, v)) = numbers
+            .map(String::as_str)
+            .zip(sample_values(sample))
+            .chain(optional)
+            .find(|(_, v)| !v.is_finite())
+        {
+            return Err(bad(format!("column '{name}' is {v}")));
         }
         if sample.t_s <= self.last_t {
             return Err(bad(format!(
@@ -429,7 +454,13 @@ impl RecordingSidecar {
     }
 }
 
+/// The sample's values in column order, the optional columns left out.
 fn sample_values(s: &RecordingSample) -> impl Iterator<Item = f64> + Clone + '_ {
+    cartesian_values(s).chain(joint_values(s))
+}
+
+/// The values up to `k3`.
+fn cartesian_values(s: &RecordingSample) -> impl Iterator<Item = f64> + Clone + '_ {
     std::iter::once(s.t_s)
         .chain(s.x)
         .chain(s.xd)
@@ -439,7 +470,12 @@ fn sample_values(s: &RecordingSample) -> impl Iterator<Item = f64> + Clone + '_ 
         .chain(s.f_c)
         .chain(s.x_r)
         .chain(s.k)
-        .chain(s.q.iter().copied())
+}
+
+/// The joint values (`q*`, `qd*`, `tau*`).
+fn joint_values(s: &RecordingSample) -> impl Iterator<Item = f64> + Clone + '_ {
+    s.q.iter()
+        .copied()
         .chain(s.qd.iter().copied())
         .chain(s.tau.iter().copied())
 }
@@ -494,7 +530,7 @@ pub fn read_samples(
         source,
     })?;
     let mut reader = BufReader::new(file);
-    // The header tells the version: this build's columns, or version 1's.
+    // The header tells the version: this build's columns, or an older version's.
     let mut expected = columns(joints);
     let mut version = RECORDING_FORMAT_VERSION;
     let mut samples = Vec::new();
@@ -518,10 +554,11 @@ pub fn read_samples(
         let line = raw.trim_end_matches(['\n', '\r']);
         if line_no == 1 {
             let header: Vec<&str> = line.split(',').collect();
-            let version_1 = columns_of_version(1, joints);
-            if header == version_1 {
-                expected = version_1;
-                version = 1;
+            if let Some(older) =
+                (1..RECORDING_FORMAT_VERSION).find(|&v| header == columns_of_version(v, joints))
+            {
+                expected = columns_of_version(older, joints);
+                version = older;
             } else if header != expected {
                 return Err(RecordingError::Parse {
                     path: path.to_owned(),
@@ -587,6 +624,11 @@ fn parse_sample(
             value: (*field).to_owned(),
             reason: reason.to_owned(),
         };
+        if field.trim().is_empty() && OPTIONAL_COLUMNS.contains(&name.as_str()) {
+            // Empty: none (NaN stands for it until the sample is built).
+            values.push(f64::NAN);
+            continue;
+        }
         let v: f64 = field.trim().parse().map_err(|_| bad("is not a number"))?;
         if !v.is_finite() {
             return Err(bad("is not finite"));
@@ -598,11 +640,17 @@ fn parse_sample(
         values.push(v);
     }
     let v3 = |i: usize| [values[i], values[i + 1], values[i + 2]];
-    let (f_c, x_r, k, first_joint) = if version >= 2 {
+    let (f_c, x_r, k, mut first_joint) = if version >= 2 {
         (v3(16), v3(19), v3(22), 25)
     } else {
         ([0.0; 3], v3(1), [0.0; 3], 16)
     };
+    let (mut tank_j, mut injected_j) = (None, None);
+    if version >= 3 {
+        let some = |v: f64| (!v.is_nan()).then_some(v);
+        (tank_j, injected_j) = (some(values[25]), some(values[26]));
+        first_joint = 27;
+    }
     let joint = |group: usize| {
         values[first_joint + group * joints..first_joint + (group + 1) * joints].to_vec()
     };
@@ -616,6 +664,8 @@ fn parse_sample(
         f_c,
         x_r,
         k,
+        tank_j,
+        injected_j,
         q: joint(0),
         qd: joint(1),
         tau: joint(2),
@@ -726,12 +776,21 @@ fn column_limit(name: &str) -> f64 {
 /// Appends one CSV line (with its newline) for `sample` to `line`.
 fn format_sample_line(sample: &RecordingSample, line: &mut String) {
     use std::fmt::Write as _;
-    for (i, v) in sample_values(sample).enumerate() {
+    // `{}` prints the shortest representation that reads back exactly.
+    for (i, v) in cartesian_values(sample).enumerate() {
         if i > 0 {
             line.push(',');
         }
-        // `{}` prints the shortest representation that reads back exactly.
         let _ = write!(line, "{v}");
+    }
+    for v in [sample.tank_j, sample.injected_j] {
+        line.push(',');
+        if let Some(v) = v {
+            let _ = write!(line, "{v}");
+        }
+    }
+    for v in joint_values(sample) {
+        let _ = write!(line, ",{v}");
     }
     line.push(',');
     line.push_str(&sample.mode);
@@ -755,6 +814,8 @@ mod tests {
             f_c: [1.5 * t, -0.25, 3.0],
             x_r: [0.41 + t, -0.1 * t, 0.3],
             k: [300.0, 120.5 - t, 0.125],
+            tank_j: i.is_multiple_of(2).then_some(0.25 - 1e-3 * t),
+            injected_j: i.is_multiple_of(3).then_some(-0.125 * t),
             q: (0..joints).map(|j| j as f64 * 0.1 + t).collect(),
             qd: vec![0.5; joints],
             tau: (0..joints)
@@ -923,7 +984,19 @@ mod tests {
 
         std::fs::write(&csv, text.replacen(",zero-gravity", ",1,zero-gravity", 1)).unwrap();
         let err = load_recording(&csv).unwrap_err().to_string();
-        assert!(err.contains("line 2: 33 fields, expected 32"), "{err}");
+        assert!(err.contains("line 2: 35 fields, expected 34"), "{err}");
+
+        // An optional column holds a number or nothing; anything else is named.
+        let header_and_first: Vec<&str> = text.lines().take(2).collect();
+        let mut fields: Vec<&str> = header_and_first[1].split(',').collect();
+        fields[25] = "full";
+        let bad_tank = format!("{}\n{}\n", header_and_first[0], fields.join(","));
+        std::fs::write(&csv, bad_tank).unwrap();
+        let err = load_recording(&csv).unwrap_err().to_string();
+        assert!(
+            err.contains("line 2, field 'tank_j': value 'full' is not a number"),
+            "{err}"
+        );
 
         std::fs::write(&csv, &text).unwrap();
         std::fs::write(csv.with_extension("json"), "{\"format_version\": 1,").unwrap();

@@ -62,9 +62,11 @@ use crate::motion::train::{Demos, TrainConfig, train};
 use crate::phase_reference::{PhaseGate, PhaseReference, distance_to_polyline};
 use crate::recording::{Recording, TaskScene};
 use crate::robot::control::{
-    BoundedPolicy, FRANKA_STIFFNESS_FILTER_PER_MS, LearnedParts, ReferenceSource, SmoothedPolicy,
+    BoundedPolicy, FRANKA_STIFFNESS_FILTER_PER_MS, ImpedancePolicy, LearnedParts, ReferenceSource,
+    SmoothedPolicy,
 };
 use crate::robot::force_limit_from_demonstrations;
+use crate::robot::passivity::{EnergyTank, TankParams};
 
 /// Version of `skill.json` (2: the person-gated reference, [`SkillMeta::full_push_n`];
 /// 3: its lead a distance along the path, [`SkillMeta::lead_m`]).
@@ -230,6 +232,8 @@ pub enum SkillError {
     Plan(#[from] crate::motion::modulation::ModulationError),
     #[error("{path}: {reason}")]
     File { path: PathBuf, reason: String },
+    #[error("{0}")]
+    Tank(String),
     /// Training finished but its outcome says the skill would not run safely.
     #[error("the skill trained on {recordings} would not run safely, so it was not kept: {reason}")]
     Untrustworthy { recordings: String, reason: String },
@@ -304,6 +308,11 @@ pub struct SkillMeta {
     pub x_box: [[f64; 3]; 2],
     /// The scene of the first recording (base frame), the skill's default scene.
     pub scene: TaskScene,
+    /// The energy tank of the learned modes ([`crate::robot::passivity`]), from the
+    /// demonstrations (`tank_from_demonstrations`, `tank_capacity_j`); a skill trained before it had one
+    /// gets [`fallback_tank`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub energy_tank: Option<TankParams>,
     /// Training outcomes (seconds, losses, errors), free-form.
     pub training: serde_json::Value,
 }
@@ -632,6 +641,13 @@ pub struct SkillReport {
     /// The partner's mean push along the motion over the trimmed recordings' moving
     /// samples, N (`mean_push_along_motion_n`).
     pub mean_push_n: f64,
+    /// Along the recordings, with the learned stiffness and the gate's references
+    /// (`tank_from_demonstrations`): the most energy the damping dissipated in one
+    /// recording (the tank's capacity) and the most the variable stiffness injected over
+    /// any stretch of one, J (what a tank must hold to never cut the demonstrated
+    /// stiffness).
+    pub demo_dissipated_max_j: f64,
+    pub demo_injected_rise_max_j: f64,
 }
 
 /// Each demo's nominal plan, along which the gate search replays the recording, runs this
@@ -701,6 +717,13 @@ pub fn train_skill(
     let stiffness_fit = StiffnessFit::measure(&stiffness, &stiffness_demos, path_errors.samples)?;
 
     let force_limit_n = teacher_force_limit_n(&demos, &names)?;
+    let stiffness_floor_n_per_m = STIFFNESS_RANGE_FACTORS[0] * stiffness_fit.eigenvalue_min;
+    let tank = tank_from_demonstrations(
+        &stiffness,
+        &stiffness_demos,
+        &demos,
+        stiffness_floor_n_per_m,
+    )?;
     let samples = path_errors.samples;
     let report = SkillReport {
         demos: demos.len(),
@@ -717,6 +740,8 @@ pub fn train_skill(
         stiffness_min_n_per_m: stiffness_fit.top_eigenvalue_min,
         stiffness_max_n_per_m: stiffness_fit.top_eigenvalue_max,
         mean_push_n: mean_push_along_motion_n(&demos),
+        demo_dissipated_max_j: tank.dissipated_max_j,
+        demo_injected_rise_max_j: tank.injected_rise_max_j,
     };
     if options.refuse_untrusted {
         check_trained(&names, &report, &path_errors.per_take_mean_m, &scene_plan)?;
@@ -734,13 +759,14 @@ pub fn train_skill(
         ],
         force_limit_n,
         stiffness_range_n_per_m: [
-            STIFFNESS_RANGE_FACTORS[0] * stiffness_fit.eigenvalue_min,
+            stiffness_floor_n_per_m,
             STIFFNESS_RANGE_FACTORS[1] * stiffness_fit.top_eigenvalue_max,
         ],
         xd_box: stiffness_fit.xd_box,
         f_e_box: stiffness_fit.f_e_box,
         x_box: stiffness_fit.x_box,
         scene: recordings[0].sidecar.scene.clone(),
+        energy_tank: Some(TankParams::full(tank_capacity_j(&tank))),
         training: serde_json::to_value(&report).unwrap_or_default(),
     };
     Ok((
@@ -1025,6 +1051,78 @@ impl StiffnessFit {
             f_e_box,
         })
     }
+}
+
+/// The energies of the tank along the recordings ([`tank_from_demonstrations`]), J.
+struct DemoEnergies {
+    dissipated_max_j: f64,
+    injected_rise_max_j: f64,
+}
+
+/// The smallest tank capacity, J: a recording with no motion dissipates nothing, and a
+/// tank of zero would freeze the stiffness at its floor.
+const MIN_TANK_CAPACITY_J: f64 = 1e-3;
+
+/// The energies that set the tank's capacity, from the recordings (Ferraguti et al. 2013
+/// leave the bound to the designer). Along each trimmed recording, with the trained
+/// stiffness `K` (the real-time evaluator), its damping `zeta sqrtm(K)` and the gate's
+/// references `x_r`: the damping dissipates `x~'^T K_v x~'` and the variable part
+/// `K - k_min I` injects `((K - k_min I)(x_r - x))^T x~'`, `x~' = xd - xd_r` (the tank's own
+/// accounting, [`crate::robot::passivity`]). Returned: the largest dissipation of one
+/// recording and the largest rise of the running injection over any stretch of one
+/// recording (the energy the demonstrated stiffness needed at once);
+/// [`tank_capacity_j`] takes the larger.
+fn tank_from_demonstrations(
+    stiffness: &StiffnessNet,
+    stiffness_demos: &[Demonstration],
+    demos: &[TrimmedDemo],
+    floor_n_per_m: f64,
+) -> Result<DemoEnergies, SkillError> {
+    let realtime = RealtimeStiffness3::from_net(stiffness)?;
+    let v = |a: &DVector<f64>| Vector3::from_column_slice(a.as_slice());
+    let k_min = Matrix3::identity() * floor_n_per_m;
+    let (mut dissipated_max_j, mut injected_rise_max_j) = (0.0f64, 0.0f64);
+    for (d, take) in stiffness_demos.iter().zip(demos) {
+        let (mut dissipated, mut injected, mut injected_low) = (0.0, 0.0, 0.0f64);
+        for k in 1..d.len().min(take.t.len()) {
+            let dt = take.t[k] - take.t[k - 1];
+            if dt <= 0.0 {
+                continue;
+            }
+            let (x, xd, x_r) = (v(&d.x[k]), v(&d.xd[k]), v(&d.x_r[k]));
+            let error_velocity = xd - (x_r - v(&d.x_r[k - 1])) / dt;
+            let (_, k_p) = realtime.control_force(&x, &xd, &v(&d.f_e[k]), &x_r);
+            let k_v = crate::robot::damping_from_stiffness(&k_p, stiffness.zeta);
+            dissipated += error_velocity.dot(&(k_v * error_velocity)) * dt;
+            injected += ((k_p - k_min) * (x_r - x)).dot(&error_velocity) * dt;
+            injected_low = injected_low.min(injected);
+            injected_rise_max_j = injected_rise_max_j.max(injected - injected_low);
+        }
+        dissipated_max_j = dissipated_max_j.max(dissipated);
+    }
+    Ok(DemoEnergies {
+        dissipated_max_j,
+        injected_rise_max_j,
+    })
+}
+
+/// The tank's capacity, J: the larger of the largest energy the damping dissipated in one
+/// demonstration (the reading) and the most the demonstrated stiffness injected at
+/// once (a smaller tank would cut the demonstrated stiffness itself; on the shipped
+/// demonstrations 0.123 and 0.183 J), at least [`MIN_TANK_CAPACITY_J`].
+fn tank_capacity_j(energies: &DemoEnergies) -> f64 {
+    energies
+        .dissipated_max_j
+        .max(energies.injected_rise_max_j)
+        .max(MIN_TANK_CAPACITY_J)
+}
+
+/// The tank of a skill trained before skills had one: the energy the variable stiffness
+/// holds when the reference leads by the full lead at the top of the range,
+/// `(k_max - k_min) lead^2 / 2` (at least 1 mJ, `MIN_TANK_CAPACITY_J`).
+pub fn fallback_tank(meta: &SkillMeta) -> TankParams {
+    let [low, high] = meta.stiffness_range_n_per_m;
+    TankParams::full((0.5 * (high - low) * meta.lead_m.powi(2)).max(MIN_TANK_CAPACITY_J))
 }
 
 /// [`SkillMeta::force_limit_n`] from the demos' teacher forces: [`FORCE_LIMIT_MARGIN`]
@@ -1504,17 +1602,20 @@ impl Skill {
 
     /// The controller's learning parts: a [`PlanFollower`] on `plan` (planned from
     /// `planned_from`, see [`Self::plan_points_from`]) and the bounded, smoothed
-    /// encoder-decoder. Planning is the caller's: the app plans once, in its planning
-    /// step, for both the controller and the drawn path.
+    /// encoder-decoder, paid from the skill's energy tank unless `options` turn it off.
+    /// Planning is the caller's: the app plans once, in its planning step, for both the
+    /// controller and the drawn path.
     pub fn parts(
         &self,
         plan: &[Vector3<f64>],
         planned_from: Vector3<f64>,
+        options: &PolicyOptions,
     ) -> Result<LearnedParts, SkillError> {
         let v = |a: [f64; 3]| Vector3::from(a);
+        let floor_n_per_m = self.meta.stiffness_range_n_per_m[0];
         let policy = BoundedPolicy {
             inner: RealtimeStiffness3::from_net(&self.stiffness)?,
-            min_n_per_m: self.meta.stiffness_range_n_per_m[0],
+            min_n_per_m: floor_n_per_m,
             max_n_per_m: self.meta.stiffness_range_n_per_m[1],
             x_box: (v(self.meta.x_box[0]), v(self.meta.x_box[1])),
             xd_box: (v(self.meta.xd_box[0]), v(self.meta.xd_box[1])),
@@ -1523,12 +1624,46 @@ impl Skill {
         };
         let policy =
             SmoothedPolicy::new(policy, FRANKA_STIFFNESS_FILTER_PER_MS, self.stiffness.zeta);
+        let policy: Box<dyn ImpedancePolicy> = if options.energy_tank {
+            Box::new(
+                EnergyTank::new(policy, self.tank(), floor_n_per_m, options.control_period_s)
+                    .map_err(SkillError::Tank)?,
+            )
+        } else {
+            Box::new(policy)
+        };
         Ok(LearnedParts {
             reference: Box::new(PlanFollower::new(plan, planned_from, self.meta.gate())),
-            policy: Box::new(policy),
+            policy,
             modulation: None,
             max_force_n: Some(self.meta.force_limit_n),
         })
+    }
+
+    /// The skill's energy tank: the one trained with it, or [`fallback_tank`].
+    pub fn tank(&self) -> TankParams {
+        self.meta
+            .energy_tank
+            .unwrap_or_else(|| fallback_tank(&self.meta))
+    }
+}
+
+/// How [`Skill::parts`] builds the policy.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyOptions {
+    /// Pay the stiffness above its floor from the energy tank ([`crate::robot::passivity`]);
+    /// on by default.
+    pub energy_tank: bool,
+    /// The controller's period, s (the tank integrates power over it).
+    pub control_period_s: f64,
+}
+
+impl Default for PolicyOptions {
+    fn default() -> Self {
+        Self {
+            energy_tank: true,
+            control_period_s: 1e-3,
+        }
     }
 }
 
@@ -1816,6 +1951,8 @@ mod tests {
             stiffness_min_n_per_m: 25.0,
             stiffness_max_n_per_m: 300.0,
             mean_push_n: 0.3,
+            demo_dissipated_max_j: 0.1,
+            demo_injected_rise_max_j: 0.01,
         }
     }
 

@@ -113,6 +113,55 @@ fn the_learned_robot_cooperates_in_the_transport() {
         avoid < learned,
         "learned-avoid {avoid} vs learned {learned}"
     );
+    passivity_fields_are_the_modes(&runs);
+}
+
+/// The passivity fields of a run's summary: `null` for zero-gravity (no variable
+/// stiffness); for the learned modes the energy tank's (on by default), the injected
+/// energy within its budget, the tank never below its floor, a Kronander-Billard margin;
+/// the recording's `tank_j` and `injected_j` columns filled for them (format 3) and empty
+/// for zero-gravity.
+fn passivity_fields_are_the_modes(runs: &[serde_json::Value]) {
+    let fields = [
+        "energy_injected_j",
+        "tank_budget_j",
+        "tank_energy_min_j",
+        "kb_margin_min",
+        "kb_violation_s",
+    ];
+    for r in runs {
+        let recording =
+            load_recording(std::path::Path::new(r["recording"].as_str().unwrap())).unwrap();
+        assert_eq!(recording.sidecar.format_version, 3);
+        if r["mode"] == "zero-gravity" {
+            for field in fields {
+                assert!(r[field].is_null(), "zero-gravity {field}: {r}");
+            }
+            assert!(
+                recording
+                    .samples
+                    .iter()
+                    .all(|s| s.tank_j.is_none() && s.injected_j.is_none())
+            );
+            continue;
+        }
+        let injected = number(r, "energy_injected_j");
+        let budget = number(r, "tank_budget_j");
+        assert!(
+            injected <= budget,
+            "{}: injected {injected} J, budget {budget} J",
+            r["mode"]
+        );
+        assert!(number(r, "tank_energy_min_j") > 0.0, "{r}");
+        assert!(number(r, "kb_margin_min").is_finite(), "{r}");
+        let last = recording.samples.last().unwrap();
+        assert!(last.tank_j.is_some_and(|t| t > 0.0), "{:?}", last.tank_j);
+        let recorded = last.injected_j.unwrap();
+        assert!(
+            (recorded - injected).abs() < 0.05 * budget,
+            "recorded {recorded} vs {injected}"
+        );
+    }
 }
 
 /// The same transport with the gripper's rotation free (`orientation_hold_nm_per_rad` 0,

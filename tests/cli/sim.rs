@@ -382,3 +382,53 @@ fn assert_every_mode_runs_inside_the_hand_data_limits(skill: &std::path::Path, s
         }
     }
 }
+
+/// `--randomised N` draws N transports (partner, start and goal, an obstacle or none) and
+/// runs each mode on them: the totals count the runs with a tank, none over its budget,
+/// and no safety stop; the same seed draws the same scenarios. Without the tank
+/// (`--no-energy-tank`) the learned runs report their injected energy and no tank.
+#[test]
+fn randomised_runs_stay_within_the_tanks_budget() {
+    let out = scratch_dir("cli-sim-randomised").unwrap();
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "sim",
+            "--headless",
+            "--randomised",
+            "3",
+            "--seed",
+            "7",
+            "--out",
+            out.to_str().unwrap(),
+            "--force",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        run_json(&args)
+    };
+    let with = run(&[]);
+    let totals = &with["totals"];
+    assert_eq!(totals["scenarios"], 3, "{totals}");
+    assert!(totals["tank_runs"].as_u64().unwrap() >= 3, "{totals}");
+    assert_eq!(totals["over_budget"], 0, "{totals}");
+    assert_eq!(totals["safety_stops"], 0, "{totals}");
+    let without = run(&["--no-energy-tank"]);
+    for (a, b) in with["scenarios"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(without["scenarios"].as_array().unwrap())
+    {
+        assert_eq!(
+            a["scenario"], b["scenario"],
+            "the same seed, the same draws"
+        );
+        for r in b["runs"].as_array().unwrap() {
+            assert!(r["tank_budget_j"].is_null(), "{r}");
+            if r["mode"] != "zero-gravity" {
+                assert!(r["energy_injected_j"].is_f64(), "{r}");
+            }
+        }
+    }
+    assert_eq!(without["totals"]["tank_runs"], 0);
+}

@@ -50,8 +50,8 @@ use nalgebra::Vector3;
 use impedance_lfd_core::recording::TaskScene;
 use impedance_lfd_core::robot::{
     ArmSim, CartesianGains, Chain, ClipStats, ControllerKind, ExternalWrench, Integrator,
-    LearnedParts, PANDA_ARMATURE_KG_M2, PANDA_READY, Payload, PenaltyContact, SafeController,
-    SafetyLimits, build_controller,
+    LearnedParts, PANDA_ARMATURE_KG_M2, PANDA_READY, PassivityMonitor, Payload, PenaltyContact,
+    SafeController, SafetyLimits, build_controller,
 };
 
 use super::frame;
@@ -91,6 +91,9 @@ pub struct RobotArm {
     placements: u64,
     /// The rest pose: where the arm starts and the seed of the start IK.
     pub ready_q: Vec<f64>,
+    /// Watches the running controller's variable stiffness (restarted with each
+    /// controller built).
+    passivity: PassivityMonitor,
 }
 
 impl RobotArm {
@@ -142,6 +145,7 @@ impl RobotArm {
             ready_q,
         )?;
         let n = chain.dof();
+        let passivity = PassivityMonitor::new(&chain);
         let mut sim = ArmSim::new(chain, ready_q, 1.0 / PHYSICS_HZ)?;
         // One dynamics evaluation per 1 ms step instead of RK4's four: the app's fastest
         // time scale (contact springs, ~100 rad/s with the armature) is well resolved, and
@@ -160,6 +164,7 @@ impl RobotArm {
             built_for: None,
             placements: 0,
             ready_q: ready_q.to_vec(),
+            passivity,
         })
     }
 
@@ -176,6 +181,11 @@ impl RobotArm {
     /// Times the arm was put somewhere (see [`ControllerPlanKey::arm_placements`]).
     pub fn placements(&self) -> u64 {
         self.placements
+    }
+
+    /// What the passivity monitor has seen of the running controller.
+    pub fn passivity(&self) -> &impedance_lfd_core::robot::PassivityReading {
+        self.passivity.reading()
     }
 
     /// The limited controller (name, clip statistics, last torques).
@@ -229,6 +239,7 @@ impl RobotArm {
             controller.switch(chain, built, &self.sim.state.q);
             controller.set_max_force(max_force_n)?;
             self.built_for = plan_key;
+            self.passivity.reset();
         }
         if control.kind == ControllerKind::Fixed
             && let Some(target) = target

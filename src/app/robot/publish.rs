@@ -5,7 +5,9 @@ use bevy::prelude::*;
 
 use super::RobotArm;
 use crate::app::frame;
-use crate::app::state::{EndEffectorState, HumanIntent, JointState, LimiterStatus};
+use crate::app::state::{
+    EndEffectorState, HumanIntent, JointState, LimiterStatus, PassivityStatus,
+};
 
 /// After the step: the end effector, the joints and the limiter as the other plugins
 /// (recording, readouts, the mouse spring) see them.
@@ -15,8 +17,10 @@ pub(super) fn publish_arm_state(
     mut end_effector: ResMut<EndEffectorState>,
     mut joints: ResMut<JointState>,
     mut limiter: ResMut<LimiterStatus>,
+    mut passivity: ResMut<PassivityStatus>,
 ) {
     let arm = &mut *arm;
+    passivity.0 = *arm.passivity();
     let tip = arm.sim.tip_pose();
     let last_body = arm.sim.chain.dof() - 1;
     let velocity = arm.sim.point_velocity(last_body, &tip.translation.vector);

@@ -8,14 +8,15 @@ use nalgebra::Vector3;
 use impedance_lfd_core::robot::{
     ConstantImpedance, ControllerKind, ExternalWrench, LearnedParts, StraightLineReference,
 };
+use impedance_lfd_core::skill::PolicyOptions;
 
 use super::{ArmError, ArmLink, RobotArm};
 use crate::app::frame;
-use crate::app::state::RapierWork;
 use crate::app::state::{
     ActiveSkill, ControlMode, ControllerPlanKey, HumanIntent, PlanPurpose, PlannedReference,
     RobotControl, SceneLayout,
 };
+use crate::app::state::{PHYSICS_HZ, RapierWork};
 
 /// The stand-ins' speed along the straight line to the goal, m/s.
 const STAND_IN_SPEED_M_PER_S: f64 = 0.1;
@@ -61,7 +62,7 @@ pub(super) fn apply_control_selection(
         if key != current || arm.built_for == Some(key) {
             return;
         }
-        match learned_parts(&skill, &planned) {
+        match learned_parts(&skill, &planned, &control) {
             Ok(parts) => Some((key, parts)),
             Err(e) => {
                 warn!("robot: cannot build {}: {e}", control.kind);
@@ -88,12 +89,19 @@ pub(super) fn apply_control_selection(
 fn learned_parts(
     skill: &ActiveSkill,
     planned: &PlannedReference,
+    control: &RobotControl,
 ) -> Result<LearnedParts, ArmError> {
     if let Some(error) = &planned.error {
         warn!("robot: the plan failed ({error}); the learned reference holds still");
     }
     match &skill.skill {
-        Some(skill) => Ok(skill.parts(&planned.points, planned.planned_from)?),
+        Some(skill) => {
+            let options = PolicyOptions {
+                energy_tank: control.energy_tank,
+                control_period_s: 1.0 / PHYSICS_HZ,
+            };
+            Ok(skill.parts(&planned.points, planned.planned_from, &options)?)
+        }
         None => Ok(LearnedParts {
             reference: Box::new(StraightLineReference::new(
                 planned
@@ -114,15 +122,25 @@ fn learned_parts(
 }
 
 /// The limited controller's torque for this step, from the state and the partner's force
-/// on the carried object (the wrist sensor's `f_e`).
+/// on the carried object (the wrist sensor's `f_e`); the passivity monitor reads the
+/// controller's command (not the brake's after a stop).
 pub(super) fn tick_controller(intent: Res<HumanIntent>, mut arm: ResMut<RobotArm>) {
     let arm = &mut *arm;
     let force = frame::vector_to_root(intent.partner_force);
-    if let Some(stop) = arm.sim.tick_controller(arm.controller.get(), &force) {
-        if arm.last_stop.is_none() {
-            warn!("robot: {stop}");
+    let controller = arm.controller.get();
+    match arm.sim.tick_controller(controller, &force) {
+        Some(stop) => {
+            if arm.last_stop.is_none() {
+                warn!("robot: {stop}");
+            }
+            arm.last_stop = Some(stop.to_string());
         }
-        arm.last_stop = Some(stop.to_string());
+        None => arm.passivity.observe(
+            &arm.sim.chain,
+            &arm.sim.state.q,
+            controller.raw_output(),
+            arm.sim.dt_s,
+        ),
     }
 }
 

@@ -16,6 +16,7 @@ use nalgebra::{DMatrix, Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
 
 use super::dynamics::{Workspace, orientation_error};
 use super::model::Chain;
+use super::passivity::TankReading;
 
 /// What a controller sees each tick.
 #[derive(Debug, Clone, Copy)]
@@ -46,6 +47,18 @@ pub struct ControlOutput {
     pub reference_m: Option<Vector3<f64>>,
     /// The stiffness `K_p` used this tick (N/m), if any.
     pub stiffness_n_per_m: Option<Matrix3<f64>>,
+    /// The damping `K_v` used this tick (N s/m), if any.
+    pub damping_n_s_per_m: Option<Matrix3<f64>>,
+    /// The constant part `k_min` of a variable stiffness, `K_p = k_min I + K_var` (N/m):
+    /// present only for a controller whose stiffness varies (the learned modes with a
+    /// bounded policy); the passivity monitor watches `K_var`.
+    pub stiffness_floor_n_per_m: Option<f64>,
+    /// The energy tank paying for `K_var`, if the policy has one.
+    pub tank: Option<TankReading>,
+    /// The tip position (m) and linear velocity (m/s) the command was computed from
+    /// (zero for controllers without a Cartesian task).
+    pub tip_m: Vector3<f64>,
+    pub tip_velocity_m_per_s: Vector3<f64>,
 }
 
 impl ControlOutput {
@@ -57,6 +70,11 @@ impl ControlOutput {
             force_n: Vector3::zeros(),
             reference_m: None,
             stiffness_n_per_m: None,
+            damping_n_s_per_m: None,
+            stiffness_floor_n_per_m: None,
+            tank: None,
+            tip_m: Vector3::zeros(),
+            tip_velocity_m_per_s: Vector3::zeros(),
         }
     }
 
@@ -66,6 +84,11 @@ impl ControlOutput {
         self.force_n = Vector3::zeros();
         self.reference_m = None;
         self.stiffness_n_per_m = None;
+        self.damping_n_s_per_m = None;
+        self.stiffness_floor_n_per_m = None;
+        self.tank = None;
+        self.tip_m = Vector3::zeros();
+        self.tip_velocity_m_per_s = Vector3::zeros();
     }
 }
 
@@ -197,6 +220,19 @@ pub trait ImpedancePolicy: Send {
         xd: &Vector3<f64>,
         f_e: &Vector3<f64>,
     ) -> Impedance;
+    /// Called when the controller restarts (a live switch, the arm placed elsewhere):
+    /// a policy with memory of past ticks forgets what would make it jump.
+    fn reset(&mut self) {}
+    /// `k_min` (N/m) of a policy whose stiffness varies above it, `K_p = k_min I + K_var`
+    /// with `K_var` positive semidefinite; `None` for a constant stiffness.
+    fn stiffness_floor_n_per_m(&self) -> Option<f64> {
+        None
+    }
+    /// The energy tank's state, for a policy wrapped in one
+    /// ([`super::passivity::EnergyTank`]).
+    fn tank(&self) -> Option<TankReading> {
+        None
+    }
 }
 
 /// The obstacle hook of `learned-avoid`: modulates the nominal reference.
@@ -666,6 +702,9 @@ impl Controller for FixedImpedance {
         out.force_n = force;
         out.reference_m = Some(self.target_position);
         out.stiffness_n_per_m = Some(Matrix3::identity() * k);
+        out.damping_n_s_per_m = Some(Matrix3::identity() * (2.0 * k.sqrt()));
+        out.tip_m = c.x;
+        out.tip_velocity_m_per_s = c.xd;
         Ok(())
     }
 }
@@ -725,6 +764,7 @@ impl Controller for LearnedImpedance {
         self.target_orientation = tip.rotation;
         self.q_nullspace.copy_from_slice(q);
         self.reference.reset(&tip.translation.vector);
+        self.policy.reset();
     }
     fn compute(
         &mut self,
@@ -757,6 +797,11 @@ impl Controller for LearnedImpedance {
         out.force_n = force;
         out.reference_m = Some(x_r);
         out.stiffness_n_per_m = Some(imp.stiffness_n_per_m);
+        out.damping_n_s_per_m = Some(imp.damping_n_s_per_m);
+        out.stiffness_floor_n_per_m = self.policy.stiffness_floor_n_per_m();
+        out.tank = self.policy.tank();
+        out.tip_m = c.x;
+        out.tip_velocity_m_per_s = c.xd;
         Ok(())
     }
 }
@@ -819,6 +864,15 @@ impl<P: ImpedancePolicy> ImpedancePolicy for BoundedPolicy<P> {
             damping_n_s_per_m: damping_from_stiffness(&stiffness, self.damping_factor),
         }
     }
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+    fn stiffness_floor_n_per_m(&self) -> Option<f64> {
+        Some(self.min_n_per_m)
+    }
+    fn tank(&self) -> Option<TankReading> {
+        self.inner.tank()
+    }
 }
 
 /// A policy whose stiffness is low-pass filtered each tick, as franka_ros's Cartesian
@@ -869,6 +923,16 @@ impl<P: ImpedancePolicy> ImpedancePolicy for SmoothedPolicy<P> {
             stiffness_n_per_m: stiffness,
             damping_n_s_per_m: damping_from_stiffness(&stiffness, self.damping_factor),
         }
+    }
+    // The filter keeps its state over a reset: the stiffness goes on from where it was.
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+    fn stiffness_floor_n_per_m(&self) -> Option<f64> {
+        self.inner.stiffness_floor_n_per_m()
+    }
+    fn tank(&self) -> Option<TankReading> {
+        self.inner.tank()
     }
 }
 

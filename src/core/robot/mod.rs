@@ -17,6 +17,7 @@ pub mod dynamics;
 pub mod ik;
 pub mod mesh;
 pub mod model;
+pub mod passivity;
 pub mod safety;
 pub mod sim;
 
@@ -36,6 +37,7 @@ pub use model::{
     Chain, ChainJoint, InertiaPolicy, JointKind, Payload, RigidInertia, RobotError, Shape,
     ShapeInstance, UrdfOptions,
 };
+pub use passivity::{EnergyTank, PassivityMonitor, PassivityReading, TankParams, TankReading};
 pub use safety::{
     ClipEvent, ClipKind, ClipStats, SafeController, SafetyError, SafetyLimits,
     force_limit_from_demonstrations, torque_limits_from_demonstrations,

@@ -19,7 +19,7 @@ use impedance_lfd_core::recording::{
     RecordingSample, RecordingWriter, load_recording, recover_partial, transport_scene,
 };
 use impedance_lfd_core::robot::Chain;
-use impedance_lfd_core::skill::{PlanRequest, Skill};
+use impedance_lfd_core::skill::{PlanRequest, PolicyOptions, Skill};
 use nalgebra::Vector3;
 
 /// The system allocator, counting the bytes in use and their peak.
@@ -193,6 +193,8 @@ fn sample(i: usize) -> RecordingSample {
         f_c: [0.25, -1.0, 0.0],
         x_r: [0.45, -0.29 + 0.01 * i as f64, 0.2],
         k: [120.0, 80.0, 40.0],
+        tank_j: Some(0.5),
+        injected_j: Some(0.01 * i as f64),
         q: vec![0.1; 7],
         qd: vec![0.0; 7],
         tau: vec![1.0; 7],
@@ -263,7 +265,9 @@ fn mutated_skill_files_give_skills_or_errors() {
         let plan = skill
             .plan_points_from(&skill.meta.scene, x, true)
             .map_err(|e| e.to_string())?;
-        let mut parts = skill.parts(&plan, x).map_err(|e| e.to_string())?;
+        let mut parts = skill
+            .parts(&plan, x, &PolicyOptions::default())
+            .map_err(|e| e.to_string())?;
         for v in [0.0, 1e3, -1e3, f64::NAN] {
             let k = parts
                 .policy
