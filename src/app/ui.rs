@@ -299,6 +299,13 @@ fn controller_section(ui: &mut egui::Ui, p: &mut PanelResources) {
             0.0
         };
     }
+    ui.checkbox(
+        &mut p.control.energy_tank,
+        "energy tank (learned modes with a skill)",
+    )
+    .on_hover_text(
+        "The stiffness above its floor is paid from a tank filled by the damping, so it injects no more energy than the tank's budget (README, Passivity); off: the paper's controller",
+    );
 
     match (&p.skill.skill, &p.skill.source) {
         (Some(s), Some(source)) => ui.label(format!(
