@@ -1463,10 +1463,11 @@ fn h_starts_a_virtual_partner_for_the_teacher_and_a_following_teacher_for_the_pa
 }
 
 /// A scripted person's detour keeps every sample out of every sphere it bends around, and
-/// never goes under one (world Y up: the arm is above what it carries), for segments and
-/// spheres drawn at random, the segment through, beside, above and below the centre.
+/// goes round at the side, never under or over one (world Y up: the arm is above what it
+/// carries, which hangs below the hand), for segments and spheres drawn at random, the
+/// segment through, beside, above and below the centre.
 #[test]
-fn a_detour_keeps_out_of_the_spheres_and_never_goes_under_one() {
+fn a_detour_keeps_out_of_the_spheres_and_goes_round_at_the_side() {
     use impedance_lfd::app::human::detour_path;
     use rand::{Rng, SeedableRng, rngs::StdRng};
     let mut rng = StdRng::seed_from_u64(7);
@@ -1486,15 +1487,18 @@ fn a_detour_keeps_out_of_the_spheres_and_never_goes_under_one() {
                 "{p} is {} m from the centre {centre}, radius {r}",
                 p.distance(centre)
             );
-            assert!(p.y >= 0.2 - 1e-5, "{p} went under (segment at y 0.2)");
+            assert!(
+                (p.y - 0.2).abs() < 1e-5,
+                "{p} went under or over (segment at y 0.2)"
+            );
         }
     }
 }
 
 /// The scripted partner's detour and the learned-avoid wrap go round an obstacle on the
-/// same side, for obstacles on the transport's way (centred, and 2 cm above and below
-/// it), 2 cm to either side of it and diagonally off it: both judge the side from the
-/// scene's way with the same rule. (Judged from the plan, a few millimetres off the way,
+/// same side, and at the side (never over or under), for obstacles on the transport's way
+/// (centred, and 2 cm above and below it), 2 cm to either side of it and diagonally off
+/// it: both judge the side from the scene's way with the same rule. (Judged from the plan, a few millimetres off the way,
 /// the wrap took the other side around an obstacle centred on the way, and the partner
 /// and the robot fought to a standstill.)
 #[test]
@@ -1554,5 +1558,12 @@ fn the_partner_and_the_wrap_pass_an_obstacle_on_the_same_side() {
             "obstacle at {centre:?}: the wrap passes at {plan_side:?}, the partner at \
              {partner_side:?} from its centre"
         );
+        // At the side, not over or under (the carried object hangs below the hand).
+        for (who, side) in [("wrap", plan_side), ("partner", partner_side)] {
+            assert!(
+                side.x.abs() > 0.5 * radius,
+                "obstacle at {centre:?}: the {who} passes at {side:?} from its centre"
+            );
+        }
     }
 }

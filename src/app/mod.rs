@@ -200,7 +200,7 @@ impl Default for WindowOptions {
 }
 
 /// What the window starts with, applied once after start-up.
-#[derive(Resource, Debug, Clone, Default)]
+#[derive(Resource, Debug, Clone)]
 struct InitialSetup {
     mode: Option<impedance_lfd_core::robot::ControllerKind>,
     virtual_human: bool,

@@ -81,10 +81,13 @@ struct RandomTotals {
     injected_share_max: f64,
     safety_stops: usize,
     /// Scenarios without an obstacle where zero-gravity's effort exceeds learned's, of
-    /// how many; with one, where zero-gravity > learned-avoid and learned-avoid <= learned.
+    /// how many; with one, where zero-gravity > learned-avoid <= learned, and each half of
+    /// that alone.
     ordered_without_obstacle: usize,
     without_obstacle: usize,
     ordered_with_obstacle: usize,
+    avoid_below_zero_gravity: usize,
+    avoid_at_most_learned: usize,
     with_obstacle: usize,
     /// Learned runs ending within 1 cm of the goal, of the learned runs.
     learned_at_goal: usize,
@@ -121,6 +124,8 @@ impl RandomTotals {
             (Some(z), Some(l), Some(a)) => {
                 self.with_obstacle += 1;
                 self.ordered_with_obstacle += usize::from(z > a && a <= l);
+                self.avoid_below_zero_gravity += usize::from(z > a);
+                self.avoid_at_most_learned += usize::from(a <= l);
             }
             (Some(z), Some(l), None) => {
                 self.without_obstacle += 1;
@@ -193,7 +198,7 @@ pub fn run(
     table.print();
     let t = &totals;
     println!(
-        "{} scenarios (seed {seed}), {} runs: {} with a tank, {} over budget (largest share {:.3}); {} safety stops; ordering zero-gravity > learned {}/{} without an obstacle, zero-gravity > learned-avoid <= learned {}/{} with one; learned runs at the goal (< 1 cm) {}/{}",
+        "{} scenarios (seed {seed}), {} runs: {} with a tank, {} over budget (largest share {:.3}); {} safety stops; ordering zero-gravity > learned {}/{} without an obstacle, zero-gravity > learned-avoid <= learned {}/{} with one (zero-gravity > learned-avoid {}, learned-avoid <= learned {}); learned runs at the goal (< 1 cm) {}/{}",
         t.scenarios,
         t.runs,
         t.tank_runs,
@@ -204,6 +209,8 @@ pub fn run(
         t.without_obstacle,
         t.ordered_with_obstacle,
         t.with_obstacle,
+        t.avoid_below_zero_gravity,
+        t.avoid_at_most_learned,
         t.learned_at_goal,
         t.learned_runs,
     );

@@ -766,6 +766,8 @@ fn column_limit(name: &str) -> f64 {
         "xd" => 1e3,
         "xdd" => 1e6,
         "f_e" | "f_teacher" | "f_c" => 1e6,
+        // Energies, J: a run without a tank may inject without bound.
+        _ if OPTIONAL_COLUMNS.contains(&name) => 1e12,
         _ if name.starts_with('k') => 1e9,
         _ if name.starts_with("qd") => 1e4,
         _ if name.starts_with("tau") => 1e6,

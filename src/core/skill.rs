@@ -138,9 +138,10 @@ fn closest_time(plan: &ModulatedMotion, p: &Vector3<f64>) -> f64 {
 /// plane spanned by the nominal direction `m` at its deepest point and the side `n` on
 /// which the scene's `way` (the arm's start, the via points, the goal: the straight way
 /// the person is asked to go) passes the centre, across `m`, the points
-/// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`]; `n` never points down (a
-/// way below the centre is passed at the side, horizontally), and a way through the
-/// centre (within [`CENTRED_ON_WAY_M`]) is passed on the horizontal side `m x z`. The
+/// `c + radius (n cos a + m sin a)` for a in [`WRAP_ANGLES_DEG`]; `n` is horizontal (a way
+/// below or above the centre is passed at the side), and a way through the centre, or
+/// straight above or below it (within [`CENTRED_ON_WAY_M`]), is passed on the horizontal
+/// side `m x z`. The
 /// outer two are where the wrap meets the nominal path's direction at 60 degrees, the
 /// middle one is the point of least deflection. Each comes with the nominal time at which
 /// it is passed, so the wrap keeps the plan's timing. Empty if the plan stays outside.
@@ -177,14 +178,17 @@ fn wrap_points(
         .unwrap_or_else(|| (centre - plan_point(nominal, 0)).normalize());
     let off_way = crate::phase_reference::closest_point_on_polyline(centre, way) - centre;
     let mut deviation = off_way - m * off_way.dot(&m);
-    // Never under an obstacle: the arm is above its tip, so a wrap below the sphere takes
-    // the hand and wrist through it (the shipped Panda's jammed there with its hand held
-    // upright). A plan passing below the centre goes round it at the side instead.
-    if deviation.z < 0.0 {
+    // Round at the side, never under or over: the arm is above its tip, so a wrap below
+    // the sphere takes the hand and wrist through it (the shipped Panda's jammed there
+    // with its hand held upright), and the carried object hangs 5 cm below the tip, so a
+    // wrap over the top at the safety radius drags it through the sphere (way 0.4-1.8 cm
+    // above the centre in the randomised runs: 4-59 N s of contact, 184-952 limiter clips,
+    // up to 7.3 x zero-gravity's effort).
+    if deviation.z != 0.0 {
         deviation.z = 0.0;
         // Across the motion again: with the tangent slightly tilted, the clipped
-        // deviation of a way below the centre keeps a residue along the motion, which
-        // normalised would put the wrap's points on the plan itself.
+        // deviation keeps a residue along the motion, which normalised would put the
+        // wrap's points on the plan itself.
         deviation -= m * deviation.dot(&m);
     }
     let n = deviation
@@ -643,9 +647,9 @@ pub struct SkillReport {
     pub mean_push_n: f64,
     /// Along the recordings, with the learned stiffness and the gate's references
     /// (`tank_from_demonstrations`): the most energy the damping dissipated in one
-    /// recording (the tank's capacity) and the most the variable stiffness injected over
+    /// recording and the most the variable stiffness injected over
     /// any stretch of one, J (what a tank must hold to never cut the demonstrated
-    /// stiffness).
+    /// stiffness); the tank's capacity is the larger (`tank_capacity_j`).
     pub demo_dissipated_max_j: f64,
     pub demo_injected_rise_max_j: f64,
 }
@@ -1066,7 +1070,7 @@ const MIN_TANK_CAPACITY_J: f64 = 1e-3;
 /// The energies that set the tank's capacity, from the recordings (Ferraguti et al. 2013
 /// leave the bound to the designer). Along each trimmed recording, with the trained
 /// stiffness `K` (the real-time evaluator), its damping `zeta sqrtm(K)` and the gate's
-/// references `x_r`: the damping dissipates `x~'^T K_v x~'` and the variable part
+/// references `x_r`: the damping removes `max(0, x~'^T K_v xd)` and the variable part
 /// `K - k_min I` injects `((K - k_min I)(x_r - x))^T x~'`, `x~' = xd - xd_r` (the tank's own
 /// accounting, [`crate::robot::passivity`]). Returned: the largest dissipation of one
 /// recording and the largest rise of the running injection over any stretch of one
@@ -1093,7 +1097,7 @@ fn tank_from_demonstrations(
             let error_velocity = xd - (x_r - v(&d.x_r[k - 1])) / dt;
             let (_, k_p) = realtime.control_force(&x, &xd, &v(&d.f_e[k]), &x_r);
             let k_v = crate::robot::damping_from_stiffness(&k_p, stiffness.zeta);
-            dissipated += error_velocity.dot(&(k_v * error_velocity)) * dt;
+            dissipated += error_velocity.dot(&(k_v * xd)).max(0.0) * dt;
             injected += ((k_p - k_min) * (x_r - x)).dot(&error_velocity) * dt;
             injected_low = injected_low.min(injected);
             injected_rise_max_j = injected_rise_max_j.max(injected - injected_low);
@@ -1883,6 +1887,20 @@ mod tests {
             assert!(
                 w[2] >= raised_centre.z - 0.2 * obstacle.safety_radius_m,
                 "wrap point {w:?} under the centre {raised_centre}"
+            );
+        }
+        // 2 cm below the path: round at the side again, never over (the carried object
+        // hangs below the tip).
+        let mut lowered = scene.clone();
+        lowered.obstacles[0].center_m[2] -= 0.02;
+        let lowered_centre = Vector3::from(lowered.obstacles[0].center_m);
+        let around = skill
+            .plan(&PlanRequest::from_scene(&lowered, start, true))
+            .unwrap();
+        for w in &around.obstacles[0].wrap_points {
+            assert!(
+                w[2] <= lowered_centre.z + 0.2 * obstacle.safety_radius_m,
+                "wrap point {w:?} over the centre {lowered_centre}"
             );
         }
         for plan in [&nominal, &avoid] {

@@ -44,7 +44,7 @@ fn number(run: &serde_json::Value, field: &str) -> f64 {
 
 /// Behaviour 1: a partner who never pushes (released from the start). The learned
 /// reference is the arm's own place on its plan, so the arm does not move and the
-/// controller commands no force, in both learned modes; the recording (format 2) holds
+/// controller commands no force, in both learned modes; the recording (format 2 columns) holds
 /// the zero control force and a reference at the arm.
 #[test]
 fn without_a_push_the_learned_robot_waits() {

@@ -317,8 +317,8 @@ pub const FOLLOW_DT_S: f64 = 0.01;
 /// The straight segments through `corners` (world, m), resampled every 5 mm and bent
 /// around each sphere `(centre, radius)` they come closer to than its radius: a
 /// raised-cosine sideways bump of half-width 2.5 r, in the direction from the centre to
-/// the segment's closest point (horizontal if the segment goes through or below the
-/// centre), of
+/// the segment's closest point, made horizontal (a person goes round at the side, never
+/// under or over), of
 /// height 1.1 times the push that reaches the sphere, which keeps every sample out of it.
 pub fn detour_path(corners: &[Vec3], spheres: &[(Vec3, f32)]) -> Vec<Vec3> {
     let mut out: Vec<Vec3> = Vec::new();
@@ -336,13 +336,15 @@ pub fn detour_path(corners: &[Vec3], spheres: &[(Vec3, f32)]) -> Vec<Vec3> {
             if d0 >= r {
                 continue;
             }
-            // Never under an obstacle (world Y up): the arm is above the object it
-            // carries, so a person taking it below the sphere would drive the arm
-            // through it; they go round at the side.
+            // Round at the side (world Y up), never under or over: the arm is above the
+            // object it carries, so a person taking it below the sphere would drive the
+            // arm through it, and over the top the object hanging below the hand would
+            // go through it.
             // The wrap of `learned-avoid` judges the side by the same rule and threshold.
-            let not_down = Vec3::new(offset.x, offset.y.max(0.0), offset.z);
-            let side = if not_down.length() > impedance_lfd_core::skill::CENTRED_ON_WAY_M as f32 {
-                not_down.try_normalize()
+            let sideways = Vec3::new(offset.x, 0.0, offset.z);
+            let sideways = sideways - m * sideways.dot(m);
+            let side = if sideways.length() > impedance_lfd_core::skill::CENTRED_ON_WAY_M as f32 {
+                sideways.try_normalize()
             } else {
                 None
             }

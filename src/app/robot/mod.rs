@@ -207,6 +207,7 @@ impl RobotArm {
         let chain = &self.sim.chain;
         // The reset also releases a latched safe stop.
         self.controller.get().reset(chain, q);
+        self.passivity.reset();
         self.last_stop = None;
         self.placements += 1;
         Ok(())

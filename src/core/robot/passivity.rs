@@ -4,29 +4,33 @@
 //!
 //! **The split.** A variable stiffness is `K_p = k_min I + K_var`, `K_var` positive
 //! semidefinite (`k_min` the policy's lower bound, [`super::ImpedancePolicy::stiffness_floor_n_per_m`]).
-//! In the error coordinates `x~ = x - x_r` the constant part `k_min` and the damping are a
-//! passive spring and damper; the variable part is a force `w = K_var (x_r - x)` whose power
-//! into the arm is `P_var = w^T x~'`, `x~' = xd - xd_r` (docs/method.md#passivity-and-the-energy-tank).
+//! In the error coordinates `x~ = x - x_r` the constant part `k_min` is a passive spring;
+//! the damping force `-K_v xd` (on the arm's velocity, not the error's) removes
+//! `x~'^T K_v xd` from them, `x~' = xd - xd_r`; the variable part is a force
+//! `w = K_var (x_r - x)` whose power into the arm is `P_var = w^T x~'`
+//! (docs/method.md#passivity-and-the-energy-tank).
 //! A stiffness that rises while the spring is stretched makes `int P_var dt` grow: energy
 //! the person feels as the robot pushing back harder than it was pushed.
 //!
 //! **The tank** (Ferraguti, Secchi and Fantuzzi, "A tank-based approach to impedance control
 //! with variable stiffness", ICRA 2013), as a decorator of any [`ImpedancePolicy`], the way
 //! the limiter wraps any controller ([`EnergyTank`]): the tank holds energy `T`; it fills with
-//! the power the damping dissipates, `x~'^T K_v x~'`, up to its capacity (their `sigma`
-//! switch); it pays `P_var`; and it scales `K_var` by `gamma`, which falls smoothly from 1 to
-//! 0 as `T` nears its floor (their `gamma` is a switch; here a smoothstep over a band, so the
-//! stiffness never jumps), never letting `T` go below the floor in one tick. So, tick by
+//! the power the damping removes, `max(0, x~'^T K_v xd)`, up to its capacity (their `sigma`
+//! switch); it pays `P_var`; and it scales `K_var` by `gamma`, which falls from 1 to 0 as `T`
+//! nears its floor (their `gamma` is a switch; here a smoothstep over a band, rising no
+//! faster than [`TANK_SCALE_RISE_PER_S`], so the stiffness moves smoothly unless one tick's
+//! cost exceeds the reserve), never letting `T` go below the floor in one tick. So, tick by
 //! tick and exactly in the controller's own accounting, the variable part has injected no
 //! more than the tank's initial energy plus what it was filled with: `tank_budget_j`.
 //!
-//! **The monitor** ([`PassivityMonitor`]) watches any controller's output: the variable
+//! **The monitor** ([`PassivityMonitor`]) watches any controller's output (a constant
+//! stiffness has no variable part, and it reports none): the variable
 //! part's energy `energy_injected_j = int P_var dt`, the tank's lowest level, and the
 //! sufficient condition of Kronander and Billard ("Stability considerations for variable
 //! impedance control", IEEE T-RO 2016): for `M x'' + D x' + K x = 0` the origin is stable if
 //! some `alpha > 0` has `D - alpha M > 0` and `K' + alpha D' - 2 alpha K < 0`. With `M` the
 //! task-space inertia `Lambda = (J_v M(q)^-1 J_v^T)^-1`, the margin at an instant is
-//! `max over alpha in (0, alpha_D] of 2 alpha - lambda_max(K^-1 (K' + alpha D'))` (1/s), with
+//! `sup over alpha in (0, alpha_D) of 2 alpha - lambda_max(K^-1 (K' + alpha D'))` (1/s), with
 //! `alpha_D = lambda_min(Lambda^-1 D)`; in 1-D with a constant damping it is
 //! `2 d/m - k'/k`, the issue's `k'/k < 2 alpha < 2 d/m`. It is an instantaneous reading (the
 //! theorem asks for one `alpha` for all time, and `Lambda` changes with the pose); a
@@ -79,7 +83,7 @@ impl TankParams {
     }
 
     /// Why these settings are not a tank, if they are not: every value finite,
-    /// `0 <= floor < initial <= capacity`, a positive band.
+    /// `0 <= floor < initial <= capacity`, a positive band that ends within the capacity.
     pub fn check(&self) -> Result<(), String> {
         let values = [
             ("capacity_j", self.capacity_j),
@@ -99,10 +103,11 @@ impl TankParams {
                 self.floor_j, self.initial_j, self.capacity_j
             ));
         }
-        if self.cut_band_j <= 0.0 {
+        if self.cut_band_j <= 0.0 || self.floor_j + self.cut_band_j > self.capacity_j {
             return Err(format!(
-                "energy tank: cut_band_j ({}) must be positive",
-                self.cut_band_j
+                "energy tank: cut_band_j ({}) must be positive and end within the capacity \
+                 (floor_j + cut_band_j <= capacity_j {})",
+                self.cut_band_j, self.capacity_j
             ));
         }
         Ok(())
@@ -211,11 +216,11 @@ impl<P: ImpedancePolicy> ImpedancePolicy for EnergyTank<P> {
         // A non-finite input (the limiter stops the arm on one) must not poison the level.
         let finite_or_zero = |p: f64| if p.is_finite() { p } else { 0.0 };
         let power_w = finite_or_zero((k_var * (x_r - x)).dot(&error_velocity));
-        let dissipated_w = finite_or_zero(
-            error_velocity
-                .dot(&(asked.damping_n_s_per_m * error_velocity))
-                .max(0.0),
-        );
+        // The damping acts on `xd`, not on `x~'`: what it removes from the error
+        // coordinates is `x~'^T K_v xd` (nothing while the arm stands and the reference
+        // moves on); only a removal fills the tank.
+        let dissipated_w =
+            finite_or_zero(error_velocity.dot(&(asked.damping_n_s_per_m * xd)).max(0.0));
         let r = &mut self.reading;
         // Fill first (up to the capacity), then pay.
         let stored = (dissipated_w * self.dt_s).min((self.params.capacity_j - r.level_j).max(0.0));
