@@ -9,6 +9,8 @@
 //! - [`contact`]: compliant contact forces from contact geometry, as external wrenches.
 //! - [`control`]: the controllers (`zero-gravity`, `fixed`, `learned`, `learned-avoid`)
 //!   and the narrow interfaces to the learning parts.
+//! - [`passivity`]: the energy tank that pays for a variable stiffness, and the monitor of
+//!   its injected energy and Kronander-Billard margin.
 //! - [`safety`]: the limiter every controller is wrapped in.
 
 pub mod contact;
