@@ -561,3 +561,60 @@ fn load_recording_sidecar_template() -> impedance_lfd_core::recording::Recording
         &transport_scene(),
     )
 }
+
+/// The skill's energy tank from `skill.json`: a bad one is refused naming the file and the
+/// field (a band past the capacity, a floor at the initial level, a capacity that is not
+/// a number), a skill without one loads with the fallback tank, and the parts run the
+/// tank, or not, as asked.
+#[test]
+fn a_bad_energy_tank_is_refused_by_field_and_a_missing_one_falls_back() {
+    let dir = scratch_dir("robust-tank").unwrap();
+    copy_tree(&shipped_skill(), &dir).unwrap();
+    let valid: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("skill.json")).unwrap()).unwrap();
+    // The load's error as text, `None` if it loaded.
+    let with_tank = |tank: serde_json::Value| {
+        let mut meta = valid.clone();
+        meta["energy_tank"] = tank;
+        std::fs::write(dir.join("skill.json"), meta.to_string()).unwrap();
+        Skill::load(&dir).err().map(|e| e.to_string())
+    };
+    let tank = valid["energy_tank"].clone();
+    for (field, value) in [
+        ("cut_band_j", serde_json::json!(10.0)),
+        ("floor_j", tank["initial_j"].clone()),
+        ("capacity_j", serde_json::json!("full")),
+    ] {
+        let mut bad = tank.clone();
+        bad[field] = value;
+        let err = with_tank(bad).expect("refused");
+        assert!(err.contains("skill.json"), "{field}: {err}");
+        // A value of the wrong type is serde's (file, line and column); a bad number the
+        // tank's check (the field).
+        assert!(
+            err.contains("energy_tank") || err.contains("line 1, column"),
+            "{field}: {err}"
+        );
+    }
+    let mut meta = valid.clone();
+    meta.as_object_mut().unwrap().remove("energy_tank");
+    std::fs::write(dir.join("skill.json"), meta.to_string()).unwrap();
+    let skill = Skill::load(&dir).unwrap();
+    assert!(skill.meta.energy_tank.is_none());
+    let fallback = skill.tank();
+    assert!(
+        fallback.check().is_ok() && fallback.capacity_j > 0.0,
+        "{fallback:?}"
+    );
+    let x = Vector3::from(skill.meta.scene.start_m);
+    let plan = skill.plan_points_from(&skill.meta.scene, x, false).unwrap();
+    for energy_tank in [true, false] {
+        let options = PolicyOptions {
+            energy_tank,
+            ..PolicyOptions::default()
+        };
+        let parts = skill.parts(&plan, x, &options).unwrap();
+        assert_eq!(parts.policy.tank().is_some(), energy_tank);
+        assert!(parts.policy.stiffness_floor_n_per_m().is_some());
+    }
+}
