@@ -602,14 +602,12 @@ impl CartesianState {
 #[derive(Debug, Clone)]
 pub struct ZeroGravity {
     ws: Workspace,
-    zeros: Vec<f64>,
 }
 
 impl ZeroGravity {
     pub fn new(chain: &Chain) -> Self {
         Self {
             ws: chain.workspace(),
-            zeros: vec![0.0; chain.dof()],
         }
     }
 }
@@ -626,14 +624,7 @@ impl Controller for ZeroGravity {
         out: &mut ControlOutput,
     ) -> Result<(), ControlError> {
         out.clear();
-        chain.rnea(
-            input.q,
-            &self.zeros,
-            &self.zeros,
-            true,
-            &mut self.ws,
-            &mut out.tau_rest,
-        );
+        chain.gravity_torques(input.q, &mut self.ws, &mut out.tau_rest);
         Ok(())
     }
 }

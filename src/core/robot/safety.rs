@@ -139,7 +139,6 @@ pub struct SafeController {
     events: Vec<ClipEvent>,
     stop: Option<SafetyError>,
     ws: Workspace,
-    zeros: Vec<f64>,
     /// Joint damping of the safe-stop brake (N m s/rad), on top of gravity compensation.
     pub brake_damping: f64,
 }
@@ -190,7 +189,6 @@ impl SafeController {
             events: Vec::with_capacity(2 * n + 1),
             stop: None,
             ws: chain.workspace(),
-            zeros: vec![0.0; n],
             brake_damping: 5.0,
         };
         me.reset(chain, q);
@@ -204,16 +202,15 @@ impl SafeController {
         self.stop = None;
         self.primed = false;
         if q.iter().all(|v| v.is_finite()) {
-            chain.rnea(
-                q,
-                &self.zeros,
-                &self.zeros,
-                true,
-                &mut self.ws,
-                &mut self.prev,
-            );
-            self.primed = true;
+            self.prime_from_gravity(chain, q);
         }
+    }
+
+    /// The torque-rate limit's last command set to the gravity torques at `q`: the arm was
+    /// holding itself.
+    fn prime_from_gravity(&mut self, chain: &Chain, q: &[f64]) {
+        chain.gravity_torques(q, &mut self.ws, &mut self.prev);
+        self.primed = true;
     }
 
     /// Switches to another controller live; the rate limit continues from the last
@@ -325,15 +322,7 @@ impl SafeController {
         }
         let scale = self.force_scale(t);
         if !self.primed {
-            chain.rnea(
-                input.q,
-                &self.zeros,
-                &self.zeros,
-                true,
-                &mut self.ws,
-                &mut self.prev,
-            );
-            self.primed = true;
+            self.prime_from_gravity(chain, input.q);
         }
         self.limit_joint_torques(scale, self.limits.torque_rate_nm_per_s * input.dt_s, t);
         Ok(&self.tau)
@@ -428,14 +417,7 @@ impl SafeController {
         let q_ok = input.q.iter().all(|v| v.is_finite());
         let qd_ok = input.qd.iter().all(|v| v.is_finite());
         if q_ok {
-            chain.rnea(
-                input.q,
-                &self.zeros,
-                &self.zeros,
-                true,
-                &mut self.ws,
-                &mut self.tau,
-            );
+            chain.gravity_torques(input.q, &mut self.ws, &mut self.tau);
         } else {
             self.tau.fill(0.0);
         }
