@@ -208,10 +208,7 @@ impl Recorder {
             x_r: base_from_world(end_effector.reference.unwrap_or(end_effector.position)),
             k: stiffness_eigenvalues(&end_effector.stiffness),
             tank_j: passivity.0.tank.map(|t| t.level_j),
-            injected_j: passivity
-                .0
-                .variable
-                .then_some(passivity.0.energy_injected_j),
+            injected_j: passivity.0.injected_j(),
             q: joints.q.clone(),
             qd: joints.qd.clone(),
             tau: joints.tau.clone(),

@@ -107,10 +107,7 @@ fn collect_traces(
         stiffness_n_per_m: principal_stiffnesses(&end_effector.stiffness),
         effort_ns: effort.effort_ns,
         tank_j: passivity.0.tank.map(|t| t.level_j),
-        injected_j: passivity
-            .0
-            .variable
-            .then_some(passivity.0.energy_injected_j),
+        injected_j: passivity.0.injected_j(),
     });
     while traces
         .samples

@@ -597,7 +597,7 @@ pub fn run_scripted_on(run: ScriptedRun<'_>, arm: Option<&Chain>) -> anyhow::Res
         } else {
             "-".into()
         },
-        energy_injected_j: variable.map(|p| p.energy_injected_j),
+        energy_injected_j: passivity.injected_j(),
         tank_budget_j: passivity.tank.map(|t| t.budget_j),
         tank_energy_min_j: passivity.tank_energy_min_j,
         kb_margin_min: variable.and_then(|p| p.kb_margin_min_per_s),

@@ -66,7 +66,7 @@ use crate::robot::control::{
     SmoothedPolicy,
 };
 use crate::robot::force_limit_from_demonstrations;
-use crate::robot::passivity::{EnergyTank, TankParams};
+use crate::robot::passivity::{EnergyTank, TankParams, damping_removal_w, variable_power_w};
 
 /// Version of `skill.json` (2: the person-gated reference, [`SkillMeta::full_push_n`];
 /// 3: its lead a distance along the path, [`SkillMeta::lead_m`]).
@@ -1097,8 +1097,8 @@ fn tank_from_demonstrations(
             let error_velocity = xd - (x_r - v(&d.x_r[k - 1])) / dt;
             let (_, k_p) = realtime.control_force(&x, &xd, &v(&d.f_e[k]), &x_r);
             let k_v = crate::robot::damping_from_stiffness(&k_p, stiffness.zeta);
-            dissipated += error_velocity.dot(&(k_v * xd)).max(0.0) * dt;
-            injected += ((k_p - k_min) * (x_r - x)).dot(&error_velocity) * dt;
+            dissipated += damping_removal_w(&k_v, &error_velocity, &xd) * dt;
+            injected += variable_power_w(&(k_p - k_min), &x_r, &x, &error_velocity) * dt;
             injected_low = injected_low.min(injected);
             injected_rise_max_j = injected_rise_max_j.max(injected - injected_low);
         }

@@ -128,6 +128,45 @@ pub struct TankReading {
     pub scale: f64,
 }
 
+/// The power the variable part `K_var` puts into the arm in the error coordinates (module
+/// docs), W: `P_var = (K_var (x_r - x))^T x~'`, `x~' = xd - xd_r` the error velocity.
+pub fn variable_power_w(
+    k_var: &Matrix3<f64>,
+    x_r: &Vector3<f64>,
+    x: &Vector3<f64>,
+    error_velocity: &Vector3<f64>,
+) -> f64 {
+    (k_var * (x_r - x)).dot(error_velocity)
+}
+
+/// The power the damping force `-K_v xd` removes from the error coordinates, W:
+/// `max(0, x~'^T K_v xd)` (it acts on `xd`, not on `x~'`: nothing while the arm stands and
+/// the reference moves on).
+pub fn damping_removal_w(
+    damping: &Matrix3<f64>,
+    error_velocity: &Vector3<f64>,
+    xd: &Vector3<f64>,
+) -> f64 {
+    error_velocity.dot(&(damping * xd)).max(0.0)
+}
+
+/// The reference's velocity from its successive positions, one control period apart
+/// (zero at the first tick and after a reset).
+#[derive(Debug, Clone, Copy, Default)]
+struct ReferenceVelocity {
+    last: Option<Vector3<f64>>,
+}
+
+impl ReferenceVelocity {
+    fn next(&mut self, x_r: &Vector3<f64>, dt_s: f64) -> Vector3<f64> {
+        let velocity = self
+            .last
+            .map_or_else(Vector3::zeros, |last| (x_r - last) / dt_s);
+        self.last = Some(*x_r);
+        velocity
+    }
+}
+
 /// An [`ImpedancePolicy`] whose stiffness above `k_min` is paid from an energy tank (module
 /// docs). The damping is the inner policy's. Allocation-free.
 pub struct EnergyTank<P> {
@@ -135,7 +174,7 @@ pub struct EnergyTank<P> {
     params: TankParams,
     floor_n_per_m: f64,
     dt_s: f64,
-    last_reference: Option<Vector3<f64>>,
+    reference_velocity: ReferenceVelocity,
     reading: TankReading,
 }
 
@@ -160,7 +199,7 @@ impl<P: ImpedancePolicy> EnergyTank<P> {
             params,
             floor_n_per_m,
             dt_s,
-            last_reference: None,
+            reference_velocity: ReferenceVelocity::default(),
             reading: TankReading {
                 level_j: params.initial_j,
                 budget_j: params.initial_j,
@@ -168,11 +207,6 @@ impl<P: ImpedancePolicy> EnergyTank<P> {
                 scale: 1.0,
             },
         })
-    }
-
-    /// The tank's settings.
-    pub fn params(&self) -> &TankParams {
-        &self.params
     }
 
     /// `gamma` for the level `level_j` when the variable part asks for `power_w`: the
@@ -206,21 +240,18 @@ impl<P: ImpedancePolicy> ImpedancePolicy for EnergyTank<P> {
         f_e: &Vector3<f64>,
     ) -> Impedance {
         let asked = self.inner.impedance(x_r, x, xd, f_e);
-        let reference_velocity = self
-            .last_reference
-            .map_or_else(Vector3::zeros, |last| (x_r - last) / self.dt_s);
-        self.last_reference = Some(*x_r);
-        let error_velocity = xd - reference_velocity;
+        let error_velocity = xd - self.reference_velocity.next(x_r, self.dt_s);
         let k_min = Matrix3::identity() * self.floor_n_per_m;
         let k_var = asked.stiffness_n_per_m - k_min;
         // A non-finite input (the limiter stops the arm on one) must not poison the level.
         let finite_or_zero = |p: f64| if p.is_finite() { p } else { 0.0 };
-        let power_w = finite_or_zero((k_var * (x_r - x)).dot(&error_velocity));
-        // The damping acts on `xd`, not on `x~'`: what it removes from the error
-        // coordinates is `x~'^T K_v xd` (nothing while the arm stands and the reference
-        // moves on); only a removal fills the tank.
-        let dissipated_w =
-            finite_or_zero(error_velocity.dot(&(asked.damping_n_s_per_m * xd)).max(0.0));
+        let power_w = finite_or_zero(variable_power_w(&k_var, x_r, x, &error_velocity));
+        // Only what the damping removes fills the tank.
+        let dissipated_w = finite_or_zero(damping_removal_w(
+            &asked.damping_n_s_per_m,
+            &error_velocity,
+            xd,
+        ));
         let r = &mut self.reading;
         // Fill first (up to the capacity), then pay.
         let stored = (dissipated_w * self.dt_s).min((self.params.capacity_j - r.level_j).max(0.0));
@@ -239,7 +270,7 @@ impl<P: ImpedancePolicy> ImpedancePolicy for EnergyTank<P> {
         }
     }
     fn reset(&mut self) {
-        self.last_reference = None;
+        self.reference_velocity = ReferenceVelocity::default();
         self.inner.reset();
     }
     fn stiffness_floor_n_per_m(&self) -> Option<f64> {
@@ -276,6 +307,13 @@ pub struct PassivityReading {
     pub kb_violation_s: f64,
 }
 
+impl PassivityReading {
+    /// The injected energy, J, if the controller has a variable part.
+    pub fn injected_j(&self) -> Option<f64> {
+        self.variable.then_some(self.energy_injected_j)
+    }
+}
+
 /// The last Kronander-Billard sample's stiffness and damping.
 #[derive(Debug, Clone, Copy)]
 struct GainSample {
@@ -292,7 +330,7 @@ pub struct PassivityMonitor {
     jac: DMatrix<f64>,
     mass: DMatrix<f64>,
     column: Vec<f64>,
-    last_reference: Option<Vector3<f64>>,
+    reference_velocity: ReferenceVelocity,
     last_gains: Option<GainSample>,
     reading: PassivityReading,
 }
@@ -305,7 +343,7 @@ impl PassivityMonitor {
             jac: DMatrix::zeros(6, n),
             mass: DMatrix::zeros(n, n),
             column: vec![0.0; n],
-            last_reference: None,
+            reference_velocity: ReferenceVelocity::default(),
             last_gains: None,
             reading: PassivityReading::default(),
         }
@@ -313,7 +351,7 @@ impl PassivityMonitor {
 
     /// Forgets everything: a new controller, a new run.
     pub fn reset(&mut self) {
-        self.last_reference = None;
+        self.reference_velocity = ReferenceVelocity::default();
         self.last_gains = None;
         self.reading = PassivityReading::default();
     }
@@ -330,18 +368,14 @@ impl PassivityMonitor {
             out.damping_n_s_per_m,
             out.reference_m,
         ) else {
-            self.last_reference = None;
+            self.reference_velocity = ReferenceVelocity::default();
             return;
         };
+        let error_velocity = out.tip_velocity_m_per_s - self.reference_velocity.next(&x_r, dt_s);
+        let k_var = stiffness - Matrix3::identity() * floor;
+        let power_w = variable_power_w(&k_var, &x_r, &out.tip_m, &error_velocity);
         let r = &mut self.reading;
         r.variable = true;
-        let reference_velocity = self
-            .last_reference
-            .map_or_else(Vector3::zeros, |last| (x_r - last) / dt_s);
-        self.last_reference = Some(x_r);
-        let error_velocity = out.tip_velocity_m_per_s - reference_velocity;
-        let k_var = stiffness - Matrix3::identity() * floor;
-        let power_w = (k_var * (x_r - out.tip_m)).dot(&error_velocity);
         r.energy_injected_j += power_w * dt_s;
         r.energy_injected_peak_j = r.energy_injected_peak_j.max(r.energy_injected_j);
         if let Some(tank) = out.tank {
