@@ -91,8 +91,9 @@ fn aligned(
     Ok(na)
 }
 
+/// The Euclidean distance of two points of any dimension (also the modulation's).
 #[inline]
-fn dist(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn dist(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
         .map(|(x, y)| (x - y) * (x - y))

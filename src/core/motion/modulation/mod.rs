@@ -86,6 +86,7 @@ pub use via_points::{ViaOptions, ViaOutcome, ViaSwitch};
 use latent_path::{LatentPath, Target, TargetSource};
 
 use super::LatentMotion;
+use crate::metrics::dist;
 
 /// The largest dimension a [`GoalShift`] supports (it uses stack buffers).
 pub const MAX_DIM: usize = 8;
@@ -172,20 +173,13 @@ fn positive(field: &'static str, value: f64) -> Result<(), ModulationError> {
 }
 
 // ---------------------------------------------------------------------------------------
-// Small vector helpers on slices.
+// Small vector helpers on slices (the distance is `crate::metrics::dist`, imported above).
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 fn norm(a: &[f64]) -> f64 {
     dot(a, a).sqrt()
-}
-fn dist(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f64>()
-        .sqrt()
 }
 fn latent(model: &dyn LatentMotion, x: &[f64]) -> Vec<f64> {
     let mut y = vec![0.0; model.dim()];
