@@ -10,7 +10,6 @@ use serde::Serialize;
 
 use impedance_lfd_core::lasa::{self, LASA_SHAPES, LasaShape};
 use impedance_lfd_core::metrics::ShapeScores;
-use impedance_lfd_core::motion::baseline::{self, BaselineConfig};
 use impedance_lfd_core::motion::figures;
 use impedance_lfd_core::motion::kmp::{self, DemoKmp, KmpDemoOptions};
 use impedance_lfd_core::motion::model::MotionModel;
@@ -18,7 +17,7 @@ use impedance_lfd_core::motion::modulation::{
     self, ModulationOptions, RegionPolicy, ReproduceReport, ReproduceRequest, RolloutOptions,
 };
 use impedance_lfd_core::motion::reference_ef::{self, ReferenceConfig};
-use impedance_lfd_core::motion::train::{self, Demos, LossKind, TrainConfig};
+use impedance_lfd_core::motion::train::{self, Demos, LossKind, LrSchedule, TrainConfig};
 use impedance_lfd_core::protocol::{self, ProtocolMean, ProtocolScores, SplitScores};
 
 use super::output::{Table, print_json};
@@ -186,12 +185,12 @@ pub(super) fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>
 
 /// Method and model options shared by `train` and `bench`; unset options take the method's
 /// defaults (sdsef: 8 layers x 128 features, length scale 0.8, 1500 steps of 128 samples, lr 1e-3;
-/// sdsef-velocity: 10 x 200, lr 1e-4, full batch; `bench` runs the public reference's
-/// pipeline and model, 5000 epochs, `train` its latent-law variant, 2000 epochs).
+/// sdsef-velocity, `bench` only: the public reference's pipeline and model, 10 x 200, length
+/// scale 0.45, lr 1e-4, full batch, 5000 epochs).
 #[derive(Debug, Clone, Args, Serialize)]
 pub struct ModelArgs {
-    /// sdsef (this project's modified SDS-EF), sdsef-velocity (the original's velocity
-    /// loss, baseline) or kmp.
+    /// sdsef (this project's modified SDS-EF), sdsef-velocity (the public SDS-EF rebuilt,
+    /// `bench` only) or kmp (`bench` only).
     #[arg(long, default_value = "sdsef")]
     pub method: String,
     /// Coupling layers.
@@ -215,6 +214,10 @@ pub struct ModelArgs {
     /// Learning rate.
     #[arg(long, allow_hyphen_values = true)]
     pub lr: Option<f64>,
+    /// Learning-rate schedule (sdsef): constant or cosine (decay to 1 % of --lr at the
+    /// last step).
+    #[arg(long)]
+    pub lr_schedule: Option<String>,
     /// Loss (sdsef): trajectory or latent.
     #[arg(long)]
     pub loss: Option<String>,
@@ -224,7 +227,7 @@ pub struct ModelArgs {
     /// alpha is set so that e^(-alpha T) equals this at the mean demo duration T.
     #[arg(long, allow_hyphen_values = true)]
     pub end_ratio: Option<f64>,
-    /// Gradient threads (sdsef; sdsef-velocity in `bench`).
+    /// Gradient threads.
     #[arg(long)]
     pub threads: Option<usize>,
     /// Onset trimming (sdsef): each demo's clock starts when its speed reaches this share
@@ -311,6 +314,11 @@ impl ModelArgs {
         if let Some(v) = &self.loss {
             c.loss = v.parse::<LossKind>().map_err(anyhow::Error::msg)?;
         }
+        if let Some(v) = &self.lr_schedule {
+            c.lr_schedule = v
+                .parse::<LrSchedule>()
+                .map_err(|e| anyhow::anyhow!("--lr-schedule: {e}"))?;
+        }
         if let Some(v) = finite("energy-weight", self.energy_weight)? {
             c.energy_weight = v;
         }
@@ -347,36 +355,9 @@ impl ModelArgs {
     /// ([`ReferenceConfig::default`]) with the architecture, seed, epochs, lr and threads
     /// given.
     fn reference_config(&self) -> anyhow::Result<ReferenceConfig> {
-        let checked = self.baseline_config()?;
-        if self.end_ratio.is_some() {
-            anyhow::bail!(
-                "--end-ratio does not apply to `lasa bench --method sdsef-velocity` (the reference learns its speed)"
-            );
-        }
-        let mut c = ReferenceConfig {
-            layers: checked.flow.layers,
-            features: checked.flow.features,
-            length_scale: checked.flow.length_scale,
-            seed: checked.flow.seed,
-            ..ReferenceConfig::default()
-        };
-        if let Some(v) = self.steps {
-            c.epochs = v;
-        }
-        if let Some(v) = self.lr {
-            c.lr = v;
-        }
-        if let Some(v) = self.threads {
-            c.threads = v;
-        }
-        c.validate()?;
-        Ok(c)
-    }
-
-    fn baseline_config(&self) -> anyhow::Result<BaselineConfig> {
-        let mut c = BaselineConfig::default();
         if self.loss.is_some()
             || self.batch.is_some()
+            || self.lr_schedule.is_some()
             || self.energy_weight.is_some()
             || self.onset_fraction.is_some()
             || self.velocity_weight.is_some()
@@ -385,20 +366,26 @@ impl ModelArgs {
             || self.arrival_fraction.is_some()
         {
             anyhow::bail!(
-                "--loss, --batch, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --latent-law and --arrival-fraction apply to --method sdsef only (sdsef-velocity is full-batch velocity matching)"
+                "--loss, --batch, --lr-schedule, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --latent-law and --arrival-fraction apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
             );
         }
+        if self.end_ratio.is_some() {
+            anyhow::bail!(
+                "--end-ratio does not apply to `lasa bench --method sdsef-velocity` (the reference learns its speed)"
+            );
+        }
+        let mut c = ReferenceConfig::default();
         if let Some(v) = self.layers {
-            c.flow.layers = v;
+            c.layers = v;
         }
         if let Some(v) = self.features {
-            c.flow.features = v;
+            c.features = v;
         }
         if let Some(v) = finite("length-scale", self.length_scale)? {
-            c.flow.length_scale = v;
+            c.length_scale = v;
         }
         if let Some(v) = self.seed {
-            c.flow.seed = v;
+            c.seed = v;
         }
         if let Some(v) = self.steps {
             c.epochs = v;
@@ -406,10 +393,10 @@ impl ModelArgs {
         if let Some(v) = finite("lr", self.lr)? {
             c.lr = v;
         }
-        if let Some(v) = finite("end-ratio", self.end_ratio)? {
-            c.end_ratio = v;
+        if let Some(v) = self.threads {
+            c.threads = v;
         }
-        c.flow.validate()?;
+        c.validate()?;
         Ok(c)
     }
 }
@@ -452,18 +439,7 @@ fn train_shape(
             bar.finish_and_clear();
             model
         }
-        Method::SdsefVelocity => {
-            let config = args.baseline_config()?;
-            let demos = Demos::from_lasa(shape, 1)?;
-            let bar = progress_bar(config.epochs, &shape.name);
-            let (model, _) = baseline::train_velocity(&demos, &config, |epoch, loss| {
-                bar.set_position(epoch as u64 + 1);
-                bar.set_message(format!("{loss:.3e}"));
-            })
-            .with_context(|| format!("training the velocity baseline on {}", shape.name))?;
-            bar.finish_and_clear();
-            model
-        }
+        Method::SdsefVelocity => return Err(reference_unavailable()),
         Method::Kmp => return Err(kmp_unavailable()),
     };
     Ok((model, started.elapsed().as_secs_f64()))
@@ -499,7 +475,13 @@ fn reference_scores(shape: &LasaShape, args: &ModelArgs) -> anyhow::Result<(Shap
 
 fn kmp_unavailable() -> anyhow::Error {
     anyhow::anyhow!(
-        "method 'kmp' fits no flow model to save or modulate: use sdsef or sdsef-velocity here (kmp works with `lasa bench`)"
+        "method 'kmp' fits no flow model to save or modulate: use sdsef here (kmp works with `lasa bench`)"
+    )
+}
+
+fn reference_unavailable() -> anyhow::Error {
+    anyhow::anyhow!(
+        "method 'sdsef-velocity' is the public SDS-EF rebuilt, a velocity field with a learned speed integrated step by step: it neither saves as a motion model nor takes via points or obstacles, so it runs in `lasa bench` only (with or without --protocol v1); use sdsef here"
     )
 }
 
@@ -512,7 +494,7 @@ fn bench_shapes(list: &str, method: Method, model: &ModelArgs) -> anyhow::Result
             model.train_config()?;
         }
         Method::SdsefVelocity => {
-            model.baseline_config()?;
+            model.reference_config()?;
         }
         Method::Kmp => {}
     }
@@ -572,7 +554,24 @@ fn protocol_bench(version: &str, list: &str, model: &ModelArgs, json: bool) -> a
                 let seconds = started.elapsed().as_secs_f64();
                 (protocol::score_kmp(&fitted, shape)?, seconds)
             }
-            _ => {
+            Method::SdsefVelocity => {
+                let config = model.reference_config()?;
+                let bar = progress_bar(config.epochs, &shape.name);
+                let (trained, report) =
+                    reference_ef::train_reference(&training, &config, |epoch, loss| {
+                        bar.set_position(epoch as u64 + 1);
+                        bar.set_message(format!("{loss:.3e}"));
+                    })
+                    .with_context(|| {
+                        format!(
+                            "training the SDS-EF reference on {} (demos 1-4)",
+                            shape.name
+                        )
+                    })?;
+                bar.finish_and_clear();
+                (protocol::score_reference(&trained, shape)?, report.seconds)
+            }
+            Method::Sdsef => {
                 let (trained, seconds) = train_shape(&training, method, model)?;
                 (protocol::score_flow(&trained, shape)?, seconds)
             }
@@ -808,9 +807,10 @@ fn train_command(
     let dir = impedance_lfd::lasa_dir();
     let method = Method::parse(&model.method)?;
     if method == Method::Kmp {
-        anyhow::bail!(
-            "lasa train trains a flow model (sdsef or sdsef-velocity); KMP has nothing to save"
-        );
+        anyhow::bail!("lasa train trains a flow model (sdsef); KMP has nothing to save");
+    }
+    if method == Method::SdsefVelocity {
+        return Err(reference_unavailable());
     }
     let shape = lasa::load_shape(shape, &dir)?;
     let out = out.unwrap_or_else(|| {
@@ -852,11 +852,6 @@ fn train_command(
 fn bench_command(shapes: &str, model: &ModelArgs, json: bool) -> anyhow::Result<()> {
     let method = Method::parse(&model.method)?;
     let loaded = bench_shapes(shapes, method, model)?;
-    // `bench` runs the public reference for sdsef-velocity: validate its options
-    // too, before the first (long) training run.
-    if matches!(method, Method::SdsefVelocity) {
-        model.reference_config()?;
-    }
     let mut rows = Vec::new();
     for shape in &loaded {
         let (scores, seconds) = match method {
@@ -1079,6 +1074,53 @@ fn print_reproduce(shape: &str, report: &ReproduceReport) {
     }
 }
 
+/// `lasa figures --method sdsef-velocity`: per shape the public SDS-EF rebuilt, trained
+/// at the given settings, and its reproduction figure (from each demonstration's start,
+/// sampled like it and on until within 0.5 mm of the goal, at most 4 x its samples, as for
+/// the flows). The other figures need a latent space or via points, which it has not.
+fn reference_figures(
+    out: &std::path::Path,
+    names: &[String],
+    train: &ModelArgs,
+    json: bool,
+) -> anyhow::Result<()> {
+    let config = train.reference_config()?;
+    let dir = impedance_lfd::lasa_dir();
+    let mut files = Vec::new();
+    for name in names {
+        let shape = lasa::load_shape(name, &dir)?;
+        let bar = progress_bar(config.epochs, &shape.name);
+        let (model, _) = reference_ef::train_reference(&shape, &config, |epoch, loss| {
+            bar.set_position(epoch as u64 + 1);
+            bar.set_message(format!("{loss:.3e}"));
+        })
+        .with_context(|| format!("training the SDS-EF reference on {}", shape.name))?;
+        bar.finish_and_clear();
+        let rollout = RolloutOptions::for_shape(&shape);
+        let finish = modulation::FinishOptions::within(
+            modulation::REPRODUCE_FINISH_MM,
+            &rollout,
+            modulation::REPRODUCE_FINISH_FACTOR,
+        );
+        let reproductions: Vec<Vec<[f64; 2]>> = shape
+            .demos
+            .iter()
+            .filter_map(|d| d.pos.first())
+            .map(|p| model.reproduce(&[p.x, p.y], &rollout, &finish))
+            .collect();
+        let path = figures::write_reproduction_figure(&shape, &reproductions, out)
+            .with_context(|| format!("drawing the reproduction figure of {}", shape.name))?;
+        files.push(path.display().to_string());
+    }
+    if json {
+        return print_json(&serde_json::json!({ "files": files }));
+    }
+    for f in &files {
+        println!("{f}");
+    }
+    Ok(())
+}
+
 #[derive(Serialize)]
 struct FiguresOutput {
     files: Vec<String>,
@@ -1096,6 +1138,14 @@ fn figures_command(
     json: bool,
 ) -> anyhow::Result<()> {
     let names = parse_shapes(shapes)?;
+    if Method::parse(&train.method)? == Method::SdsefVelocity {
+        if model_dir.is_some() {
+            anyhow::bail!(
+                "--model: the SDS-EF reference (sdsef-velocity) saves no model; its figures train it"
+            );
+        }
+        return reference_figures(out, &names, train, json);
+    }
     let models: Vec<(MotionModel, LasaShape)> = match model_dir {
         Some(dir) => {
             let (model, shape, _) = model_for(Some(dir), None, train)?;

@@ -396,7 +396,26 @@ fn score_demo(
     })
 }
 
-/// A trained flow model (sdsef or sdsef-velocity) under the protocol: rollouts by
+/// A dynamical system under the protocol: its motion from a start at given times
+/// (`generate(start, times, out)`) and its vector field (`field(x, v)`, mm/s).
+fn score_dynamical_system(
+    shape: &LasaShape,
+    generate: impl Fn(&[f64], &[f64], &mut [f64]),
+    field: impl Fn(&[f64], &mut [f64]),
+) -> Result<ProtocolScores, ProtocolError> {
+    score(
+        shape,
+        Method {
+            rollout: Box::new(|start, times, _, out| {
+                generate(start, times, out);
+                Ok(())
+            }),
+            field: Some(Box::new(field)),
+        },
+    )
+}
+
+/// A trained flow model (sdsef) under the protocol: rollouts by
 /// [`MotionModel::generate`], the field by [`MotionModel::velocity`].
 ///
 /// [`MotionModel::generate`]: crate::motion::model::MotionModel::generate
@@ -405,15 +424,27 @@ pub fn score_flow(
     model: &crate::motion::model::MotionModel,
     shape: &LasaShape,
 ) -> Result<ProtocolScores, ProtocolError> {
-    score(
+    score_dynamical_system(
         shape,
-        Method {
-            rollout: Box::new(|start, times, _, out| {
-                model.generate(start, times, out);
-                Ok(())
-            }),
-            field: Some(Box::new(|x, v| model.velocity(x, v))),
-        },
+        |start, times, out| model.generate(start, times, out),
+        |x, v| model.velocity(x, v),
+    )
+}
+
+/// The public SDS-EF rebuilt ([`crate::motion::reference_ef`]) under the protocol: rollouts
+/// by its explicit Euler ([`ReferenceEf::generate`]), the field by
+/// [`ReferenceEf::velocity_mm_s`] on the same clock.
+///
+/// [`ReferenceEf::generate`]: crate::motion::reference_ef::ReferenceEf::generate
+/// [`ReferenceEf::velocity_mm_s`]: crate::motion::reference_ef::ReferenceEf::velocity_mm_s
+pub fn score_reference(
+    model: &crate::motion::reference_ef::ReferenceEf,
+    shape: &LasaShape,
+) -> Result<ProtocolScores, ProtocolError> {
+    score_dynamical_system(
+        shape,
+        |start, times, out| model.generate(start, times, out),
+        |x, v| model.velocity_mm_s(x, v),
     )
 }
 

@@ -58,7 +58,7 @@ use crate::motion::modulation::{
     GoalShift, ModulatedMotion, ModulationOptions, ModulationRequest, Obstacle, ObstacleOutcome,
     RegionPolicy, RolloutOptions, modulate,
 };
-use crate::motion::train::{Demos, TrainConfig, train};
+use crate::motion::train::{Demos, LrSchedule, TrainConfig, train};
 use crate::phase_reference::{PhaseGate, PhaseReference, distance_to_polyline};
 use crate::recording::{Recording, TaskScene};
 use crate::robot::control::{
@@ -271,6 +271,9 @@ impl Default for SkillOptions {
         // The skill's plans and phase reference are built on eq. (4), `yd = -alpha y`.
         motion.finite_time = false;
         motion.end_ratio = 1e-3;
+        // The shipped skill was trained at a constant learning rate.
+        motion.lr = 1e-3;
+        motion.lr_schedule = LrSchedule::Constant;
         Self {
             motion,
             stiffness: StiffnessOptions {

@@ -2,6 +2,18 @@
 
 use std::process::{Command, Output};
 
+/// The public SDS-EF rebuilt (`--method sdsef-velocity`), tiny and a few epochs.
+pub const TINY_REFERENCE: [&str; 8] = [
+    "--method",
+    "sdsef-velocity",
+    "--layers",
+    "2",
+    "--features",
+    "16",
+    "--steps",
+    "3",
+];
+
 /// Runs `impedance-lfd` with `args` and returns its output.
 pub fn run(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_impedance-lfd"))

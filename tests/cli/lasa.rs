@@ -1,6 +1,6 @@
 //! CLI tests of `lasa list`, `lasa show` and the benchmark protocol (`lasa bench --protocol`).
 
-use super::common::{run, run_failing, run_json};
+use super::common::{TINY_REFERENCE, run, run_failing, run_json};
 
 #[test]
 fn lasa_list_json_lists_thirty_shapes_with_their_fields() {
@@ -145,6 +145,34 @@ fn lasa_bench_protocol_v1_reports_both_splits_in_every_convention() {
     assert!(flow["model_options"]["lr"].is_null());
     let field = flow["shapes"][0]["test"]["field_velocity_rmse_mm_s"].as_f64();
     assert!(field.is_some_and(|v| v.is_finite() && v > 0.0), "{flow}");
+
+    // So has the public SDS-EF rebuilt (tiny, a few epochs).
+    let reference = run_json(
+        &[
+            [
+                "lasa",
+                "bench",
+                "--protocol",
+                "v1",
+                "--shapes",
+                "Line",
+                "--json",
+            ]
+            .as_slice(),
+            &TINY_REFERENCE,
+        ]
+        .concat(),
+    );
+    assert_eq!(reference["method"], "sdsef-velocity");
+    for split in ["train", "test"] {
+        let field = reference["shapes"][0][split]["field_velocity_rmse_mm_s"].as_f64();
+        assert!(
+            field.is_some_and(|v| v.is_finite() && v > 0.0),
+            "{reference}"
+        );
+        let dtw = reference["shapes"][0][split]["dtw_per_point_mm"].as_f64();
+        assert!(dtw.is_some_and(f64::is_finite), "{reference}");
+    }
 
     // The table form names the protocol and both splits.
     let out = run(&[KMP_PROTOCOL.as_slice(), &["--shapes", "Line"]].concat());

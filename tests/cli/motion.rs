@@ -1,7 +1,7 @@
 //! CLI tests of the motion subcommands (`lasa train|reproduce|bench|figures`), at small
 //! sizes (few layers, features and steps) so they stay cheap in CI.
 
-use super::common::{run, run_failing, run_json};
+use super::common::{TINY_REFERENCE, run, run_failing, run_json};
 
 const METRIC_KEYS: [&str; 11] = [
     "dtw_mm",
@@ -94,21 +94,13 @@ fn lasa_bench_json_has_exactly_the_documented_fields() {
 
 #[test]
 fn lasa_bench_runs_the_velocity_baseline() {
-    let value = run_json(&[
-        "lasa",
-        "bench",
-        "--shapes",
-        "Line",
-        "--method",
-        "sdsef-velocity",
-        "--layers",
-        "2",
-        "--features",
-        "16",
-        "--steps",
-        "3",
-        "--json",
-    ]);
+    let value = run_json(
+        &[
+            ["lasa", "bench", "--shapes", "Line", "--json"].as_slice(),
+            &TINY_REFERENCE,
+        ]
+        .concat(),
+    );
     assert_eq!(value["method"], "sdsef-velocity");
     assert!(value["shapes"][0]["dtw_mm"].as_f64().unwrap().is_finite());
 }
@@ -119,6 +111,23 @@ fn bad_motion_input_is_a_clear_error() {
     assert!(err.contains("unknown method 'gmr'"), "{err}");
     let err = run_failing(&["lasa", "train", "--shape", "Angle", "--method", "kmp"]);
     assert!(err.contains("KMP"), "{err}");
+    // The public SDS-EF rebuilt saves no motion model: bench only, said before any work.
+    for verb in [
+        ["lasa", "train", "--shape"],
+        ["lasa", "reproduce", "--shape"],
+    ] {
+        let err =
+            run_failing(&[verb.as_slice(), &["Angle", "--method", "sdsef-velocity"]].concat());
+        assert!(
+            err.contains("sdsef-velocity") && err.contains("lasa bench"),
+            "{err}"
+        );
+    }
+    let err = run_failing(&["lasa", "train", "--shape", "Angle", "--lr-schedule", "step"]);
+    assert!(
+        err.contains("--lr-schedule") && err.contains("cosine"),
+        "{err}"
+    );
     let err = run_failing(&["lasa", "train", "--shape", "Angle", "--lr", "NaN"]);
     assert!(err.contains("--lr") && err.contains("finite"), "{err}");
     let err = run_failing(&["lasa", "train", "--shape", "NoSuchShape"]);
@@ -145,17 +154,19 @@ fn bad_motion_input_is_a_clear_error() {
         "1.5",
     ]);
     assert!(err.contains("arrival_fraction"), "{err}");
-    let err = run_failing(&[
-        "lasa",
-        "bench",
-        "--shapes",
-        "Angle",
-        "--method",
-        "sdsef-velocity",
-        "--latent-law",
-        "exponential",
-    ]);
-    assert!(err.contains("--latent-law"), "{err}");
+    // Options of sdsef only are refused for the reference, naming them.
+    for option in [["--latent-law", "exponential"], ["--lr-schedule", "cosine"]] {
+        let bench = [
+            "lasa",
+            "bench",
+            "--shapes",
+            "Angle",
+            "--method",
+            "sdsef-velocity",
+        ];
+        let err = run_failing(&[bench.as_slice(), &option].concat());
+        assert!(err.contains(option[0]), "{err}");
+    }
     let err = run_failing(&["lasa", "bench", "--shapes", ","]);
     assert!(err.contains("--shapes"), "{err}");
     let err = run_failing(&["lasa", "bench", "--shapes", "Angle,Nope", "--steps", "1"]);
@@ -332,4 +343,48 @@ fn lasa_figures_writes_pngs_and_table1() {
         "{table}"
     );
     assert_eq!(value["table1"]["rows"].as_array().unwrap().len(), 4);
+}
+
+/// `lasa figures --method sdsef-velocity`: the public SDS-EF rebuilt draws its reproduction
+/// figure (the only one it has); a saved model is refused.
+#[test]
+fn lasa_figures_draws_the_reference_reproductions() {
+    let out = scratch("figures-reference");
+    let out_s = out.to_str().unwrap();
+    let value = run_json(
+        &[
+            [
+                "lasa", "figures", "--out", out_s, "--shapes", "Line", "--json",
+            ]
+            .as_slice(),
+            &TINY_REFERENCE,
+        ]
+        .concat(),
+    );
+    let files = value["files"].as_array().unwrap();
+    assert_eq!(files.len(), 1, "{value}");
+    let path = std::path::Path::new(files[0].as_str().unwrap());
+    assert!(
+        path.ends_with("Line_reproduction.png"),
+        "{}",
+        path.display()
+    );
+    let bytes = std::fs::read(path).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+    assert!(bytes.len() > 10_000, "{} is almost empty", path.display());
+    let err = run_failing(&[
+        "lasa",
+        "figures",
+        "--out",
+        out_s,
+        "--force",
+        "--method",
+        "sdsef-velocity",
+        "--model",
+        out_s,
+    ]);
+    assert!(
+        err.contains("--model") && err.contains("saves no model"),
+        "{err}"
+    );
 }

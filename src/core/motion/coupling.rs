@@ -13,16 +13,15 @@
 //! and `t` ([`Coupling::st`], which the exact flow and the training tape share; the tape
 //! records the features through a [`FeatureSink`]), their Jacobian ([`Coupling::st_jacobian`],
 //! for `dG/dx` and the inference tables), the coupling step and its inverse ([`couple`],
-//! [`uncouple`], [`Coupling::step`]), and for 2-D the tangent form the velocity engines use
-//! ([`Coupling::st_derivatives_1d`] up to `s''`, `t''`, its weight gradient, and
-//! [`coupling_forward`] / [`coupling_backward`]). Every function is generic over the
+//! [`uncouple`], [`Coupling::step`]), and for 2-D the tangent form the reference SDS-EF's
+//! engine uses ([`coupling_forward`] / [`coupling_backward`], [`solve_with_tangents`]). Every function is generic over the
 //! [`Elementary`] functions it runs on (the std library's, or the branch-free [`FastMath`]
 //! that vectorises), and inlined, so the engines cost what their hand-written copies did.
 //! The reverse mode of the training ([`super::train`]'s tape) is here too: the adjoints of
 //! the step ([`Coupling::step_backward`]) and of `s, t` with respect to `z^a` and the
 //! weights ([`Coupling::st_backward`], from the features the tape recorded). The candle
-//! graphs of [`super::train::reference`] and [`super::baseline::reference`] stay apart: they
-//! are the independent oracle of the tests.
+//! graph of [`super::train::reference`] stays apart: it is the independent oracle of the
+//! tests (the reference SDS-EF's gradient is checked against finite differences).
 
 /// One affine coupling layer: which coordinates it reads (`a`) and writes (`b`), its fixed
 /// random features and the offsets of its trained weights in the flow's `theta`.
@@ -380,102 +379,6 @@ impl Coupling {
             }
         }
     }
-
-    /// A layer with one-dimensional halves (2-D) at `za`: `[s, s', s'', t, t', t'']`
-    /// (derivatives with respect to `z^a`), the features written to `cs` (cos), `sf`
-    /// (sin * freq), `sg` (sigmoid), `hg` (sigmoid' * gate) for
-    /// [`Coupling::weight_grad_1d`]. The sums run in four lanes (a fixed order, so
-    /// deterministic) to vectorise.
-    #[inline(always)]
-    #[expect(
-        clippy::needless_range_loop,
-        reason = "the lane index walks six accumulators in lockstep"
-    )]
-    pub fn st_derivatives_1d<E: Elementary>(
-        &self,
-        theta: &[f64],
-        za: f64,
-        cs: &mut [f64],
-        sf: &mut [f64],
-        sg: &mut [f64],
-        hg: &mut [f64],
-    ) -> [f64; 6] {
-        let m = self.phase.len();
-        let (ws_w, wt_w) = self.weights(theta);
-        // Equal lengths let the compiler drop the bounds checks and vectorise.
-        let (freq, phase, gate) = (&self.freq[..m], &self.phase[..m], &self.gate[..m]);
-        let (ws_w, wt_w) = (&ws_w[..m], &wt_w[..m]);
-        let (cs, sf, sg, hg) = (&mut cs[..m], &mut sf[..m], &mut sg[..m], &mut hg[..m]);
-        for i in 0..m {
-            let (f, gam) = (freq[i], gate[i]);
-            let (sn, co, g) = feature_1d::<E>(f, phase[i], gam, za);
-            cs[i] = co;
-            sf[i] = sn * f;
-            sg[i] = g;
-            hg[i] = g * (1.0 - g) * gam;
-        }
-        // Six sums, four lanes each (a fixed order: deterministic).
-        let mut acc = [[0.0f64; 4]; 6];
-        let full = m - m % 4;
-        for base in (0..full).step_by(4) {
-            for lane in 0..4 {
-                let i = base + lane;
-                let (a, b) = (ws_w[i], wt_w[i]);
-                let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
-                acc[0][lane] += cs[i] * a;
-                acc[1][lane] += sf[i] * a;
-                acc[2][lane] += cs[i] * f * f * a;
-                acc[3][lane] += g * b;
-                acc[4][lane] += b * (hgi * za + g);
-                acc[5][lane] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
-            }
-        }
-        for i in full..m {
-            let (a, b) = (ws_w[i], wt_w[i]);
-            let (f, gam, g, hgi) = (freq[i], gate[i], sg[i], hg[i]);
-            acc[0][0] += cs[i] * a;
-            acc[1][0] += sf[i] * a;
-            acc[2][0] += cs[i] * f * f * a;
-            acc[3][0] += g * b;
-            acc[4][0] += b * (hgi * za + g);
-            acc[5][0] += b * hgi * (gam * (1.0 - 2.0 * g) * za + 2.0);
-        }
-        let total = |k: usize| (acc[k][0] + acc[k][1]) + (acc[k][2] + acc[k][3]);
-        let c = self.feature_scale();
-        [
-            c * total(0),
-            -c * total(1),
-            -c * total(2),
-            c * total(3) * za,
-            c * total(4),
-            c * total(5),
-        ]
-    }
-
-    /// The weight gradient of [`Coupling::st_derivatives_1d`]: given the adjoints `[gs, gs',
-    /// gt, gt']` of `s, s', t, t'` at `za` and the features it recorded, adds `dL/dW_s` to
-    /// `gws` and `dL/dW_t` to `gwt` (`m` each). (`s = c sum cos w_s`, `s' = -c sum sin f w_s`,
-    /// `t = c za sum sig w_t`, `t' = c sum (sig' gate za + sig) w_t`.)
-    #[inline(always)]
-    pub fn weight_grad_1d(
-        &self,
-        za: f64,
-        [cs, sf, sg, hg]: [&[f64]; 4],
-        [gs, gsp, gt, gtp]: [f64; 4],
-        gws: &mut [f64],
-        gwt: &mut [f64],
-    ) {
-        let m = self.phase.len();
-        let c = self.feature_scale();
-        let (a_cos, a_sf) = (c * gs, -c * gsp);
-        let (a_sig, a_hg) = (c * (gt * za + gtp), c * gtp * za);
-        let (cs, sf, sg, hg) = (&cs[..m], &sf[..m], &sg[..m], &hg[..m]);
-        let (gws, gwt) = (&mut gws[..m], &mut gwt[..m]);
-        for i in 0..m {
-            gws[i] += a_cos * cs[i] + a_sf * sf[i];
-            gwt[i] += a_sig * sg[i] + a_hg * hg[i];
-        }
-    }
 }
 
 /// Per-layer record of one sample's tangent-form forward pass, for the backward pass (2-D:
@@ -660,6 +563,18 @@ pub fn exp_fast(x: f64) -> f64 {
     // The low 12 bits of nf's mantissa are n mod 4096; n + 1023 lies in [1, 2046].
     let scale = f64::from_bits((nf.to_bits().wrapping_add(1023) & 0x7ff) << 52);
     p * scale
+}
+
+/// Whether the AVX2 builds of the kernels may run here.
+pub(super) fn have_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 #[cfg(test)]

@@ -577,30 +577,69 @@ fn reproductions(scene: &Scene<'_>) -> Result<Vec<Trajectory>, FigureError> {
 
 /// Demonstrations and reproductions from their starts (Fig. 6a / 8 top row).
 fn reproduction_figure(scene: &Scene<'_>, path: &Path) -> Result<(), FigureError> {
-    let repro = reproductions(scene)?;
-    let refs: Vec<&Trajectory> = repro.iter().collect();
-    let bounds = scene.task_bounds(&refs);
+    let repro: Vec<Vec<[f64; 2]>> = reproductions(scene)?
+        .iter()
+        .map(Trajectory::points_2d)
+        .collect();
+    draw_reproductions(path, &scene.shape.name, &scene.demos, &repro)
+}
+
+/// The reproduction figure: demonstrations dashed, reproductions red, the demonstrations'
+/// starts and the goal (the origin).
+fn draw_reproductions(
+    path: &Path,
+    name: &str,
+    demos: &[Vec<[f64; 2]>],
+    reproductions: &[Vec<[f64; 2]>],
+) -> Result<(), FigureError> {
+    let mut bounds = Bounds::empty();
+    for p in demos.iter().chain(reproductions).flatten() {
+        bounds.add(*p);
+    }
+    bounds.add([0.0, 0.0]);
+    let bounds = bounds.grow(0.06);
     render_png(path, 760, 680, |root| {
         let mut c = chart(
             root,
-            &format!(
-                "{}: demonstrations (dashed) and reproductions",
-                scene.shape.name
-            ),
+            &format!("{name}: demonstrations (dashed) and reproductions"),
             bounds,
             false,
         )?;
-        scene.draw_demos(&mut c, DEMO_GREY)?;
-        for t in &repro {
-            line(&mut c, &t.points_2d(), REPRO_RED, 2)?;
+        for d in demos {
+            dashed(&mut c, d, DEMO_GREY)?;
         }
-        for s in &scene.starts {
-            dot_at(&mut c, *s, BLACK, 4, true)?;
+        for r in reproductions {
+            line(&mut c, r, REPRO_RED, 2)?;
+        }
+        for d in demos.iter().filter_map(|d| d.first()) {
+            dot_at(&mut c, *d, BLACK, 4, true)?;
         }
         cross_at(&mut c, [0.0, 0.0], BLACK)?;
         Ok(())
     })?;
     Ok(())
+}
+
+/// The reproduction figure of a method that is no [`LatentMotion`] (the public SDS-EF
+/// rebuilt, [`super::reference_ef`]): `reproductions` from the demonstrations' starts,
+/// drawn like [`write_motion_figures`]'s, into `<shape>_reproduction.png` in `out_dir`.
+pub fn write_reproduction_figure(
+    shape: &LasaShape,
+    reproductions: &[Vec<[f64; 2]>],
+    out_dir: &Path,
+) -> Result<PathBuf, FigureError> {
+    std::fs::create_dir_all(out_dir).map_err(|source| FigureError::Io {
+        path: out_dir.to_owned(),
+        source,
+    })?;
+    let demos: Vec<Vec<[f64; 2]>> = shape
+        .demos
+        .iter()
+        .map(|d| d.pos.iter().map(|p| [p.x, p.y]).collect())
+        .collect();
+    let path = out_dir.join(format!("{}_reproduction.png", shape.name));
+    draw_reproductions(&path, &shape.name, &demos, reproductions)?;
+    Ok(path)
 }
 
 /// Task space with the Lyapunov heat map and contours, and latent space (Fig. 8, rows 1-2).

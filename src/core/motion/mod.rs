@@ -5,7 +5,6 @@
 //! it can be tested with a hand-made diffeomorphism as well as a trained network.
 
 pub mod analytic;
-pub mod baseline;
 pub mod coupling;
 pub mod figures;
 pub mod kmp;

@@ -430,7 +430,9 @@ impl LayerTable {
 pub enum ModelKind {
     /// This project's modified SDS-EF (trajectory / latent losses, hand-written gradients).
     Sdsef,
-    /// The original SDS-EF: velocity matching through the Jacobian of G.
+    /// The earlier velocity baseline: the original SDS-EF's velocity loss on this project's
+    /// flow. No longer trained (`lasa bench --method sdsef-velocity` runs the public SDS-EF
+    /// rebuilt, [`super::reference_ef`]); models saved with it still load.
     SdsefVelocity,
 }
 

@@ -38,9 +38,9 @@
 //! (a second seed: +7 % / +14 %; the draws of features and initialisation spread that much).
 //!
 //! The model is a velocity field, not a [`super::LatentMotion`] (its speed is learned
-//! apart from `G` and it is integrated numerically), so it serves `lasa bench` only; `lasa
-//! train / reproduce / figures --method sdsef-velocity` train [`super::baseline`]'s
-//! latent-law variant of the velocity loss, which saves as a [`super::model::MotionModel`].
+//! apart from `G` and it is integrated numerically), so it serves `lasa bench` only, with
+//! and without `--protocol v1` ([`crate::protocol::score_reference`]): it neither saves as
+//! a [`super::model::MotionModel`] nor takes via points or obstacles.
 
 use std::ops::Range;
 use std::time::Instant;
@@ -488,6 +488,21 @@ impl ReferenceEf {
         [speed * xh[0], speed * xh[1]]
     }
 
+    /// The velocity at `x_mm` (mm) in mm/s, on the clock of [`Self::generate`] (one Euler
+    /// step of [`Self::data_dt`] model seconds per 4 raw samples of the shape's mean raw
+    /// sample time): `v_mm_s = v dt / (4 dt_raw s)` per axis, `s` the scaling.
+    pub fn velocity_mm_s(&self, x_mm: &[f64], v: &mut [f64]) {
+        let x = [
+            x_mm[0] * self.scaling[0] + self.translation[0],
+            x_mm[1] * self.scaling[1] + self.translation[1],
+        ];
+        let vn = self.velocity(x);
+        let per_real_second = self.data_dt / (REF_DOWNSAMPLE as f64 * self.raw_dt);
+        for a in 0..2 {
+            v[a] = vn[a] * per_real_second / self.scaling[a];
+        }
+    }
+
     /// Explicit Euler from the normalised `start`: `steps + 1` nodes spaced [`Self::data_dt`]
     /// (model seconds), row-major.
     pub fn rollout(&self, start: [f64; 2], steps: usize) -> Vec<f64> {
@@ -528,6 +543,29 @@ impl ReferenceEf {
                 out[2 * k + a] = (v - self.translation[a]) / self.scaling[a];
             }
         }
+    }
+}
+
+impl ReferenceEf {
+    /// The motion from `start_mm` sampled like `rollout` (every `dt_s`, `samples` samples)
+    /// and on, at the same step, until within `finish.tolerance` mm of the goal (the
+    /// origin, where the reference shifts every demonstration's end) or `finish.max_samples`
+    /// samples: what `lasa reproduce` and the figures do for the flows.
+    pub fn reproduce(
+        &self,
+        start_mm: &[f64],
+        rollout: &super::modulation::RolloutOptions,
+        finish: &super::modulation::FinishOptions,
+    ) -> Vec<[f64; 2]> {
+        let cap = finish.max_samples.max(rollout.samples).max(1);
+        let times: Vec<f64> = (0..cap).map(|k| k as f64 * rollout.dt_s).collect();
+        let mut out = vec![0.0; 2 * cap];
+        self.generate(start_mm, &times, &mut out);
+        let points: Vec<[f64; 2]> = out.chunks_exact(2).map(|p| [p[0], p[1]]).collect();
+        let arrived = (rollout.samples.max(1) - 1..cap)
+            .find(|&k| points[k][0].hypot(points[k][1]) <= finish.tolerance)
+            .map_or(cap, |k| k + 1);
+        points[..arrived].to_vec()
     }
 }
 
@@ -818,7 +856,7 @@ fn sample_dispatch(
 ) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if avx2 {
-        // SAFETY: `avx2` is true only if the CPU has AVX2 (`super::baseline::have_avx2`).
+        // SAFETY: `avx2` is true only if the CPU has AVX2 (`super::coupling::have_avx2`).
         return unsafe { sample_loss_grad_avx2(model, ws, x, v, z0, inv) };
     }
     let _ = avx2;
@@ -855,7 +893,7 @@ impl ReferenceEngine {
             x,
             v,
             work,
-            avx2: super::baseline::have_avx2(),
+            avx2: super::coupling::have_avx2(),
         }
     }
 
@@ -1126,6 +1164,76 @@ mod tests {
             *w = rng.random_range(-0.2..0.2);
         }
         (model, data)
+    }
+
+    /// The field in mm/s is the rollout's own velocity: [`ReferenceEf::generate`]'s first
+    /// Euler node, one step of 4 raw samples after the start, is `x0 + 4 dt_raw v(x0)`
+    /// exactly.
+    #[test]
+    fn the_field_in_mm_per_second_is_the_first_euler_step_of_the_rollout() {
+        let sh = shape("Angle");
+        let (model, _) = small(&sh, 4);
+        let raw = model.raw_dt;
+        let times: Vec<f64> = (0..=REF_DOWNSAMPLE).map(|k| k as f64 * raw).collect();
+        for demo in [0, 3, 6] {
+            let start = sh.demos[demo].pos[40];
+            let start = [start.x, start.y];
+            let mut out = vec![0.0; 2 * times.len()];
+            model.generate(&start, &times, &mut out);
+            let mut v = [0.0; 2];
+            model.velocity_mm_s(&start, &mut v);
+            let step = times[REF_DOWNSAMPLE];
+            for a in 0..2 {
+                let moved = (out[2 * REF_DOWNSAMPLE + a] - start[a]) / step;
+                assert!(
+                    (moved - v[a]).abs() < 1e-9 * (1.0 + v[a].abs()),
+                    "demo {demo} axis {a}: the rollout moved at {moved} mm/s, the field says {}",
+                    v[a]
+                );
+            }
+            assert!(v[0].hypot(v[1]) > 0.0);
+        }
+    }
+
+    /// A reproduction keeps the demonstration's sampling and goes on past its duration
+    /// until within the tolerance of the goal, or stops at the cap.
+    #[test]
+    fn reproductions_finish_within_the_tolerance_or_at_the_cap() {
+        let sh = shape("Line");
+        let config = ReferenceConfig {
+            layers: 2,
+            features: 16,
+            epochs: 40,
+            threads: 1,
+            ..ReferenceConfig::default()
+        };
+        let (model, _) = train_reference(&sh, &config, |_, _| {}).unwrap();
+        let rollout = super::super::modulation::RolloutOptions::for_shape(&sh);
+        let start = [sh.demos[0].pos[0].x, sh.demos[0].pos[0].y];
+        // Far: arrived at the demo's duration; 1e-9 mm: never, the cap; 0.5 mm: either.
+        let far = super::super::modulation::FinishOptions::within(1e3, &rollout, 4);
+        assert_eq!(
+            model.reproduce(&start, &rollout, &far).len(),
+            rollout.samples
+        );
+        let never = super::super::modulation::FinishOptions::within(1e-9, &rollout, 2);
+        assert_eq!(
+            model.reproduce(&start, &rollout, &never).len(),
+            2 * rollout.samples
+        );
+        for (tolerance, factor) in [(0.5, 4), (1e-9, 2)] {
+            let finish =
+                super::super::modulation::FinishOptions::within(tolerance, &rollout, factor);
+            let points = model.reproduce(&start, &rollout, &finish);
+            assert!(points.len() >= rollout.samples && points.len() <= finish.max_samples);
+            let last = points[points.len() - 1];
+            if points.len() < finish.max_samples {
+                assert!(last[0].hypot(last[1]) <= tolerance, "{last:?}");
+                let before = points[points.len() - 2];
+                assert!(points.len() == rollout.samples || before[0].hypot(before[1]) > tolerance);
+            }
+            assert_eq!(points[0], start);
+        }
     }
 
     /// The hand-written gradient against central finite differences of the loss, on every

@@ -140,6 +140,9 @@ pub struct TrainConfig {
     /// Samples per mini-batch.
     pub batch: usize,
     pub lr: f64,
+    /// How the learning rate moves over the steps (absent in older sidecars: constant).
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
     pub weight_decay: f64,
     /// Seed of the mini-batch sampling (the features use `flow.seed`).
     pub seed: u64,
@@ -172,12 +175,54 @@ impl Default for TrainConfig {
             steps: 1500,
             batch: 128,
             lr: 1e-3,
+            lr_schedule: LrSchedule::Constant,
             weight_decay: 0.01,
             seed: 0,
             end_ratio: DEFAULT_END_RATIO,
             stride: 1,
             onset_fraction: DEFAULT_ONSET_FRACTION,
             threads: 2,
+        }
+    }
+}
+
+/// The learning rate over the optimiser steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// `lr` at every step.
+    #[default]
+    Constant,
+    /// Cosine decay from `lr` at the first step to [`COSINE_FINAL_FRACTION`] `lr` at the last.
+    Cosine,
+}
+
+/// The share of `lr` that [`LrSchedule::Cosine`] ends at.
+pub const COSINE_FINAL_FRACTION: f64 = 0.01;
+
+impl LrSchedule {
+    /// The factor on `lr` at step `step` of `steps`.
+    pub fn factor(self, step: usize, steps: usize) -> f64 {
+        match self {
+            Self::Constant => 1.0,
+            Self::Cosine => {
+                let progress = step as f64 / (steps.max(2) - 1) as f64;
+                let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos());
+                COSINE_FINAL_FRACTION + (1.0 - COSINE_FINAL_FRACTION) * cosine
+            }
+        }
+    }
+}
+
+impl std::str::FromStr for LrSchedule {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "constant" => Ok(Self::Constant),
+            "cosine" => Ok(Self::Cosine),
+            other => Err(format!(
+                "unknown learning-rate schedule '{other}': expected constant or cosine"
+            )),
         }
     }
 }
@@ -1064,6 +1109,7 @@ pub fn train(
             var.as_tensor(),
             Tensor::from_slice(&grad, grad.len(), &dev)?,
         );
+        opt.set_learning_rate(config.lr * config.lr_schedule.factor(step, config.steps));
         opt.step(&store)?;
         flow.theta = var.as_tensor().to_dtype(DType::F64)?.to_vec1()?;
         progress(step, last);
@@ -1685,6 +1731,7 @@ mod experiments {
                     "arrive" => c.arrival_fraction = v.parse().unwrap(),
                     "vel" => c.velocity_weight = v.parse().unwrap(),
                     "endw" => c.end_weight = v.parse().unwrap(),
+                    "sched" => c.lr_schedule = v.parse().unwrap(),
                     other => panic!("{other}"),
                 }
             }
@@ -1699,12 +1746,16 @@ mod experiments {
                 secs += s;
                 let sc = score_lasa(&model, &shape).unwrap();
                 println!(
-                    "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} loss {:.2e} {s:.2}s",
+                    "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} cp/demo {:.3} peak {:.2} turn {:.1}/{:.1} loss {:.2e} {s:.2}s",
                     sc.dtw_mm,
                     sc.sea_mm2,
                     sc.vel_rmse_mm_s,
                     sc.final_error_mm,
                     sc.converged_fraction,
+                    sc.smoothness_cp / sc.demo_smoothness_cp,
+                    sc.peak_speed_ratio,
+                    sc.max_turn_deg,
+                    sc.demo_max_turn_deg,
                     rep.final_loss
                 );
                 all.push(sc);
