@@ -1370,6 +1370,25 @@ mod tests {
         }
     }
 
+    /// The cosine schedule starts at `lr`, halves at mid-run, ends at
+    /// [`COSINE_FINAL_FRACTION`] `lr` and never rises; constant is 1 throughout.
+    #[test]
+    fn the_cosine_schedule_falls_from_one_to_its_final_fraction() {
+        let steps = 1501;
+        let f: Vec<f64> = (0..steps)
+            .map(|k| LrSchedule::Cosine.factor(k, steps))
+            .collect();
+        assert!((f[0] - 1.0).abs() < 1e-15);
+        assert!((f[steps - 1] - COSINE_FINAL_FRACTION).abs() < 1e-15);
+        let half = 0.5 * (1.0 + COSINE_FINAL_FRACTION);
+        assert!((f[steps / 2] - half).abs() < 1e-12, "{}", f[steps / 2]);
+        assert!(f.windows(2).all(|w| w[1] <= w[0]));
+        assert_eq!(LrSchedule::Constant.factor(700, steps), 1.0);
+        assert_eq!(LrSchedule::Cosine.factor(0, 1), 1.0);
+        assert_eq!("cosine".parse(), Ok(LrSchedule::Cosine));
+        assert!("step".parse::<LrSchedule>().is_err());
+    }
+
     #[test]
     fn trajectory_gradient_matches_candle_autograd() {
         for dim in [2, 3] {
