@@ -271,9 +271,10 @@ impl Default for SkillOptions {
         // The skill's plans and phase reference are built on eq. (4), `yd = -alpha y`.
         motion.finite_time = false;
         motion.end_ratio = 1e-3;
-        // The shipped skill was trained at a constant learning rate.
+        // The shipped skill was trained at a constant learning rate for 1500 steps.
         motion.lr = 1e-3;
         motion.lr_schedule = LrSchedule::Constant;
+        motion.steps = 1500;
         Self {
             motion,
             stiffness: StiffnessOptions {

@@ -101,6 +101,13 @@ pub const DEFAULT_VELOCITY_WEIGHT: f64 = 1.0;
 /// Onset trimming of [`TrainConfig::default`] (see [`Demos::with_onset`]).
 pub const DEFAULT_ONSET_FRACTION: f64 = 0.0;
 
+/// Optimiser steps of [`TrainConfig::default`]: 1700. The velocity term sharing the
+/// sample's own rollout pass made a step about a quarter cheaper; over the 30 LASA shapes,
+/// 1500 steps of it gave mean DTW 1.52 mm in 7-9 s per shape, 1700 steps 1.50 mm in 8-9 s,
+/// against 1.47 mm in 10-11 s for 1500 steps of the central difference before (README,
+/// "Measured").
+pub const DEFAULT_STEPS: usize = 1700;
+
 /// Feature length scale of [`TrainConfig::default`], normalised units.
 pub const DEFAULT_LENGTH_SCALE: f64 = 0.8;
 
@@ -115,8 +122,8 @@ pub struct TrainConfig {
     /// Weight of the start-energy constraint (0 = off).
     pub energy_weight: f64,
     /// Weight of the velocity term of the trajectory loss (0 = off): the rollout's
-    /// velocity at each sample (central difference over one demo sample) against the
-    /// demonstrated one, times `1 / alpha`, squared.
+    /// velocity from each sample to the next (its difference quotient) against the mean of
+    /// the two samples' demonstrated velocities, times `1 / alpha`, squared.
     #[serde(default)]
     pub velocity_weight: f64,
     /// Weight of the end term of the trajectory loss (0 = off): per demonstration, the
@@ -172,7 +179,7 @@ impl Default for TrainConfig {
             end_weight: DEFAULT_END_WEIGHT,
             finite_time: DEFAULT_FINITE_TIME,
             arrival_fraction: DEFAULT_ARRIVAL_FRACTION,
-            steps: 1500,
+            steps: DEFAULT_STEPS,
             batch: 128,
             lr: 1e-3,
             lr_schedule: LrSchedule::Constant,
@@ -884,57 +891,60 @@ impl LossEngine<'_> {
     }
 
     /// The velocity term of sample `s` (see [`TrainConfig::velocity_weight`]): the rollout
-    /// at the neighbouring sample times `t-`, `t+` (one-sided at a demo's ends), its
-    /// difference quotient against the demonstrated velocity. Adds the gradients to `grad`
-    /// and to `gy0` (this demo's latent start first); returns the loss share.
+    /// at the next sample time (the previous one at a demo's end) through a second pass,
+    /// the difference quotient from the sample's own rollout point `x_k` (its tape is the
+    /// caller's) against the mean of the two samples' demonstrated velocities (the
+    /// derivative at the midpoint, to second order). Adds the neighbour's gradients to
+    /// `grad`, `gy0` (this demo's latent start first) and `g_eps`, and `dL/dx_k` to `g_k`;
+    /// returns the loss share.
     #[expect(
         clippy::too_many_arguments,
-        reason = "the sample, its latent start, the blend, the step and the three gradients it adds to are separate"
+        reason = "the sample, its rollout point, its latent start, the blend, the step and the four gradients it adds to are separate"
     )]
     fn velocity_term(
         &self,
         s: &Sample,
+        x_k: &[f64],
         y0n: &[f64],
         b: f64,
         eps: f64,
         grad: &mut [f64],
         gy0: &mut [f64],
         g_eps: &mut f64,
+        g_k: &mut [f64],
     ) -> f64 {
         let flow = self.flow;
         let d = flow.dim();
         let t = &self.demos.t[s.demo];
-        let (lo, hi) = (s.k.saturating_sub(1), (s.k + 1).min(t.len() - 1));
-        let span = t[hi] - t[lo];
-        if span <= 0.0 {
+        let next = if s.k + 1 < t.len() {
+            s.k + 1
+        } else {
+            s.k.saturating_sub(1)
+        };
+        let span = t[next] - t[s.k];
+        if span == 0.0 {
             return 0.0;
         }
-        let v = &self.demos.vel[s.demo][s.k * d..s.k * d + d];
-        let mut tapes = [Tape::new(flow), Tape::new(flow)];
-        let scales = [t[lo], t[hi]].map(|tk| RolloutScale::at(self.alpha, eps, y0n, tk));
-        for (tape, scale) in tapes.iter_mut().zip(&scales) {
-            let mut y = [0.0; super::model::MAX_DIM];
-            for a in 0..d {
-                y[a] = y0n[a] * scale.c;
-            }
-            pass_recorded(flow, &y[..d], tape, true);
+        let vel = &self.demos.vel[s.demo];
+        let mut tape = Tape::new(flow);
+        let scale = RolloutScale::at(self.alpha, eps, y0n, t[next]);
+        let mut y = [0.0; super::model::MAX_DIM];
+        for a in 0..d {
+            y[a] = y0n[a] * scale.c;
         }
+        pass_recorded(flow, &y[..d], &mut tape, true);
         let w = self.velocity_weight / (self.alpha * self.alpha);
         let mut loss = 0.0;
-        let mut g_hi = [0.0; super::model::MAX_DIM];
+        let mut g_next = [0.0; super::model::MAX_DIM];
         for a in 0..d {
-            let r = (tapes[1].out[a] - tapes[0].out[a]) / span - v[a];
+            let demonstrated = 0.5 * (vel[s.k * d + a] + vel[next * d + a]);
+            let r = (tape.out[a] - x_k[a]) / span - demonstrated;
             loss += w * r * r / b;
-            g_hi[a] = 2.0 * w * r / b / span;
+            g_next[a] = 2.0 * w * r / b / span;
+            g_k[a] -= g_next[a];
         }
-        let mut g_lo = [0.0; super::model::MAX_DIM];
-        for a in 0..d {
-            g_lo[a] = -g_hi[a];
-        }
-        for (k, (tape, g)) in tapes.iter().zip([&mut g_lo, &mut g_hi]).enumerate() {
-            pass_backward(flow, tape, &mut g[..d], grad, true);
-            *g_eps += scales[k].add_start_gradient(y0n, &g[..d], &mut gy0[..d]);
-        }
+        pass_backward(flow, &tape, &mut g_next[..d], grad, true);
+        *g_eps += scale.add_start_gradient(y0n, &g_next[..d], &mut gy0[..d]);
         loss
     }
 
@@ -972,23 +982,27 @@ impl LossEngine<'_> {
                         loss += r * r / b;
                         g[a] = 2.0 * r / b;
                     }
-                    pass_backward(flow, &tape, &mut g[..d], &mut grad, true);
-                    g_eps += scale.add_start_gradient(
-                        y0n,
-                        &g[..d],
-                        &mut gy0[s.demo * d..s.demo * d + d],
-                    );
                     if self.velocity_weight > 0.0 {
+                        let mut x_k = [0.0; super::model::MAX_DIM];
+                        x_k[..d].copy_from_slice(&tape.out[..d]);
                         loss += self.velocity_term(
                             s,
+                            &x_k[..d],
                             y0n,
                             b,
                             eps,
                             &mut grad,
                             &mut gy0[s.demo * d..],
                             &mut g_eps,
+                            &mut g[..d],
                         );
                     }
+                    pass_backward(flow, &tape, &mut g[..d], &mut grad, true);
+                    g_eps += scale.add_start_gradient(
+                        y0n,
+                        &g[..d],
+                        &mut gy0[s.demo * d..s.demo * d + d],
+                    );
                 }
                 LossKind::Latent => {
                     pass_recorded(flow, x, &mut tape, false);
@@ -1731,6 +1745,9 @@ mod experiments {
         let spec = std::env::var("MOTION_EXP").unwrap_or_default();
         for item in spec.split(';').filter(|s| !s.is_empty()) {
             let mut c = TrainConfig::default();
+            // `aniso=1`: train on the shape with each axis stretched to the larger extent
+            // (per-axis normalisation, as the public SDS-EF does), score back in mm.
+            let mut aniso = false;
             for kv in item.split(',') {
                 let (k, v) = kv.split_once('=').unwrap();
                 match k {
@@ -1751,6 +1768,7 @@ mod experiments {
                     "vel" => c.velocity_weight = v.parse().unwrap(),
                     "endw" => c.end_weight = v.parse().unwrap(),
                     "sched" => c.lr_schedule = v.parse().unwrap(),
+                    "aniso" => aniso = v == "1",
                     other => panic!("{other}"),
                 }
             }
@@ -1759,11 +1777,46 @@ mod experiments {
             for name in shapes.split(',') {
                 let shape = crate::lasa::load_shape(name, &dir).unwrap();
                 let t = Instant::now();
-                let demos = Demos::from_lasa(&shape, c.stride).unwrap();
+                let k = if aniso {
+                    let extent = |a: usize| {
+                        shape
+                            .demos
+                            .iter()
+                            .flat_map(|d| d.pos.iter().map(move |p| p[a].abs()))
+                            .fold(0.0f64, f64::max)
+                    };
+                    let (ex, ey) = (extent(0), extent(1));
+                    [ex.max(ey) / ex, ex.max(ey) / ey]
+                } else {
+                    [1.0, 1.0]
+                };
+                let mut stretched = shape.clone();
+                for d in &mut stretched.demos {
+                    for p in d
+                        .pos
+                        .iter_mut()
+                        .chain(d.vel.iter_mut())
+                        .chain(d.acc.iter_mut())
+                    {
+                        p.x *= k[0];
+                        p.y *= k[1];
+                    }
+                }
+                let demos = Demos::from_lasa(&stretched, c.stride).unwrap();
                 let (model, rep) = train(&demos, &c, |_, _| {}).unwrap();
                 let s = t.elapsed().as_secs_f64();
                 secs += s;
-                let sc = score_lasa(&model, &shape).unwrap();
+                let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
+                let goal = [model.goal()[0] / k[0], model.goal()[1] / k[1]];
+                let sc = score_lasa_rollout(&shape, &goal, horizon, |start, times, out| {
+                    let st = [start[0] * k[0], start[1] * k[1]];
+                    model.generate(&st, times, out);
+                    for p in out.chunks_exact_mut(2) {
+                        p[0] /= k[0];
+                        p[1] /= k[1];
+                    }
+                })
+                .unwrap();
                 println!(
                     "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} cp/demo {:.3} peak {:.2} turn {:.1}/{:.1} loss {:.2e} {s:.2}s",
                     sc.dtw_mm,
