@@ -9,7 +9,8 @@
 //!   divided by the mean latent start energy `D = mean_n |G(x_0^n)|^2` so that shrinking
 //!   `G` does not lower it, plus the anti-collapse guard `(ln(D / D_id))^2`, `D_id` the
 //!   value of the identity map.
-//! - The original velocity loss through the Jacobian lives in [`super::baseline`].
+//! - The original SDS-EF's velocity loss (with its learned speed) is rebuilt in
+//!   [`super::reference_ef`].
 //! - The latent clock of the trajectory loss: eq. (5)'s `e^{-alpha t}`, or by default the
 //!   finite-time law of [`super::latent_scale`] ([`TrainConfig::finite_time`]), under which
 //!   the rollouts reach the goal at about the demonstrations' duration.
@@ -1209,7 +1210,7 @@ pub fn score_lasa_rollout(
 }
 
 /// candle versions of `G`, `G^{-1}` and the trajectory loss: the autograd reference for the
-/// hand-written gradients (tests) and the building blocks of the velocity baseline.
+/// hand-written gradients (tests).
 pub mod reference {
     use candle_core::{D, DType, Device, Result, Tensor};
 
