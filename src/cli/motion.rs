@@ -77,7 +77,7 @@ pub enum MotionCommand {
         model_dir: Option<PathBuf>,
         #[command(flatten)]
         train: ModelArgs,
-        /// Print JSON: {"files": [...], "table1": {...}}.
+        /// Print JSON: {"files": [...], "table1": {...}} (sdsef-velocity: {"files": [...]}).
         #[arg(long)]
         json: bool,
         /// Write over the figures and tables already in --out.
