@@ -460,17 +460,27 @@ fn kmp_scores(shape: &LasaShape) -> anyhow::Result<(ShapeScores, f64)> {
 /// `lasa bench --method sdsef-velocity`: the public SDS-EF rebuilt
 /// ([`reference_ef`]), trained and scored like the flows.
 fn reference_scores(shape: &LasaShape, args: &ModelArgs) -> anyhow::Result<(ShapeScores, f64)> {
-    let config = args.reference_config()?;
-    let bar = progress_bar(config.epochs, &shape.name);
-    let (model, report) = reference_ef::train_reference(shape, &config, |epoch, loss| {
-        bar.set_position(epoch as u64 + 1);
-        bar.set_message(format!("{loss:.3e}"));
-    })
-    .with_context(|| format!("training the SDS-EF reference on {}", shape.name))?;
-    bar.finish_and_clear();
+    let (model, report) = train_reference_shape(shape, &args.reference_config()?, "")?;
     let scores = reference_ef::score_lasa(&model, shape)
         .with_context(|| format!("scoring the SDS-EF reference on {}", shape.name))?;
     Ok((scores, report.seconds))
+}
+
+/// Trains the public SDS-EF rebuilt on `shape` (with a progress bar); `which` names the
+/// demonstrations used in an error (empty: all of them).
+fn train_reference_shape(
+    shape: &LasaShape,
+    config: &ReferenceConfig,
+    which: &str,
+) -> anyhow::Result<(reference_ef::ReferenceEf, train::TrainReport)> {
+    let bar = progress_bar(config.epochs, &shape.name);
+    let trained = reference_ef::train_reference(shape, config, |epoch, loss| {
+        bar.set_position(epoch as u64 + 1);
+        bar.set_message(format!("{loss:.3e}"));
+    })
+    .with_context(|| format!("training the SDS-EF reference on {}{which}", shape.name))?;
+    bar.finish_and_clear();
+    Ok(trained)
 }
 
 fn kmp_unavailable() -> anyhow::Error {
@@ -556,19 +566,7 @@ fn protocol_bench(version: &str, list: &str, model: &ModelArgs, json: bool) -> a
             }
             Method::SdsefVelocity => {
                 let config = model.reference_config()?;
-                let bar = progress_bar(config.epochs, &shape.name);
-                let (trained, report) =
-                    reference_ef::train_reference(&training, &config, |epoch, loss| {
-                        bar.set_position(epoch as u64 + 1);
-                        bar.set_message(format!("{loss:.3e}"));
-                    })
-                    .with_context(|| {
-                        format!(
-                            "training the SDS-EF reference on {} (demos 1-4)",
-                            shape.name
-                        )
-                    })?;
-                bar.finish_and_clear();
+                let (trained, report) = train_reference_shape(&training, &config, " (demos 1-4)")?;
                 (protocol::score_reference(&trained, shape)?, report.seconds)
             }
             Method::Sdsef => {
@@ -1089,19 +1087,9 @@ fn reference_figures(
     let mut files = Vec::new();
     for name in names {
         let shape = lasa::load_shape(name, &dir)?;
-        let bar = progress_bar(config.epochs, &shape.name);
-        let (model, _) = reference_ef::train_reference(&shape, &config, |epoch, loss| {
-            bar.set_position(epoch as u64 + 1);
-            bar.set_message(format!("{loss:.3e}"));
-        })
-        .with_context(|| format!("training the SDS-EF reference on {}", shape.name))?;
-        bar.finish_and_clear();
+        let (model, _) = train_reference_shape(&shape, &config, "")?;
         let rollout = RolloutOptions::for_shape(&shape);
-        let finish = modulation::FinishOptions::within(
-            modulation::REPRODUCE_FINISH_MM,
-            &rollout,
-            modulation::REPRODUCE_FINISH_FACTOR,
-        );
+        let finish = modulation::FinishOptions::for_reproduction(&rollout);
         let reproductions: Vec<Vec<[f64; 2]>> = shape
             .demos
             .iter()

@@ -375,12 +375,7 @@ impl<'m> Scene<'m> {
                 ),
             });
         }
-        let demos: Vec<Vec<[f64; 2]>> = shape
-            .demos
-            .iter()
-            .map(|d| d.pos.iter().map(|p| [p.x, p.y]).collect())
-            .filter(|d: &Vec<[f64; 2]>| !d.is_empty())
-            .collect();
+        let demos = demo_points(shape);
         let region = DataRegion::from_shape(shape).ok_or_else(|| FigureError::Shape {
             name: shape.name.clone(),
             reason: "it has no demonstration samples".into(),
@@ -392,11 +387,7 @@ impl<'m> Scene<'m> {
         let options = ModulationOptions {
             rollout,
             region_policy: RegionPolicy::Warn,
-            finish: Some(modulation::FinishOptions::within(
-                modulation::REPRODUCE_FINISH_MM,
-                &rollout,
-                modulation::REPRODUCE_FINISH_FACTOR,
-            )),
+            finish: Some(modulation::FinishOptions::for_reproduction(&rollout)),
             ..ModulationOptions::default()
         };
         Ok(Self {
@@ -539,10 +530,7 @@ pub fn write_motion_figures(
     shape: &LasaShape,
     out_dir: &Path,
 ) -> Result<FigureSet, FigureError> {
-    std::fs::create_dir_all(out_dir).map_err(|source| FigureError::Io {
-        path: out_dir.to_owned(),
-        source,
-    })?;
+    create_out_dir(out_dir)?;
     let scene = Scene::new(model, shape)?;
     let name = &shape.name;
     let mut files = Vec::new();
@@ -565,6 +553,24 @@ pub fn write_motion_figures(
         files,
         table1: None,
     })
+}
+
+/// Creates the figures' directory (and its parents) if needed.
+fn create_out_dir(out_dir: &Path) -> Result<(), FigureError> {
+    std::fs::create_dir_all(out_dir).map_err(|source| FigureError::Io {
+        path: out_dir.to_owned(),
+        source,
+    })
+}
+
+/// The shape's non-empty demonstrations as 2-D points, mm.
+fn demo_points(shape: &LasaShape) -> Vec<Vec<[f64; 2]>> {
+    shape
+        .demos
+        .iter()
+        .map(|d| d.pos.iter().map(|p| [p.x, p.y]).collect())
+        .filter(|d: &Vec<[f64; 2]>| !d.is_empty())
+        .collect()
 }
 
 fn reproductions(scene: &Scene<'_>) -> Result<Vec<Trajectory>, FigureError> {
@@ -628,17 +634,9 @@ pub fn write_reproduction_figure(
     reproductions: &[Vec<[f64; 2]>],
     out_dir: &Path,
 ) -> Result<PathBuf, FigureError> {
-    std::fs::create_dir_all(out_dir).map_err(|source| FigureError::Io {
-        path: out_dir.to_owned(),
-        source,
-    })?;
-    let demos: Vec<Vec<[f64; 2]>> = shape
-        .demos
-        .iter()
-        .map(|d| d.pos.iter().map(|p| [p.x, p.y]).collect())
-        .collect();
+    create_out_dir(out_dir)?;
     let path = out_dir.join(format!("{}_reproduction.png", shape.name));
-    draw_reproductions(&path, &shape.name, &demos, reproductions)?;
+    draw_reproductions(&path, &shape.name, &demo_points(shape), reproductions)?;
     Ok(path)
 }
 

@@ -892,20 +892,21 @@ impl LossEngine<'_> {
     }
 
     /// The velocity term of sample `s` (see [`TrainConfig::velocity_weight`]): the rollout
-    /// at the next sample time (the previous one at a demo's end) through a second pass,
-    /// the difference quotient from the sample's own rollout point `x_k` (its tape is the
-    /// caller's) against the mean of the two samples' demonstrated velocities (the
-    /// derivative at the midpoint, to second order). Adds the neighbour's gradients to
-    /// `grad`, `gy0` (this demo's latent start first) and `g_eps`, and `dL/dx_k` to `g_k`;
-    /// returns the loss share.
+    /// at the next sample time (the previous one at a demo's end) through a second pass
+    /// (recorded on `next_tape`), the difference quotient from the sample's own rollout
+    /// point `x_k` (the caller's pass) against the mean of the two samples' demonstrated
+    /// velocities (the derivative at the midpoint, to second order). Adds the neighbour's
+    /// gradients to `grad`, `gy0` (this demo's latent start first) and `g_eps`, and
+    /// `dL/dx_k` to `g_k`; returns the loss share.
     #[expect(
         clippy::too_many_arguments,
-        reason = "the sample, its rollout point, its latent start, the blend, the step and the four gradients it adds to are separate"
+        reason = "the sample, its rollout point, the neighbour's tape, its latent start, the blend, the step and the four gradients it adds to are separate"
     )]
     fn velocity_term(
         &self,
         s: &Sample,
         x_k: &[f64],
+        next_tape: &mut Tape,
         y0n: &[f64],
         b: f64,
         eps: f64,
@@ -927,13 +928,13 @@ impl LossEngine<'_> {
             return 0.0;
         }
         let vel = &self.demos.vel[s.demo];
-        let mut tape = Tape::new(flow);
+        let tape = next_tape;
         let scale = RolloutScale::at(self.alpha, eps, y0n, t[next]);
         let mut y = [0.0; super::model::MAX_DIM];
         for a in 0..d {
             y[a] = y0n[a] * scale.c;
         }
-        pass_recorded(flow, &y[..d], &mut tape, true);
+        pass_recorded(flow, &y[..d], tape, true);
         let w = self.velocity_weight / (self.alpha * self.alpha);
         let mut loss = 0.0;
         let mut g_next = [0.0; super::model::MAX_DIM];
@@ -944,7 +945,7 @@ impl LossEngine<'_> {
             g_next[a] = 2.0 * w * r / b / span;
             g_k[a] -= g_next[a];
         }
-        pass_backward(flow, &tape, &mut g_next[..d], grad, true);
+        pass_backward(flow, tape, &mut g_next[..d], grad, true);
         *g_eps += scale.add_start_gradient(y0n, &g_next[..d], &mut gy0[..d]);
         loss
     }
@@ -962,6 +963,8 @@ impl LossEngine<'_> {
         let mut grad = vec![0.0; flow.theta.len()];
         let mut gy0 = vec![0.0; y0.len()];
         let mut tape = Tape::new(flow);
+        // The velocity term's second pass, at the neighbouring sample.
+        let mut next_tape = Tape::new(flow);
         let mut loss = 0.0;
         let mut g_eps = 0.0;
         for s in part {
@@ -984,11 +987,10 @@ impl LossEngine<'_> {
                         g[a] = 2.0 * r / b;
                     }
                     if self.velocity_weight > 0.0 {
-                        let mut x_k = [0.0; super::model::MAX_DIM];
-                        x_k[..d].copy_from_slice(&tape.out[..d]);
                         loss += self.velocity_term(
                             s,
-                            &x_k[..d],
+                            &tape.out[..d],
+                            &mut next_tape,
                             y0n,
                             b,
                             eps,

@@ -5,7 +5,7 @@ use serde::Serialize;
 
 use super::{
     DataRegion, FinishOptions, GoalShift, ModulationError, ModulationOptions, ModulationRequest,
-    Obstacle, modulate,
+    Obstacle, RolloutOptions, modulate,
 };
 use crate::lasa::LasaShape;
 use crate::motion::LatentMotion;
@@ -54,6 +54,14 @@ pub struct ReproduceReport {
 pub const REPRODUCE_FINISH_MM: f64 = 0.5;
 /// ... or this many times the demonstrations' samples.
 pub const REPRODUCE_FINISH_FACTOR: usize = 4;
+
+impl FinishOptions {
+    /// How `lasa reproduce` and the figures finish a rollout sampled like `rollout`: within
+    /// [`REPRODUCE_FINISH_MM`] of the goal, at most [`REPRODUCE_FINISH_FACTOR`] x its samples.
+    pub fn for_reproduction(rollout: &RolloutOptions) -> Self {
+        Self::within(REPRODUCE_FINISH_MM, rollout, REPRODUCE_FINISH_FACTOR)
+    }
+}
 
 /// Runs `lasa reproduce` on a 2-D model of `shape`: one modulated motion per start, starts
 /// and via points checked against the shape's [`DataRegion`], sampled like its demos and on
@@ -115,11 +123,7 @@ pub fn reproduce(
     for start in &starts {
         let mut options = request.options;
         if options.finish.is_none() {
-            options.finish = Some(FinishOptions::within(
-                REPRODUCE_FINISH_MM,
-                &options.rollout,
-                REPRODUCE_FINISH_FACTOR,
-            ));
+            options.finish = Some(FinishOptions::for_reproduction(&options.rollout));
         }
         let motion = modulate(
             model,
