@@ -184,7 +184,7 @@ pub(super) fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>
 }
 
 /// Method and model options shared by `train` and `bench`; unset options take the method's
-/// defaults (sdsef: 8 layers x 128 features, length scale 0.8, 1700 steps of 128 samples, lr 1e-3;
+/// defaults (sdsef: 8 layers x 128 features, length scale 0.8, path loss, 1500 steps of 128 samples, lr 1e-3;
 /// sdsef-velocity, `bench` only: the public reference's pipeline and model, 10 x 200, length
 /// scale 0.45, lr 1e-4, full batch, 5000 epochs).
 #[derive(Debug, Clone, Args, Serialize)]
@@ -218,9 +218,22 @@ pub struct ModelArgs {
     /// last step).
     #[arg(long)]
     pub lr_schedule: Option<String>,
-    /// Loss (sdsef): trajectory or latent.
+    /// Loss (sdsef): path (default), trajectory or latent.
     #[arg(long)]
     pub loss: Option<String>,
+    /// Weight of the clock term of the path loss (sdsef), 0 = off.
+    #[arg(long, allow_hyphen_values = true)]
+    pub clock_weight: Option<f64>,
+    /// Path loss (sdsef): this share of the steps, first, are trajectory steps, in [0, 1].
+    #[arg(long, allow_hyphen_values = true)]
+    pub path_warmup: Option<f64>,
+    /// Path loss (sdsef): after the warm-up, this share of the steps are path steps, the
+    /// others trajectory steps, interleaved, in [0, 1].
+    #[arg(long, allow_hyphen_values = true)]
+    pub path_step_share: Option<f64>,
+    /// Weight of the velocity term of the path loss (sdsef), 0 = off.
+    #[arg(long, allow_hyphen_values = true)]
+    pub path_velocity_weight: Option<f64>,
     /// Weight of the start-energy constraint (sdsef), 0 = off.
     #[arg(long, allow_hyphen_values = true)]
     pub energy_weight: Option<f64>,
@@ -337,6 +350,18 @@ impl ModelArgs {
         if let Some(v) = finite("end-weight", self.end_weight)? {
             c.end_weight = v;
         }
+        if let Some(v) = finite("clock-weight", self.clock_weight)? {
+            c.clock_weight = v;
+        }
+        if let Some(v) = finite("path-warmup", self.path_warmup)? {
+            c.path_warmup = v;
+        }
+        if let Some(v) = finite("path-step-share", self.path_step_share)? {
+            c.path_step_share = v;
+        }
+        if let Some(v) = finite("path-velocity-weight", self.path_velocity_weight)? {
+            c.path_velocity_weight = v;
+        }
         if let Some(v) = finite("arrival-fraction", self.arrival_fraction)? {
             c.arrival_fraction = v;
         }
@@ -362,11 +387,15 @@ impl ModelArgs {
             || self.onset_fraction.is_some()
             || self.velocity_weight.is_some()
             || self.end_weight.is_some()
+            || self.clock_weight.is_some()
+            || self.path_warmup.is_some()
+            || self.path_step_share.is_some()
+            || self.path_velocity_weight.is_some()
             || self.latent_law.is_some()
             || self.arrival_fraction.is_some()
         {
             anyhow::bail!(
-                "--loss, --batch, --lr-schedule, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --latent-law and --arrival-fraction apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
+                "--loss, --batch, --lr-schedule, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law and --arrival-fraction apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
             );
         }
         if self.end_ratio.is_some() {

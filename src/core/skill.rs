@@ -58,7 +58,7 @@ use crate::motion::modulation::{
     GoalShift, ModulatedMotion, ModulationOptions, ModulationRequest, Obstacle, ObstacleOutcome,
     RegionPolicy, RolloutOptions, modulate,
 };
-use crate::motion::train::{Demos, LrSchedule, TrainConfig, train};
+use crate::motion::train::{Demos, LossKind, LrSchedule, TrainConfig, train};
 use crate::phase_reference::{PhaseGate, PhaseReference, distance_to_polyline};
 use crate::recording::{Recording, TaskScene};
 use crate::robot::control::{
@@ -271,7 +271,9 @@ impl Default for SkillOptions {
         // The skill's plans and phase reference are built on eq. (4), `yd = -alpha y`.
         motion.finite_time = false;
         motion.end_ratio = 1e-3;
-        // The shipped skill was trained at a constant learning rate for 1500 steps.
+        // The shipped skill was trained with the trajectory loss (its phase reference
+        // follows the demonstrations' clock) at a constant learning rate for 1500 steps.
+        motion.loss = LossKind::Trajectory;
         motion.lr = 1e-3;
         motion.lr_schedule = LrSchedule::Constant;
         motion.steps = 1500;

@@ -154,8 +154,24 @@ fn bad_motion_input_is_a_clear_error() {
         "1.5",
     ]);
     assert!(err.contains("arrival_fraction"), "{err}");
+    // The path loss's options are checked at the boundary, naming the field.
+    for (option, field) in [
+        (["--path-warmup", "1.5"], "path_warmup"),
+        (["--path-step-share", "-0.1"], "path_step_share"),
+        (["--clock-weight", "-1"], "clock_weight"),
+        (["--path-velocity-weight", "inf"], "--path-velocity-weight"),
+    ] {
+        let err =
+            run_failing(&[["lasa", "train", "--shape", "Angle"].as_slice(), &option].concat());
+        assert!(err.contains(field), "{err}");
+    }
     // Options of sdsef only are refused for the reference, naming them.
-    for option in [["--latent-law", "exponential"], ["--lr-schedule", "cosine"]] {
+    for option in [
+        ["--latent-law", "exponential"],
+        ["--lr-schedule", "cosine"],
+        ["--clock-weight", "2"],
+        ["--path-warmup", "0.5"],
+    ] {
         let bench = [
             "lasa",
             "bench",

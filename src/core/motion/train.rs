@@ -2,7 +2,21 @@
 //!
 //! The loss is not stated in the paper (docs/method.md#training-loss, our reading). Selectable:
 //!
-//! - [`LossKind::Trajectory`] (default), eq. (5) rolled out: `x_hat(t_k) =
+//! - [`LossKind::Path`] (default): the path without the timing, then the timing along
+//!   the latent rays. A sample `x_k` of demo `n` gets its phase on the demo's latent ray,
+//!   `c_k = <G(x_k), y0> / |y0|^2` clipped to `[0, 1]` (`y0 = G(x_0)`), and the rollout
+//!   point at that phase, `G^{-1}(c_k y0)`, is fitted to `x_k`; the gradient flows through
+//!   `c_k` too. Since the clock does not shape the paths, `G` need not bend them to fit
+//!   the timing, as it must under the trajectory loss. The timing is fitted along the rays
+//!   by a clock term ([`TrainConfig::clock_weight`], `c_k` against the latent clock at
+//!   `t_k`) and a velocity term ([`TrainConfig::path_velocity_weight`], the latent law run
+//!   on from `c_k` to the next sample's time, against the demonstrated velocity; without it
+//!   the reproductions' speed peaked at up to 2.2 x the demos'). The phases only mean
+//!   something once the rays follow the demonstrations, so the first
+//!   [`TrainConfig::path_warmup`] of the steps are trajectory steps (without it GShape's
+//!   rays took short cuts); [`TrainConfig::path_step_share`] below 1 keeps trajectory steps
+//!   interleaved after it (measured worse; README, "Measured").
+//! - [`LossKind::Trajectory`], eq. (5) rolled out: `x_hat(t_k) =
 //!   G^{-1}(G(x_0) e^{-alpha t_k})` against the demonstration `x_k`, mean squared error in
 //!   normalised units over a random mini-batch of samples.
 //! - [`LossKind::Latent`], latent straightness: `G(x_k)` against `e^{-alpha t_k} G(x_0)`,
@@ -24,9 +38,10 @@
 //! autograd in the tests) and computed on two threads; candle's `AdamW` updates one flat
 //! parameter tensor. Everything is seeded: the same config gives the same model.
 //!
-//! Why trajectory matching is the default: it optimises the reproduced positions
-//! themselves, which is what DTW / SEA / final error measure; see the README for the
-//! measured comparison.
+//! Why path matching is the default: like trajectory matching it optimises the reproduced
+//! positions themselves, which is what DTW / SEA / final error measure, but without asking
+//! the paths to absorb the demonstrations' timing; over the 30 LASA shapes it lowered mean
+//! DTW from 1.50 to 1.33 mm and SEA from 141.1 to 131.0 mm^2 (README, "Measured").
 
 use std::time::Instant;
 
@@ -65,6 +80,7 @@ pub enum TrainError {
 pub enum LossKind {
     Trajectory,
     Latent,
+    Path,
 }
 
 impl std::str::FromStr for LossKind {
@@ -73,8 +89,9 @@ impl std::str::FromStr for LossKind {
         match s {
             "trajectory" => Ok(Self::Trajectory),
             "latent" => Ok(Self::Latent),
+            "path" => Ok(Self::Path),
             other => Err(format!(
-                "unknown loss '{other}': expected trajectory or latent"
+                "unknown loss '{other}': expected trajectory, latent or path"
             )),
         }
     }
@@ -99,15 +116,33 @@ pub const DEFAULT_END_RATIO: f64 = 0.05;
 /// Velocity weight of [`TrainConfig::default`].
 pub const DEFAULT_VELOCITY_WEIGHT: f64 = 1.0;
 
+/// Clock weight of [`TrainConfig::default`] ([`TrainConfig::clock_weight`]).
+pub const DEFAULT_CLOCK_WEIGHT: f64 = 1.0;
+
+/// Path warm-up of [`TrainConfig::default`] ([`TrainConfig::path_warmup`]).
+pub const DEFAULT_PATH_WARMUP: f64 = 0.3;
+
+/// Share of path steps after the warm-up, [`TrainConfig::default`]
+/// ([`TrainConfig::path_step_share`]).
+pub const DEFAULT_PATH_STEP_SHARE: f64 = 1.0;
+
+/// Weight of the path loss's velocity term, [`TrainConfig::default`]
+/// ([`TrainConfig::path_velocity_weight`]).
+pub const DEFAULT_PATH_VELOCITY_WEIGHT: f64 = 0.3;
+
+fn default_path_step_share() -> f64 {
+    1.0
+}
+
 /// Onset trimming of [`TrainConfig::default`] (see [`Demos::with_onset`]).
 pub const DEFAULT_ONSET_FRACTION: f64 = 0.0;
 
-/// Optimiser steps of [`TrainConfig::default`]: 1700. The velocity term sharing the
-/// sample's own rollout pass made a step about a quarter cheaper; over the 30 LASA shapes,
-/// 1500 steps of it gave mean DTW 1.52 mm in 7-9 s per shape, 1700 steps 1.50 mm in 8-9 s,
-/// against 1.47 mm in 10-11 s for 1500 steps of the central difference before (README,
+/// Optimiser steps of [`TrainConfig::default`]: 1500. A path step with its velocity term
+/// costs about 1.25 x a trajectory step (a forward and two inverse passes against two
+/// inverse passes), so 1500 steps of the default schedule (30 % trajectory, then path)
+/// take about as long as the 1700 trajectory steps of the default before (README,
 /// "Measured").
-pub const DEFAULT_STEPS: usize = 1700;
+pub const DEFAULT_STEPS: usize = 1500;
 
 /// Feature length scale of [`TrainConfig::default`], normalised units.
 pub const DEFAULT_LENGTH_SCALE: f64 = 0.8;
@@ -127,6 +162,24 @@ pub struct TrainConfig {
     /// the two samples' demonstrated velocities, times `1 / alpha`, squared.
     #[serde(default)]
     pub velocity_weight: f64,
+    /// Weight of the clock term of the path loss ([`LossKind::Path`]): the squared
+    /// difference between a sample's phase on its latent ray and the latent clock's at
+    /// the sample's time.
+    #[serde(default)]
+    pub clock_weight: f64,
+    /// With [`LossKind::Path`]: this share of the steps, first, are trajectory steps (the
+    /// phases of the path loss need a `G` whose rays already follow the demonstrations).
+    #[serde(default)]
+    pub path_warmup: f64,
+    /// With [`LossKind::Path`]: after the warm-up, this share of the steps are path steps,
+    /// the others trajectory steps, interleaved ([`TrainConfig::loss_at`]).
+    #[serde(default = "default_path_step_share")]
+    pub path_step_share: f64,
+    /// Weight of the velocity term of the path loss (0 = off): from the rollout point at
+    /// a sample's phase, the latent law run on to the next sample's time; the difference
+    /// quotient against the demonstrated velocity, as in [`TrainConfig::velocity_weight`].
+    #[serde(default)]
+    pub path_velocity_weight: f64,
     /// Weight of the end term of the trajectory loss (0 = off): per demonstration, the
     /// rollout at its last time against its last sample, squared, mean over demos.
     #[serde(default)]
@@ -174,9 +227,13 @@ impl Default for TrainConfig {
                 length_scale: DEFAULT_LENGTH_SCALE,
                 ..FlowConfig::default()
             },
-            loss: LossKind::Trajectory,
+            loss: LossKind::Path,
             energy_weight: 0.0,
             velocity_weight: DEFAULT_VELOCITY_WEIGHT,
+            clock_weight: DEFAULT_CLOCK_WEIGHT,
+            path_warmup: DEFAULT_PATH_WARMUP,
+            path_step_share: DEFAULT_PATH_STEP_SHARE,
+            path_velocity_weight: DEFAULT_PATH_VELOCITY_WEIGHT,
             end_weight: DEFAULT_END_WEIGHT,
             finite_time: DEFAULT_FINITE_TIME,
             arrival_fraction: DEFAULT_ARRIVAL_FRACTION,
@@ -239,6 +296,22 @@ impl std::str::FromStr for LrSchedule {
 pub const MAX_BATCH: usize = 65_536;
 
 impl TrainConfig {
+    /// The loss of optimiser step `step`: with [`LossKind::Path`], the trajectory loss
+    /// during the warm-up ([`TrainConfig::path_warmup`]) and then on the steps the
+    /// interleaving of [`TrainConfig::path_step_share`] leaves to it (step `k` is a path
+    /// step when `floor((k + 1) share) > floor(k share)`); otherwise the configured loss.
+    pub fn loss_at(&self, step: usize) -> LossKind {
+        let share = self.path_step_share;
+        let path_step = ((step + 1) as f64 * share).floor() > (step as f64 * share).floor();
+        if self.loss == LossKind::Path
+            && ((step as f64) < self.path_warmup * self.steps as f64 || !path_step)
+        {
+            LossKind::Trajectory
+        } else {
+            self.loss
+        }
+    }
+
     pub fn validate(&self) -> Result<(), TrainError> {
         self.flow.validate()?;
         let bad = |field, value: String, reason| {
@@ -281,6 +354,22 @@ impl TrainConfig {
                 self.velocity_weight.to_string(),
                 "must be finite and >= 0",
             );
+        }
+        for (field, value) in [
+            ("clock_weight", self.clock_weight),
+            ("path_velocity_weight", self.path_velocity_weight),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return bad(field, value.to_string(), "must be finite and >= 0");
+            }
+        }
+        for (field, value) in [
+            ("path_warmup", self.path_warmup),
+            ("path_step_share", self.path_step_share),
+        ] {
+            if !(value.is_finite() && (0.0..=1.0).contains(&value)) {
+                return bad(field, value.to_string(), "must lie in [0, 1]");
+            }
         }
         if !(self.energy_weight.is_finite() && self.energy_weight >= 0.0) {
             return bad(
@@ -653,6 +742,10 @@ pub struct LossEngine<'a> {
     pub energy_weight: f64,
     /// [`TrainConfig::velocity_weight`] (trajectory loss only).
     pub velocity_weight: f64,
+    /// [`TrainConfig::clock_weight`] (path loss only).
+    pub clock_weight: f64,
+    /// [`TrainConfig::path_velocity_weight`] (path loss only).
+    pub path_velocity_weight: f64,
     /// [`TrainConfig::end_weight`] (trajectory loss only).
     pub end_weight: f64,
     /// The finite-time law's offset `eps` as a multiple of the mean latent start radius
@@ -737,7 +830,7 @@ impl LossEngine<'_> {
                     .sqrt()
             })
             .collect();
-        let trajectory = self.loss == LossKind::Trajectory;
+        let trajectory = matches!(self.loss, LossKind::Trajectory | LossKind::Path);
         let eps = if trajectory && self.offset_ratio > 0.0 {
             self.offset_ratio * radii.iter().sum::<f64>() / nd as f64
         } else {
@@ -917,6 +1010,29 @@ impl LossEngine<'_> {
     ) -> f64 {
         let flow = self.flow;
         let d = flow.dim();
+        let Some((next, span)) = self.neighbour(s) else {
+            return 0.0;
+        };
+        let tape = next_tape;
+        let scale = RolloutScale::at(self.alpha, eps, y0n, self.demos.t[s.demo][next]);
+        let mut g_next = [0.0; super::model::MAX_DIM];
+        let loss = self.velocity_fit(
+            s,
+            (next, span),
+            [self.velocity_weight, b],
+            (x_k, scale.c, y0n),
+            tape,
+            grad,
+            g_k,
+            &mut g_next[..d],
+        );
+        *g_eps += scale.add_start_gradient(y0n, &g_next[..d], &mut gy0[..d]);
+        loss
+    }
+
+    /// The sample after `s` in its demonstration (the one before at its end) and the time
+    /// from `s` to it; `None` if no time passes.
+    fn neighbour(&self, s: &Sample) -> Option<(usize, f64)> {
         let t = &self.demos.t[s.demo];
         let next = if s.k + 1 < t.len() {
             s.k + 1
@@ -924,29 +1040,210 @@ impl LossEngine<'_> {
             s.k.saturating_sub(1)
         };
         let span = t[next] - t[s.k];
-        if span == 0.0 {
-            return 0.0;
-        }
-        let vel = &self.demos.vel[s.demo];
-        let tape = next_tape;
-        let scale = RolloutScale::at(self.alpha, eps, y0n, t[next]);
+        (span != 0.0).then_some((next, span))
+    }
+
+    /// The fit both velocity terms share: the rollout point `to = G^{-1}(c y0)` (a pass
+    /// recorded on `tape`), the difference quotient `(to - from) / span` against the mean
+    /// of the demonstrated velocities at samples `s` and `next`, squared, times `weight /
+    /// alpha^2`, over the batch size `b`. Subtracts `dL/d to` from `g_from`, adds the
+    /// parameters' share to `grad` and writes `dL/d(c y0)` to `g_to`; returns the loss.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the sample, its neighbour, the weights, the two ends, a tape and three gradients"
+    )]
+    fn velocity_fit(
+        &self,
+        s: &Sample,
+        (next, span): (usize, f64),
+        [weight, b]: [f64; 2],
+        (from, c, y0n): (&[f64], f64, &[f64]),
+        tape: &mut Tape,
+        grad: &mut [f64],
+        g_from: &mut [f64],
+        g_to: &mut [f64],
+    ) -> f64 {
+        let flow = self.flow;
+        let d = flow.dim();
         let mut y = [0.0; super::model::MAX_DIM];
         for a in 0..d {
-            y[a] = y0n[a] * scale.c;
+            y[a] = y0n[a] * c;
         }
         pass_recorded(flow, &y[..d], tape, true);
-        let w = self.velocity_weight / (self.alpha * self.alpha);
+        let to = &tape.out[..d];
+        let vel = &self.demos.vel[s.demo];
+        let w = weight / (self.alpha * self.alpha);
         let mut loss = 0.0;
-        let mut g_next = [0.0; super::model::MAX_DIM];
         for a in 0..d {
             let demonstrated = 0.5 * (vel[s.k * d + a] + vel[next * d + a]);
-            let r = (tape.out[a] - x_k[a]) / span - demonstrated;
+            let r = (to[a] - from[a]) / span - demonstrated;
             loss += w * r * r / b;
-            g_next[a] = 2.0 * w * r / b / span;
-            g_k[a] -= g_next[a];
+            g_to[a] = 2.0 * w * r / b / span;
+            g_from[a] -= g_to[a];
         }
-        pass_backward(flow, tape, &mut g_next[..d], grad, true);
-        *g_eps += scale.add_start_gradient(y0n, &g_next[..d], &mut gy0[..d]);
+        pass_backward(flow, tape, g_to, grad, true);
+        loss
+    }
+
+    /// The path loss of sample `s`: its phase on its demo's latent ray, `c = <G(x), y0> /
+    /// |y0|^2` clipped to `[0, 1]`, the rollout point `G^{-1}(c y0)` against `x` (squared),
+    /// plus `clock_weight` times `(c - c(t))^2`, `c(t)` the latent clock
+    /// ([`super::latent_scale`]), plus the velocity term of [`Self::phase_velocity_term`].
+    /// The first term fits the path whatever the timing; the others fit the timing along
+    /// the ray. The tapes record the pass at `x`, at `c` and ahead of `c`. Adds the
+    /// gradients to `grad`, `gy0` (this demo's start) and `g_eps`; returns the loss share.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the sample, its latent start, the blend, the offset, three tapes and three gradients"
+    )]
+    fn path_sample(
+        &self,
+        s: &Sample,
+        y0n: &[f64],
+        b: f64,
+        eps: f64,
+        tapes: [&mut Tape; 3],
+        grad: &mut [f64],
+        gy0: &mut [f64],
+        g_eps: &mut f64,
+    ) -> f64 {
+        let flow = self.flow;
+        let d = flow.dim();
+        let [fwd, inv, ahead] = tapes;
+        let x = &self.demos.pos[s.demo][s.k * d..s.k * d + d];
+        let t = self.demos.t[s.demo][s.k];
+        pass_recorded(flow, x, fwd, false);
+        let r0sq = y0n.iter().map(|v| v * v).sum::<f64>();
+        if r0sq <= 0.0 {
+            return 0.0;
+        }
+        let raw = fwd.out[..d]
+            .iter()
+            .zip(y0n)
+            .map(|(a, b)| a * b)
+            .sum::<f64>()
+            / r0sq;
+        let c = raw.clamp(0.0, 1.0);
+        let mut y = [0.0; super::model::MAX_DIM];
+        for a in 0..d {
+            y[a] = y0n[a] * c;
+        }
+        pass_recorded(flow, &y[..d], inv, true);
+        let mut loss = 0.0;
+        let mut g = [0.0; super::model::MAX_DIM];
+        for a in 0..d {
+            let r = inv.out[a] - x[a];
+            loss += r * r / b;
+            g[a] = 2.0 * r / b;
+        }
+        let unclipped = raw > 0.0 && raw < 1.0;
+        let mut g_raw = 0.0;
+        if self.path_velocity_weight > 0.0 {
+            loss += self.phase_velocity_term(
+                s, c, unclipped, y0n, b, eps, &inv.out, ahead, grad, gy0, g_eps, &mut g, &mut g_raw,
+            );
+        }
+        pass_backward(flow, inv, &mut g[..d], grad, true);
+        // y = c y0: dL/dy0 += c g; dL/dc = <g, y0> while c is not clipped.
+        for a in 0..d {
+            gy0[a] += c * g[a];
+        }
+        if unclipped {
+            g_raw += g[..d].iter().zip(y0n).map(|(a, b)| a * b).sum::<f64>();
+        }
+        // The clock term.
+        if self.clock_weight > 0.0 {
+            let clock = RolloutScale::at(self.alpha, eps, y0n, t);
+            let e = raw - clock.c;
+            loss += self.clock_weight * e * e / b;
+            let ge = 2.0 * self.clock_weight * e / b;
+            g_raw += ge;
+            // d(-c(t))/dy0 through r0 and eps.
+            let k = -ge * clock.dc_dr0 / clock.r0;
+            if clock.dc_dr0 != 0.0 {
+                for a in 0..d {
+                    gy0[a] += k * y0n[a];
+                }
+            }
+            *g_eps += -ge * clock.dc_deps;
+        }
+        // raw = <G(x), y0> / |y0|^2.
+        let mut gyk = [0.0; super::model::MAX_DIM];
+        for a in 0..d {
+            gyk[a] = g_raw * y0n[a] / r0sq;
+            gy0[a] += g_raw * (fwd.out[a] - 2.0 * raw * y0n[a]) / r0sq;
+        }
+        pass_backward(flow, fwd, &mut gyk[..d], grad, false);
+        loss
+    }
+
+    /// The velocity term of the path loss: from the rollout point at the sample's phase
+    /// `c` (`x_c`), the latent law runs on for the time to the next sample (to phase `c'`,
+    /// through a pass recorded on `ahead`), and the difference quotient is fitted to the
+    /// mean of the two samples' demonstrated velocities, times `1 / alpha`, squared,
+    /// weighted by `path_velocity_weight`. Adds `dL/dx_c` to `g_c`, `dL/dc` to `g_c_phase`
+    /// (when `c` is not clipped) and the rest to `grad`, `gy0` and `g_eps`.
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the sample, its phase, the rollout point, a tape and the gradients it adds to"
+    )]
+    fn phase_velocity_term(
+        &self,
+        s: &Sample,
+        c: f64,
+        unclipped: bool,
+        y0n: &[f64],
+        b: f64,
+        eps: f64,
+        x_c: &[f64],
+        ahead: &mut Tape,
+        grad: &mut [f64],
+        gy0: &mut [f64],
+        g_eps: &mut f64,
+        g_c: &mut [f64],
+        g_c_phase: &mut f64,
+    ) -> f64 {
+        let flow = self.flow;
+        let d = flow.dim();
+        let r0 = y0n.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let Some((next, span)) = self.neighbour(s).filter(|_| r0 > 0.0) else {
+            return 0.0;
+        };
+        // |y| = c r0 runs to ((c r0 + eps) e - eps): c' = c e + (eps / r0) (e - 1).
+        let e = (-self.alpha * span).exp();
+        let q = eps / r0;
+        let ahead_raw = c * e + q * (e - 1.0);
+        let c_ahead = ahead_raw.max(0.0);
+        let mut g_ahead = [0.0; super::model::MAX_DIM];
+        let loss = self.velocity_fit(
+            s,
+            (next, span),
+            [self.path_velocity_weight, b],
+            (x_c, c_ahead, y0n),
+            ahead,
+            grad,
+            g_c,
+            &mut g_ahead[..d],
+        );
+        let g_dot_y0 = g_ahead[..d]
+            .iter()
+            .zip(y0n)
+            .map(|(a, b)| a * b)
+            .sum::<f64>();
+        for a in 0..d {
+            gy0[a] += c_ahead * g_ahead[a];
+        }
+        if ahead_raw > 0.0 {
+            if unclipped {
+                *g_c_phase += g_dot_y0 * e;
+            }
+            // dc'/dr0 = -eps (e - 1) / r0^2, dr0/dy0 = y0 / r0; dc'/d eps = (e - 1) / r0.
+            let k = -g_dot_y0 * eps * (e - 1.0) / (r0 * r0 * r0);
+            for a in 0..d {
+                gy0[a] += k * y0n[a];
+            }
+            *g_eps += g_dot_y0 * (e - 1.0) / r0;
+        }
         loss
     }
 
@@ -965,6 +1262,8 @@ impl LossEngine<'_> {
         let mut tape = Tape::new(flow);
         // The velocity term's second pass, at the neighbouring sample.
         let mut next_tape = Tape::new(flow);
+        // The path loss's velocity term's pass, ahead of the sample's phase.
+        let mut ahead_tape = Tape::new(flow);
         let mut loss = 0.0;
         let mut g_eps = 0.0;
         for s in part {
@@ -1005,6 +1304,18 @@ impl LossEngine<'_> {
                         y0n,
                         &g[..d],
                         &mut gy0[s.demo * d..s.demo * d + d],
+                    );
+                }
+                LossKind::Path => {
+                    loss += self.path_sample(
+                        s,
+                        y0n,
+                        b,
+                        eps,
+                        [&mut tape, &mut next_tape, &mut ahead_tape],
+                        &mut grad,
+                        &mut gy0[s.demo * d..s.demo * d + d],
+                        &mut g_eps,
                     );
                 }
                 LossKind::Latent => {
@@ -1081,7 +1392,7 @@ pub fn train(
     let trimmed = demos.with_onset(config.onset_fraction);
     let demos = &trimmed;
     let alpha = demos.alpha_for(config.end_ratio);
-    let offset_ratio = if config.finite_time && config.loss == LossKind::Trajectory {
+    let offset_ratio = if config.finite_time && config.loss != LossKind::Latent {
         let q = config.end_ratio.powf(config.arrival_fraction);
         q / (1.0 - q)
     } else {
@@ -1106,9 +1417,11 @@ pub fn train(
             flow: &flow,
             demos,
             alpha,
-            loss: config.loss,
+            loss: config.loss_at(step),
             energy_weight: config.energy_weight,
             velocity_weight: config.velocity_weight,
+            clock_weight: config.clock_weight,
+            path_velocity_weight: config.path_velocity_weight,
             end_weight: config.end_weight,
             offset_ratio,
             threads: config.threads,
@@ -1387,6 +1700,96 @@ mod tests {
         }
     }
 
+    /// The path loss's schedule: the warm-up's steps are trajectory steps, then the share
+    /// of path steps is interleaved evenly (every step at share 1, none at 0); the other
+    /// losses are never switched.
+    #[test]
+    fn the_path_schedule_warms_up_on_the_trajectory_loss_then_interleaves() {
+        let mut c = TrainConfig {
+            steps: 200,
+            path_warmup: 0.3,
+            ..TrainConfig::default()
+        };
+        assert_eq!(c.loss, LossKind::Path);
+        let count = |c: &TrainConfig, range: std::ops::Range<usize>| {
+            range.filter(|&k| c.loss_at(k) == LossKind::Path).count()
+        };
+        for (share, expected) in [(1.0, 140), (0.75, 105), (0.5, 70), (0.0, 0)] {
+            c.path_step_share = share;
+            assert_eq!(count(&c, 0..60), 0, "{share}");
+            let path = count(&c, 60..200);
+            assert!(path.abs_diff(expected) <= 1, "{share}: {path}");
+            // Evenly: any 20 consecutive steps after the warm-up hold 20 share +- 1.
+            for start in 60..180 {
+                let here = count(&c, start..start + 20) as f64;
+                assert!((here - 20.0 * share).abs() <= 1.0, "{share} {start}");
+            }
+        }
+        for loss in [LossKind::Trajectory, LossKind::Latent] {
+            c.loss = loss;
+            assert!((0..200).all(|k| c.loss_at(k) == loss));
+        }
+    }
+
+    /// The path loss without its clock and velocity terms sees the path only: warping the
+    /// demonstrations' clock leaves it unchanged to rounding, while the trajectory loss,
+    /// which compares at the sample times, changes.
+    #[test]
+    fn the_path_loss_without_its_clock_ignores_the_timing() {
+        let demos = synthetic(2);
+        let mut warped = demos.clone();
+        for t in &mut warped.t {
+            let end = *t.last().unwrap();
+            for tk in t.iter_mut() {
+                *tk = end * (*tk / end).powi(2);
+            }
+        }
+        let mut flow = Flow::new(FlowConfig {
+            dim: 2,
+            layers: 4,
+            features: 16,
+            length_scale: 0.7,
+            seed: 3,
+        })
+        .unwrap();
+        random_theta(&mut flow, 11);
+        let batch: Vec<Sample> = (0..2)
+            .flat_map(|demo| (0..40).map(move |k| Sample { demo, k }))
+            .collect();
+        let loss = |demos: &Demos, kind: LossKind| {
+            let mut grad = vec![0.0; flow.theta.len()];
+            LossEngine {
+                flow: &flow,
+                demos,
+                alpha: 2.0,
+                loss: kind,
+                energy_weight: 0.0,
+                velocity_weight: 0.0,
+                clock_weight: 0.0,
+                path_velocity_weight: 0.0,
+                end_weight: 0.0,
+                offset_ratio: 0.05,
+                threads: 1,
+            }
+            .loss_and_grad(&batch, &mut grad)
+            .total
+        };
+        let (path, path_warped) = (loss(&demos, LossKind::Path), loss(&warped, LossKind::Path));
+        assert!(path > 1e-4);
+        assert!(
+            (path - path_warped).abs() <= 1e-12 * path,
+            "{path} {path_warped}"
+        );
+        let (traj, traj_warped) = (
+            loss(&demos, LossKind::Trajectory),
+            loss(&warped, LossKind::Trajectory),
+        );
+        assert!(
+            (traj - traj_warped).abs() > 0.05 * traj,
+            "{traj} {traj_warped}"
+        );
+    }
+
     /// The cosine schedule starts at `lr`, halves at mid-run, ends at
     /// [`COSINE_FINAL_FRACTION`] `lr` and never rises; constant is 1 throughout.
     #[test]
@@ -1429,6 +1832,8 @@ mod tests {
                 loss: LossKind::Trajectory,
                 energy_weight: 0.0,
                 velocity_weight: 0.0,
+                clock_weight: 0.0,
+                path_velocity_weight: 0.0,
                 end_weight: 0.0,
                 offset_ratio: 0.0,
                 threads: 2,
@@ -1502,6 +1907,11 @@ mod tests {
             (LossKind::Trajectory, 0.0, 0.0, 0.0, 0.05),
             (LossKind::Trajectory, 0.4, 0.5, 2.0, 0.05),
             (LossKind::Trajectory, 0.0, 0.5, 2.0, 0.5),
+            (LossKind::Path, 0.0, 0.0, 0.0, 0.0),
+            (LossKind::Path, 0.4, 0.7, 0.0, 0.05),
+            (LossKind::Path, 0.0, 2.0, 0.0, 0.5),
+            (LossKind::Path, 0.0, 0.5, 0.8, 0.0),
+            (LossKind::Path, 0.3, 1.0, 0.6, 0.5),
         ] {
             let eval = |flow: &Flow, grad: &mut [f64]| {
                 LossEngine {
@@ -1511,6 +1921,8 @@ mod tests {
                     loss,
                     energy_weight,
                     velocity_weight,
+                    clock_weight: velocity_weight,
+                    path_velocity_weight: end_weight,
                     end_weight,
                     offset_ratio,
                     threads: 1,
@@ -1698,6 +2110,24 @@ mod tests {
             train(&demos, &config, |_, _| {}),
             Err(TrainError::BadOption { field: "dim", .. })
         ));
+        for (field, set) in [
+            (
+                "clock_weight",
+                (|c: &mut TrainConfig| c.clock_weight = -1.0) as fn(&mut _),
+            ),
+            ("path_velocity_weight", |c| {
+                c.path_velocity_weight = f64::INFINITY
+            }),
+            ("path_warmup", |c| c.path_warmup = 1.5),
+            ("path_step_share", |c| c.path_step_share = f64::NAN),
+        ] {
+            let mut config = small_config();
+            set(&mut config);
+            match train(&demos, &config, |_, _| {}) {
+                Err(TrainError::BadOption { field: f, .. }) => assert_eq!(f, field),
+                other => panic!("{field}: {:?}", other.map(|_| ())),
+            }
+        }
         let nan = vec![vec![f64::NAN, 0.0, 0.0, 0.0]];
         let err = Demos::new(2, &nan, &[vec![0.0; 4]], &[vec![0.0, 0.1]], 1, "x", "-").unwrap_err();
         assert!(err.to_string().contains("not finite"), "{err}");
@@ -1769,6 +2199,10 @@ mod experiments {
                     "ft" => c.finite_time = v.parse().unwrap(),
                     "arrive" => c.arrival_fraction = v.parse().unwrap(),
                     "vel" => c.velocity_weight = v.parse().unwrap(),
+                    "clock" => c.clock_weight = v.parse().unwrap(),
+                    "warm" => c.path_warmup = v.parse().unwrap(),
+                    "share" => c.path_step_share = v.parse().unwrap(),
+                    "pvel" => c.path_velocity_weight = v.parse().unwrap(),
                     "endw" => c.end_weight = v.parse().unwrap(),
                     "sched" => c.lr_schedule = v.parse().unwrap(),
                     "aniso" => aniso = v == "1",
