@@ -40,8 +40,9 @@
 //!
 //! Why path matching is the default: like trajectory matching it optimises the reproduced
 //! positions themselves, which is what DTW / SEA / final error measure, but without asking
-//! the paths to absorb the demonstrations' timing; over the 30 LASA shapes it lowered mean
-//! DTW from 1.50 to 1.33 mm and SEA from 141.1 to 131.0 mm^2 (README, "Measured").
+//! the paths to absorb the demonstrations' timing; over the 30 LASA shapes and two seeds it
+//! lowered mean DTW from 1.47 to 1.36 mm and SEA from 138.0 to 133.2 mm^2, and kept every
+//! turn between samples under 6 degrees (README, "Measured").
 
 use std::time::Instant;
 
