@@ -132,7 +132,7 @@ pub const DEFAULT_PATH_STEP_SHARE: f64 = 1.0;
 pub const DEFAULT_PATH_VELOCITY_WEIGHT: f64 = 0.3;
 
 fn default_path_step_share() -> f64 {
-    1.0
+    DEFAULT_PATH_STEP_SHARE
 }
 
 /// Onset trimming of [`TrainConfig::default`] (see [`Demos::with_onset`]).
@@ -831,8 +831,9 @@ impl LossEngine<'_> {
                     .sqrt()
             })
             .collect();
-        let trajectory = matches!(self.loss, LossKind::Trajectory | LossKind::Path);
-        let eps = if trajectory && self.offset_ratio > 0.0 {
+        // The finite-time law's offset applies to the losses that roll the latent law out.
+        let rolled_out = matches!(self.loss, LossKind::Trajectory | LossKind::Path);
+        let eps = if rolled_out && self.offset_ratio > 0.0 {
             self.offset_ratio * radii.iter().sum::<f64>() / nd as f64
         } else {
             0.0
@@ -1206,8 +1207,9 @@ impl LossEngine<'_> {
     ) -> f64 {
         let flow = self.flow;
         let d = flow.dim();
+        // `path_sample` only calls this with `|y0| > 0`.
         let r0 = y0n.iter().map(|v| v * v).sum::<f64>().sqrt();
-        let Some((next, span)) = self.neighbour(s).filter(|_| r0 > 0.0) else {
+        let Some((next, span)) = self.neighbour(s) else {
             return 0.0;
         };
         // |y| = c r0 runs to ((c r0 + eps) e - eps): c' = c e + (eps / r0) (e - 1).
