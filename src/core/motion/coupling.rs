@@ -111,6 +111,10 @@ pub fn feature_1d<E: Elementary>(freq: f64, phase: f64, gate: f64, z: f64) -> (f
     (sin, cos, E::sigmoid(gate * z))
 }
 
+/// Features per block in the 2-D case of [`Coupling::st`] (one block is evaluated before
+/// it is summed, so the evaluation vectorises).
+const FEATURE_BLOCK: usize = 8;
+
 /// Where [`Coupling::st`] puts each feature it evaluates: nowhere (`()`), or the training
 /// tape. `SIN`: the sink needs the sines too.
 pub trait FeatureSink {
@@ -200,20 +204,46 @@ impl Coupling {
         s[..bl].fill(0.0);
         t[..bl].fill(0.0);
         if al == 1 && bl == 1 {
-            // The 2-D case, written out so it vectorises: `c` outside the sums.
+            // The 2-D case, `c` outside the sums, in blocks of `FEATURE_BLOCK` features: a
+            // block's features first (a loop without a running sum, which vectorises with
+            // [`FastMath`]), then the two sums over it in index order.
             let z = za[0];
             let (mut ss, mut tt) = (0.0, 0.0);
-            for i in 0..m {
-                let arg = self.freq[i] * z + self.phase[i];
-                let (sin, cos) = if F::SIN {
-                    E::sin_cos(arg)
-                } else {
-                    (0.0, E::cos(arg))
+            let mut start = 0;
+            while start < m {
+                let n = FEATURE_BLOCK.min(m - start);
+                let (mut sin, mut cos, mut sg) = (
+                    [0.0; FEATURE_BLOCK],
+                    [0.0; FEATURE_BLOCK],
+                    [0.0; FEATURE_BLOCK],
+                );
+                // A partial last block is padded with zero frequencies, phases and gates.
+                let block = |v: &[f64]| -> [f64; FEATURE_BLOCK] {
+                    let part = &v[start..start + n];
+                    part.try_into().unwrap_or_else(|_| {
+                        let mut padded = [0.0; FEATURE_BLOCK];
+                        padded[..n].copy_from_slice(part);
+                        padded
+                    })
                 };
-                let sg = E::sigmoid(self.gate[i] * z);
-                sink.put(i, cos, sin, sg);
-                ss += cos * ws[i];
-                tt += sg * wt[i];
+                let (freq, phase, gate) =
+                    (block(&self.freq), block(&self.phase), block(&self.gate));
+                for j in 0..FEATURE_BLOCK {
+                    let arg = freq[j] * z + phase[j];
+                    (sin[j], cos[j]) = if F::SIN {
+                        E::sin_cos(arg)
+                    } else {
+                        (0.0, E::cos(arg))
+                    };
+                    sg[j] = E::sigmoid(gate[j] * z);
+                }
+                for j in 0..n {
+                    let i = start + j;
+                    sink.put(i, cos[j], sin[j], sg[j]);
+                    ss += cos[j] * ws[i];
+                    tt += sg[j] * wt[i];
+                }
+                start += n;
             }
             s[0] = c * ss;
             t[0] = c * tt * z;

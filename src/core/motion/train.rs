@@ -51,7 +51,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::coupling::{FeatureSink, StdMath};
+use super::coupling::{FastMath, FeatureSink};
 use super::model::{DataInfo, Flow, FlowConfig, ModelError, ModelKind, ModelMeta, MotionModel};
 use crate::lasa::LasaShape;
 
@@ -138,18 +138,18 @@ fn default_path_step_share() -> f64 {
 /// Onset trimming of [`TrainConfig::default`] (see [`Demos::with_onset`]).
 pub const DEFAULT_ONSET_FRACTION: f64 = 0.0;
 
-/// Optimiser steps of [`TrainConfig::default`]: 1500. A path step with its velocity term
-/// costs about 1.25 x a trajectory step (a forward and two inverse passes against two
-/// inverse passes), so 1500 steps of the default schedule (30 % trajectory, then path)
-/// take about as long as the 1700 trajectory steps of the default before (README,
-/// "Measured").
-pub const DEFAULT_STEPS: usize = 1500;
+/// Optimiser steps of [`TrainConfig::default`]: 3000. The number of updates is what the
+/// fit gains most from (README, "Measured": 3000 steps of 128 samples beat 1500 of 256, and
+/// a larger or deeper flow at the same cost); the tape's vectorised features made the
+/// steps cheap enough for 3000 within the 10 s per shape.
+pub const DEFAULT_STEPS: usize = 3000;
 
 /// Feature length scale of [`TrainConfig::default`], normalised units.
 pub const DEFAULT_LENGTH_SCALE: f64 = 0.8;
 
 /// Training settings. `Default` is the paper's LASA setting (8 layers, 128 features,
-/// lr 1e-3, AdamW) with this project's trajectory loss and feature length scale 0.8 (the
+/// lr 1e-3, AdamW) with this project's path loss, [`DEFAULT_STEPS`] steps and feature
+/// length scale 0.8 (the
 /// reference's 0.45 gives the same DTW / SEA within 5 % but spiky reproductions near the
 /// starts, where `G` has to stretch most; see the README).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -645,9 +645,38 @@ impl FeatureSink for TapeFeatures<'_> {
     }
 }
 
-/// Runs layer `l` on `z` in place (forward or inverse), recording into `rec`.
+/// Runs layer `l` on `z` in place (forward or inverse), recording into `rec`: the
+/// features with [`FastMath`] (within a few ulp of the std library's), on the AVX2 build
+/// where the CPU has it.
 #[inline]
 fn layer_recorded(flow: &Flow, k: usize, z: &mut [f64], rec: &mut [f64], inverse: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if super::coupling::have_avx2() {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { layer_recorded_avx2(flow, k, z, rec, inverse) };
+    }
+    layer_recorded_with(flow, k, z, rec, inverse);
+}
+
+/// [`layer_recorded_with`] compiled for AVX2 (the same results, a faster feature loop).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn layer_recorded_avx2(
+    flow: &Flow,
+    k: usize,
+    z: &mut [f64],
+    rec: &mut [f64],
+    inverse: bool,
+) {
+    layer_recorded_with(flow, k, z, rec, inverse);
+}
+
+/// The body of [`layer_recorded`].
+#[inline(always)]
+fn layer_recorded_with(flow: &Flow, k: usize, z: &mut [f64], rec: &mut [f64], inverse: bool) {
     let l = &flow.layers[k];
     let d = flow.dim();
     let m = l.phase.len();
@@ -659,7 +688,7 @@ fn layer_recorded(flow: &Flow, k: usize, z: &mut [f64], rec: &mut [f64], inverse
     let mut s = [0.0; super::model::MAX_DIM];
     let mut t = [0.0; super::model::MAX_DIM];
     let mut sink = TapeFeatures { cos, sin, sigmoid };
-    l.st::<StdMath, _>(
+    l.st::<FastMath, _>(
         &flow.theta,
         &z[l.a_off..l.a_off + l.a_len],
         &mut s,
@@ -1703,6 +1732,65 @@ mod tests {
         }
     }
 
+    /// The training tape's passes (the features with `FastMath`, in blocks) agree with the
+    /// exact flow (the std library's functions) to 1e-13, forward and inverse, in 2-D and
+    /// 3-D, with a feature count that leaves a partial block; where the CPU has AVX2, its
+    /// build records the same tape bit for bit.
+    #[test]
+    fn the_recorded_passes_agree_with_the_exact_flow_on_every_build() {
+        for dim in [2, 3] {
+            let mut flow = Flow::new(FlowConfig {
+                dim,
+                layers: 4,
+                features: 37,
+                length_scale: 0.5,
+                seed: 9,
+            })
+            .unwrap();
+            random_theta(&mut flow, 10);
+            let mut rng = <rand::rngs::StdRng as SeedableRng>::seed_from_u64(11);
+            for _ in 0..20 {
+                let x: Vec<f64> = (0..dim).map(|_| rng.random_range(-2.0..2.0)).collect();
+                for inverse in [false, true] {
+                    let mut tape = Tape::new(&flow);
+                    pass_recorded(&flow, &x, &mut tape, inverse);
+                    let mut exact = x.clone();
+                    if inverse {
+                        flow.inverse_point(&mut exact);
+                    } else {
+                        flow.forward_point(&mut exact);
+                    }
+                    for (a, b) in tape.out[..dim].iter().zip(&exact) {
+                        assert!((a - b).abs() <= 1e-13 * (1.0 + b.abs()), "{a} vs {b}");
+                    }
+                    // The portable build, layer by layer, against the dispatched one.
+                    let mut z = x.clone();
+                    let mut portable = Tape::new(&flow);
+                    let n = flow.layers.len();
+                    for step in 0..n {
+                        let k = if inverse { n - 1 - step } else { step };
+                        let rec = &mut portable.buf[step * portable.stride..][..portable.stride];
+                        layer_recorded_with(&flow, k, &mut z, rec, inverse);
+                    }
+                    let same = portable
+                        .buf
+                        .iter()
+                        .zip(&tape.buf)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(
+                        same,
+                        "dim {dim}: the AVX2 tape differs from the portable one"
+                    );
+                    assert!(
+                        z.iter()
+                            .zip(&tape.out)
+                            .all(|(a, b)| a.to_bits() == b.to_bits())
+                    );
+                }
+            }
+        }
+    }
+
     /// The path loss's schedule: the warm-up's steps are trajectory steps, then the share
     /// of path steps is interleaved evenly (every step at share 1, none at 0); the other
     /// losses are never switched.
@@ -2184,6 +2272,9 @@ mod experiments {
             // `aniso=1`: train on the shape with each axis stretched to the larger extent
             // (per-axis normalisation, as the public SDS-EF does), score back in mm.
             let mut aniso = false;
+            // `warp=D`: train on the shape under the radial map `x (|x|^2 + D^2)^(-1/4) D^(1/2)`
+            // (D in mm; the identity within D of the goal, a square root beyond), score back.
+            let mut warp = 0.0f64;
             for kv in item.split(',') {
                 let (k, v) = kv.split_once('=').unwrap();
                 match k {
@@ -2208,7 +2299,12 @@ mod experiments {
                     "pvel" => c.path_velocity_weight = v.parse().unwrap(),
                     "endw" => c.end_weight = v.parse().unwrap(),
                     "sched" => c.lr_schedule = v.parse().unwrap(),
+                    "seed" => {
+                        c.seed = v.parse().unwrap();
+                        c.flow.seed = c.seed;
+                    }
                     "aniso" => aniso = v == "1",
+                    "warp" => warp = v.parse().unwrap(),
                     other => panic!("{other}"),
                 }
             }
@@ -2242,16 +2338,61 @@ mod experiments {
                         p.y *= k[1];
                     }
                 }
+                let warp_point = |x: [f64; 2]| -> ([f64; 2], [[f64; 2]; 2]) {
+                    if warp <= 0.0 {
+                        return (x, [[1.0, 0.0], [0.0, 1.0]]);
+                    }
+                    let q = x[0] * x[0] + x[1] * x[1] + warp * warp;
+                    let g = warp.sqrt() * q.powf(-0.25);
+                    let h = -0.5 * warp.sqrt() * q.powf(-1.25);
+                    let j = [
+                        [g + h * x[0] * x[0], h * x[0] * x[1]],
+                        [h * x[0] * x[1], g + h * x[1] * x[1]],
+                    ];
+                    ([g * x[0], g * x[1]], j)
+                };
+                let unwarp = |p: &mut [f64]| {
+                    if warp <= 0.0 {
+                        return;
+                    }
+                    let f2 = p[0] * p[0] + p[1] * p[1];
+                    if f2 == 0.0 {
+                        return;
+                    }
+                    let f4 = f2 * f2;
+                    let d2 = warp * warp;
+                    let u = (f4 + (f4 * f4 + 4.0 * d2 * d2 * f4).sqrt()) / (2.0 * d2);
+                    let k = u.sqrt() / f2.sqrt();
+                    p[0] *= k;
+                    p[1] *= k;
+                };
+                for d in &mut stretched.demos {
+                    for i in 0..d.pos.len() {
+                        let (p, j) = warp_point([d.pos[i].x, d.pos[i].y]);
+                        let mv = |v: &mut nalgebra::Vector2<f64>| {
+                            let (a, b) = (v.x, v.y);
+                            v.x = j[0][0] * a + j[0][1] * b;
+                            v.y = j[1][0] * a + j[1][1] * b;
+                        };
+                        mv(&mut d.vel[i]);
+                        mv(&mut d.acc[i]);
+                        d.pos[i].x = p[0];
+                        d.pos[i].y = p[1];
+                    }
+                }
                 let demos = Demos::from_lasa(&stretched, c.stride).unwrap();
                 let (model, rep) = train(&demos, &c, |_, _| {}).unwrap();
                 let s = t.elapsed().as_secs_f64();
                 secs += s;
                 let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
-                let goal = [model.goal()[0] / k[0], model.goal()[1] / k[1]];
+                let mut goal = [model.goal()[0], model.goal()[1]];
+                unwarp(&mut goal);
+                let goal = [goal[0] / k[0], goal[1] / k[1]];
                 let sc = score_lasa_rollout(&shape, &goal, horizon, |start, times, out| {
-                    let st = [start[0] * k[0], start[1] * k[1]];
+                    let (st, _) = warp_point([start[0] * k[0], start[1] * k[1]]);
                     model.generate(&st, times, out);
                     for p in out.chunks_exact_mut(2) {
+                        unwarp(p);
                         p[0] /= k[0];
                         p[1] /= k[1];
                     }
