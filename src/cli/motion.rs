@@ -214,6 +214,9 @@ pub struct ModelArgs {
     /// Learning rate.
     #[arg(long, allow_hyphen_values = true)]
     pub lr: Option<f64>,
+    /// AdamW's decoupled weight decay (sdsef), >= 0.
+    #[arg(long, allow_hyphen_values = true)]
+    pub weight_decay: Option<f64>,
     /// Learning-rate schedule (sdsef): constant or cosine (decay to 1 % of --lr at the
     /// last step).
     #[arg(long)]
@@ -324,6 +327,9 @@ impl ModelArgs {
         if let Some(v) = finite("lr", self.lr)? {
             c.lr = v;
         }
+        if let Some(v) = finite("weight-decay", self.weight_decay)? {
+            c.weight_decay = v;
+        }
         if let Some(v) = &self.loss {
             c.loss = v.parse::<LossKind>().map_err(anyhow::Error::msg)?;
         }
@@ -383,6 +389,7 @@ impl ModelArgs {
         if self.loss.is_some()
             || self.batch.is_some()
             || self.lr_schedule.is_some()
+            || self.weight_decay.is_some()
             || self.energy_weight.is_some()
             || self.onset_fraction.is_some()
             || self.velocity_weight.is_some()
@@ -395,7 +402,7 @@ impl ModelArgs {
             || self.arrival_fraction.is_some()
         {
             anyhow::bail!(
-                "--loss, --batch, --lr-schedule, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law and --arrival-fraction apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
+                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law and --arrival-fraction apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
             );
         }
         if self.end_ratio.is_some() {

@@ -160,6 +160,8 @@ fn bad_motion_input_is_a_clear_error() {
         (["--path-step-share", "-0.1"], "path_step_share"),
         (["--clock-weight", "-1"], "clock_weight"),
         (["--path-velocity-weight", "inf"], "--path-velocity-weight"),
+        (["--weight-decay", "-0.5"], "weight_decay"),
+        (["--weight-decay", "NaN"], "--weight-decay"),
     ] {
         let err =
             run_failing(&[["lasa", "train", "--shape", "Angle"].as_slice(), &option].concat());
@@ -171,6 +173,7 @@ fn bad_motion_input_is_a_clear_error() {
         ["--lr-schedule", "cosine"],
         ["--clock-weight", "2"],
         ["--path-warmup", "0.5"],
+        ["--weight-decay", "0.1"],
     ] {
         let bench = [
             "lasa",

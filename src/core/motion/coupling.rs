@@ -64,7 +64,7 @@ pub trait Elementary {
     }
 }
 
-/// The std library's functions (the flow, its tables and the training).
+/// The std library's functions (the flow and its tables).
 #[derive(Debug, Clone, Copy)]
 pub struct StdMath;
 
@@ -84,7 +84,7 @@ impl Elementary for StdMath {
 }
 
 /// [`sin_cos_fast`] and [`exp_fast`]: branch-free, so loops over them vectorise (the
-/// velocity engines).
+/// velocity engines and the training tape).
 #[derive(Debug, Clone, Copy)]
 pub struct FastMath;
 
