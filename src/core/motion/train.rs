@@ -2272,8 +2272,9 @@ mod experiments {
             // `aniso=1`: train on the shape with each axis stretched to the larger extent
             // (per-axis normalisation, as the public SDS-EF does), score back in mm.
             let mut aniso = false;
-            // `warp=D`: train on the shape under the radial map `x (|x|^2 + D^2)^(-1/4) D^(1/2)`
-            // (D in mm; the identity within D of the goal, a square root beyond), score back.
+            // `warp=D`: train on the shape under the radial map
+            // `x (|x|^2 + D^2)^(-1/4) D^(1/2)` (D in mm; nearly the identity within D of the
+            // goal, a square root beyond; velocities by its Jacobian), score back in mm.
             let mut warp = 0.0f64;
             for kv in item.split(',') {
                 let (k, v) = kv.split_once('=').unwrap();
