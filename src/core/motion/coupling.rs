@@ -115,6 +115,35 @@ pub fn feature_1d<E: Elementary>(freq: f64, phase: f64, gate: f64, z: f64) -> (f
 /// it is summed, so the evaluation vectorises).
 const FEATURE_BLOCK: usize = 8;
 
+/// The functions of one block of features from their arguments: `(sin, cos)` of `arg`
+/// (the sines 0 unless `with_sin`) and `sigmoid(gate_arg)`, one loop that vectorises with
+/// [`FastMath`].
+#[inline(always)]
+fn block_features<E: Elementary>(
+    arg: &[f64; FEATURE_BLOCK],
+    gate_arg: &[f64; FEATURE_BLOCK],
+    with_sin: bool,
+) -> (
+    [f64; FEATURE_BLOCK],
+    [f64; FEATURE_BLOCK],
+    [f64; FEATURE_BLOCK],
+) {
+    let (mut sin, mut cos, mut sg) = (
+        [0.0; FEATURE_BLOCK],
+        [0.0; FEATURE_BLOCK],
+        [0.0; FEATURE_BLOCK],
+    );
+    for j in 0..FEATURE_BLOCK {
+        (sin[j], cos[j]) = if with_sin {
+            E::sin_cos(arg[j])
+        } else {
+            (0.0, E::cos(arg[j]))
+        };
+        sg[j] = E::sigmoid(gate_arg[j]);
+    }
+    (sin, cos, sg)
+}
+
 /// Where [`Coupling::st`] puts each feature it evaluates: nowhere (`()`), or the training
 /// tape. `SIN`: the sink needs the sines too.
 pub trait FeatureSink {
@@ -212,11 +241,6 @@ impl Coupling {
             let mut start = 0;
             while start < m {
                 let n = FEATURE_BLOCK.min(m - start);
-                let (mut sin, mut cos, mut sg) = (
-                    [0.0; FEATURE_BLOCK],
-                    [0.0; FEATURE_BLOCK],
-                    [0.0; FEATURE_BLOCK],
-                );
                 // A partial last block is padded with zero frequencies, phases and gates.
                 let block = |v: &[f64]| -> [f64; FEATURE_BLOCK] {
                     let part = &v[start..start + n];
@@ -228,15 +252,9 @@ impl Coupling {
                 };
                 let (freq, phase, gate) =
                     (block(&self.freq), block(&self.phase), block(&self.gate));
-                for j in 0..FEATURE_BLOCK {
-                    let arg = freq[j] * z + phase[j];
-                    (sin[j], cos[j]) = if F::SIN {
-                        E::sin_cos(arg)
-                    } else {
-                        (0.0, E::cos(arg))
-                    };
-                    sg[j] = E::sigmoid(gate[j] * z);
-                }
+                let arg = std::array::from_fn(|j| freq[j] * z + phase[j]);
+                let gate_arg = std::array::from_fn(|j| gate[j] * z);
+                let (sin, cos, sg) = block_features::<E>(&arg, &gate_arg, F::SIN);
                 for j in 0..n {
                     let i = start + j;
                     sink.put(i, cos[j], sin[j], sg[j]);
@@ -249,18 +267,35 @@ impl Coupling {
             t[0] = c * tt * z;
             return;
         }
-        for i in 0..m {
-            let (sin, cos, sg) = self.feature::<E>(i, za, F::SIN);
-            sink.put(i, cos, sin, sg);
-            for j in 0..bl {
-                s[j] += c * cos * ws[i * bl + j];
-            }
-            for q in 0..al {
-                let zeta = c * sg * za[q];
-                for j in 0..bl {
-                    t[j] += zeta * wt[(q * m + i) * bl + j];
+        // In blocks too: a block's arguments as in [`Coupling::feature`] (the same sums in
+        // the same order), their functions, then the sums into `s` and `t` feature by feature.
+        let mut start = 0;
+        while start < m {
+            let n = FEATURE_BLOCK.min(m - start);
+            let (mut arg, mut gate_arg) = ([0.0; FEATURE_BLOCK], [0.0; FEATURE_BLOCK]);
+            for j in 0..n {
+                let i = start + j;
+                arg[j] = self.phase[i];
+                for (q, &zq) in za[..al].iter().enumerate() {
+                    arg[j] += self.freq[i * al + q] * zq;
+                    gate_arg[j] += self.gate[i * al + q] * zq;
                 }
             }
+            let (sin, cos, sg) = block_features::<E>(&arg, &gate_arg, F::SIN);
+            for j in 0..n {
+                let i = start + j;
+                sink.put(i, cos[j], sin[j], sg[j]);
+                for b in 0..bl {
+                    s[b] += c * cos[j] * ws[i * bl + b];
+                }
+                for q in 0..al {
+                    let zeta = c * sg[j] * za[q];
+                    for b in 0..bl {
+                        t[b] += zeta * wt[(q * m + i) * bl + b];
+                    }
+                }
+            }
+            start += n;
         }
     }
 
