@@ -111,8 +111,8 @@ pub fn feature_1d<E: Elementary>(freq: f64, phase: f64, gate: f64, z: f64) -> (f
     (sin, cos, E::sigmoid(gate * z))
 }
 
-/// Features per block in the 2-D case of [`Coupling::st`] (one block is evaluated before
-/// it is summed, so the evaluation vectorises).
+/// Features per block in [`Coupling::st`] (one block is evaluated before it is summed, so
+/// the evaluation vectorises).
 const FEATURE_BLOCK: usize = 8;
 
 /// The functions of one block of features from their arguments: `(sin, cos)` of `arg`
@@ -196,10 +196,9 @@ impl Coupling {
         )
     }
 
-    /// Feature `i` at `za` (any `a_len`): `(sin, cos)` of `a_i^T z + b_i` and
-    /// `sigmoid(g_i^T z)`; the sine is 0 unless `with_sin`.
+    /// The arguments of feature `i` at `za` (any `a_len`): `a_i^T z + b_i` and `g_i^T z`.
     #[inline(always)]
-    pub fn feature<E: Elementary>(&self, i: usize, za: &[f64], with_sin: bool) -> (f64, f64, f64) {
+    fn feature_arguments(&self, i: usize, za: &[f64]) -> (f64, f64) {
         let al = self.a_len;
         let mut arg = self.phase[i];
         let mut garg = 0.0;
@@ -207,6 +206,14 @@ impl Coupling {
             arg += self.freq[i * al + q] * zq;
             garg += self.gate[i * al + q] * zq;
         }
+        (arg, garg)
+    }
+
+    /// Feature `i` at `za` (any `a_len`): `(sin, cos)` of `a_i^T z + b_i` and
+    /// `sigmoid(g_i^T z)`; the sine is 0 unless `with_sin`.
+    #[inline(always)]
+    pub fn feature<E: Elementary>(&self, i: usize, za: &[f64], with_sin: bool) -> (f64, f64, f64) {
+        let (arg, garg) = self.feature_arguments(i, za);
         let (sin, cos) = if with_sin {
             E::sin_cos(arg)
         } else {
@@ -267,19 +274,14 @@ impl Coupling {
             t[0] = c * tt * z;
             return;
         }
-        // In blocks too: a block's arguments as in [`Coupling::feature`] (the same sums in
-        // the same order), their functions, then the sums into `s` and `t` feature by feature.
+        // In blocks too: a block's arguments (those of [`Coupling::feature`]), their
+        // functions, then the sums into `s` and `t` feature by feature.
         let mut start = 0;
         while start < m {
             let n = FEATURE_BLOCK.min(m - start);
             let (mut arg, mut gate_arg) = ([0.0; FEATURE_BLOCK], [0.0; FEATURE_BLOCK]);
             for j in 0..n {
-                let i = start + j;
-                arg[j] = self.phase[i];
-                for (q, &zq) in za[..al].iter().enumerate() {
-                    arg[j] += self.freq[i * al + q] * zq;
-                    gate_arg[j] += self.gate[i * al + q] * zq;
-                }
+                (arg[j], gate_arg[j]) = self.feature_arguments(start + j, za);
             }
             let (sin, cos, sg) = block_features::<E>(&arg, &gate_arg, F::SIN);
             for j in 0..n {

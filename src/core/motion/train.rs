@@ -41,8 +41,8 @@
 //! Why path matching is the default: like trajectory matching it optimises the reproduced
 //! positions themselves, which is what DTW / SEA / final error measure, but without asking
 //! the paths to absorb the demonstrations' timing; over the 30 LASA shapes and two seeds it
-//! lowered mean DTW from 1.47 to 1.36 mm and SEA from 138.0 to 133.2 mm^2, and kept every
-//! turn between samples under 6 degrees (README, "Measured").
+//! lowered mean DTW from 1.47 to 1.36 mm and SEA from 138.0 to 133.2 mm^2 (both at about
+//! 1500 steps), and kept every turn between samples under 6 degrees (README, "Measured").
 
 use std::time::Instant;
 
@@ -1141,13 +1141,13 @@ impl LossEngine<'_> {
         let flow = self.flow;
         let d = flow.dim();
         let [fwd, inv, ahead] = tapes;
-        let x = &self.demos.pos[s.demo][s.k * d..s.k * d + d];
-        let t = self.demos.t[s.demo][s.k];
-        pass_recorded(flow, x, fwd, false);
         let r0sq = y0n.iter().map(|v| v * v).sum::<f64>();
         if r0sq <= 0.0 {
             return 0.0;
         }
+        let x = &self.demos.pos[s.demo][s.k * d..s.k * d + d];
+        let t = self.demos.t[s.demo][s.k];
+        pass_recorded(flow, x, fwd, false);
         let raw = fwd.out[..d]
             .iter()
             .zip(y0n)
