@@ -202,6 +202,10 @@ pub struct ModelArgs {
     /// Length scale of the features, normalised units.
     #[arg(long, allow_hyphen_values = true)]
     pub length_scale: Option<f64>,
+    /// Length scale of the swish gates of the translations (sdsef), normalised units
+    /// (default 0.3; the length scale's value gives the paper's one scale).
+    #[arg(long, allow_hyphen_values = true)]
+    pub gate_length_scale: Option<f64>,
     /// Seed of the features and of the mini-batches.
     #[arg(long)]
     pub seed: Option<u64>,
@@ -314,6 +318,9 @@ impl ModelArgs {
         if let Some(v) = finite("length-scale", self.length_scale)? {
             c.flow.length_scale = v;
         }
+        if let Some(v) = finite("gate-length-scale", self.gate_length_scale)? {
+            c.flow.gate_length_scale = Some(v);
+        }
         if let Some(v) = self.seed {
             c.flow.seed = v;
             c.seed = v;
@@ -400,9 +407,10 @@ impl ModelArgs {
             || self.path_velocity_weight.is_some()
             || self.latent_law.is_some()
             || self.arrival_fraction.is_some()
+            || self.gate_length_scale.is_some()
         {
             anyhow::bail!(
-                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law and --arrival-fraction apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
+                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law, --arrival-fraction and --gate-length-scale apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
             );
         }
         if self.end_ratio.is_some() {

@@ -277,6 +277,8 @@ impl Default for SkillOptions {
         motion.lr = 1e-3;
         motion.lr_schedule = LrSchedule::Constant;
         motion.steps = 1500;
+        // ... with one length scale for its cosine features and its gates.
+        motion.flow.gate_length_scale = None;
         Self {
             motion,
             stiffness: StiffnessOptions {

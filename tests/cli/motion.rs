@@ -162,6 +162,8 @@ fn bad_motion_input_is_a_clear_error() {
         (["--path-velocity-weight", "inf"], "--path-velocity-weight"),
         (["--weight-decay", "-0.5"], "weight_decay"),
         (["--weight-decay", "NaN"], "--weight-decay"),
+        (["--gate-length-scale", "0"], "gate_length_scale"),
+        (["--gate-length-scale", "inf"], "--gate-length-scale"),
     ] {
         let err =
             run_failing(&[["lasa", "train", "--shape", "Angle"].as_slice(), &option].concat());
@@ -174,6 +176,7 @@ fn bad_motion_input_is_a_clear_error() {
         ["--clock-weight", "2"],
         ["--path-warmup", "0.5"],
         ["--weight-decay", "0.1"],
+        ["--gate-length-scale", "0.3"],
     ] {
         let bench = [
             "lasa",

@@ -103,6 +103,11 @@ pub struct FlowConfig {
     pub features: usize,
     /// Length scale `l` of the feature frequencies, in normalised units.
     pub length_scale: f64,
+    /// Length scale of the swish gate directions `g_i` (eq. 9), normalised units: the
+    /// width of the ramps `sigmoid(g^T z) z` the translations are made of. `None` (models
+    /// saved before it existed, and the paper's reading): [`FlowConfig::length_scale`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate_length_scale: Option<f64>,
     /// Seed of the random feature frequencies and phases.
     pub seed: u64,
 }
@@ -114,6 +119,7 @@ impl Default for FlowConfig {
             layers: 8,
             features: 128,
             length_scale: 0.45,
+            gate_length_scale: None,
             seed: 0,
         }
     }
@@ -153,7 +159,22 @@ impl FlowConfig {
                 "must be finite and positive",
             );
         }
+        if let Some(g) = self.gate_length_scale
+            && !(g.is_finite() && g > 0.0)
+        {
+            return bad(
+                "gate_length_scale",
+                g.to_string(),
+                "must be finite and positive",
+            );
+        }
         Ok(())
+    }
+
+    /// The length scale of the gate directions: [`FlowConfig::gate_length_scale`], else
+    /// [`FlowConfig::length_scale`].
+    pub fn gate_length(&self) -> f64 {
+        self.gate_length_scale.unwrap_or(self.length_scale)
     }
 }
 
@@ -179,6 +200,12 @@ impl Flow {
                 value: config.length_scale.to_string(),
                 reason: "must be finite and positive",
             })?;
+        let gate_normal =
+            Normal::new(0.0, 1.0 / config.gate_length()).map_err(|_| ModelError::BadConfig {
+                field: "gate_length_scale",
+                value: config.gate_length().to_string(),
+                reason: "must be finite and positive",
+            })?;
         let uniform = Uniform::new(0.0, std::f64::consts::TAU).expect("valid range");
         let m = config.features;
         let d = config.dim;
@@ -193,7 +220,9 @@ impl Flow {
             };
             let freq = (0..m * a_len).map(|_| normal.sample(&mut rng)).collect();
             let phase = (0..m).map(|_| uniform.sample(&mut rng)).collect();
-            let gate = (0..m * a_len).map(|_| normal.sample(&mut rng)).collect();
+            let gate = (0..m * a_len)
+                .map(|_| gate_normal.sample(&mut rng))
+                .collect();
             let ws_off = offset;
             let wt_off = ws_off + m * b_len;
             offset = wt_off + m * a_len * b_len;
@@ -888,6 +917,7 @@ mod tests {
             layers,
             features,
             length_scale: 0.5,
+            gate_length_scale: None,
             seed,
         })
         .unwrap();
@@ -1063,6 +1093,40 @@ mod tests {
         model.generate(&[-30.0, 5.0], &times, &mut a);
         back.generate(&[-30.0, 5.0], &times, &mut b);
         assert_eq!(a, b);
+    }
+
+    #[test]
+    fn the_gate_length_scale_draws_only_the_gates_and_saves_with_the_model() {
+        let config = |gate| FlowConfig {
+            dim: 2,
+            layers: 4,
+            features: 16,
+            length_scale: 0.8,
+            gate_length_scale: gate,
+            seed: 3,
+        };
+        // Absent (models saved before the field) is the one length scale, draw for draw.
+        let one = Flow::new(config(None)).unwrap();
+        assert_eq!(one.layers, Flow::new(config(Some(0.8))).unwrap().layers);
+        // A sharper gate scale scales the gates and nothing else.
+        let sharp = Flow::new(config(Some(0.2))).unwrap();
+        for (a, b) in one.layers.iter().zip(&sharp.layers) {
+            assert_eq!((&a.freq, &a.phase), (&b.freq, &b.phase));
+            for (ga, gb) in a.gate.iter().zip(&b.gate) {
+                assert!(
+                    (gb - ga * 4.0).abs() <= 1e-12 * gb.abs().max(1.0),
+                    "{ga} {gb}"
+                );
+            }
+        }
+        let model = MotionModel::new(sharp.clone(), meta_for(&sharp));
+        let dir = crate::fsutil::scratch_dir("motion-model-gate-scale").unwrap();
+        model.save(&dir).unwrap();
+        assert_eq!(MotionModel::load(&dir).unwrap().flow, sharp);
+        for bad in [0.0, -1.0, f64::NAN] {
+            let err = Flow::new(config(Some(bad))).unwrap_err().to_string();
+            assert!(err.contains("gate_length_scale"), "{err}");
+        }
     }
 
     #[test]

@@ -34,8 +34,9 @@
 //! - 2-D only (the closed-form 2x2 inverse), like the reference's LASA script.
 //!
 //! Side by side at 1000 epochs (README, "The SDS-EF baseline"): DTW / SEA within 8 % of the
-//! reference's own run on Angle and Sshape, +13 % / +24 % on GShape at the same final loss
-//! (a second seed: +7 % / +14 %; the draws of features and initialisation spread that much).
+//! reference's own run on Angle and Sshape, +13 % / +24 % on GShape at the same final loss;
+//! over five seeds of each on GShape +5 % / +10.1 % on the means, the draws of features and
+//! initialisation spreading more than that (three seeds on Angle: 9 % better).
 //!
 //! The model is a velocity field, not a [`super::LatentMotion`] (its speed is learned
 //! apart from `G` and it is integrated numerically), so it serves `lasa bench` only, with

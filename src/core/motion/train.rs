@@ -147,9 +147,15 @@ pub const DEFAULT_STEPS: usize = 3000;
 /// Feature length scale of [`TrainConfig::default`], normalised units.
 pub const DEFAULT_LENGTH_SCALE: f64 = 0.8;
 
+/// Length scale of the swish gates of [`TrainConfig::default`]
+/// ([`FlowConfig::gate_length_scale`]), normalised units. Sharper ramps than the cosine
+/// features' 0.8 let the translations bend the paths close to the goal, where LASA shapes
+/// such as Snake turn about it (README, "Measured").
+pub const DEFAULT_GATE_LENGTH_SCALE: f64 = 0.3;
+
 /// Training settings. `Default` is the paper's LASA setting (8 layers, 128 features,
-/// lr 1e-3, AdamW) with this project's path loss, [`DEFAULT_STEPS`] steps and feature
-/// length scale 0.8 (the
+/// lr 1e-3, AdamW) with this project's path loss, [`DEFAULT_STEPS`] steps, gate length
+/// scale [`DEFAULT_GATE_LENGTH_SCALE`] and feature length scale 0.8 (the
 /// reference's 0.45 gives the same DTW / SEA within 5 % but spiky reproductions near the
 /// starts, where `G` has to stretch most; see the README).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -226,6 +232,7 @@ impl Default for TrainConfig {
         Self {
             flow: FlowConfig {
                 length_scale: DEFAULT_LENGTH_SCALE,
+                gate_length_scale: Some(DEFAULT_GATE_LENGTH_SCALE),
                 ..FlowConfig::default()
             },
             loss: LossKind::Path,
@@ -1744,6 +1751,7 @@ mod tests {
                 layers: 4,
                 features: 37,
                 length_scale: 0.5,
+                gate_length_scale: None,
                 seed: 9,
             })
             .unwrap();
@@ -1840,6 +1848,7 @@ mod tests {
             layers: 4,
             features: 16,
             length_scale: 0.7,
+            gate_length_scale: None,
             seed: 3,
         })
         .unwrap();
@@ -1909,6 +1918,7 @@ mod tests {
                 layers: 4,
                 features: 24,
                 length_scale: 0.5,
+                gate_length_scale: None,
                 seed: 3,
             })
             .unwrap();
@@ -1981,6 +1991,7 @@ mod tests {
             layers: 3,
             features: 12,
             length_scale: 0.5,
+            gate_length_scale: None,
             seed: 8,
         })
         .unwrap();
@@ -2064,6 +2075,7 @@ mod tests {
                 layers: 4,
                 features: 32,
                 length_scale: 0.45,
+                gate_length_scale: None,
                 seed: 1,
             },
             steps: 150,
@@ -2122,6 +2134,7 @@ mod tests {
                 layers: 4,
                 features: 32,
                 length_scale: 0.45,
+                gate_length_scale: None,
                 seed: 2,
             },
             steps: 300,
@@ -2283,6 +2296,7 @@ mod experiments {
                     "batch" => c.batch = v.parse().unwrap(),
                     "lr" => c.lr = v.parse().unwrap(),
                     "l" => c.flow.length_scale = v.parse().unwrap(),
+                    "gl" => c.flow.gate_length_scale = Some(v.parse().unwrap()),
                     "loss" => c.loss = v.parse().unwrap(),
                     "energy" => c.energy_weight = v.parse().unwrap(),
                     "end" => c.end_ratio = v.parse().unwrap(),
