@@ -184,7 +184,7 @@ pub(super) fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>
 }
 
 /// Method and model options shared by `train` and `bench`; unset options take the method's
-/// defaults (sdsef: 8 layers x 128 features, length scale 0.8, path loss, 3000 steps of 128 samples, lr 1e-3;
+/// defaults (sdsef: 8 layers x 128 features, length scale 0.8, gate length scale 0.3, path loss, 3000 steps of 128 samples, lr 1e-3;
 /// sdsef-velocity, `bench` only: the public reference's pipeline and model, 10 x 200, length
 /// scale 0.45, lr 1e-4, full batch, 5000 epochs).
 #[derive(Debug, Clone, Args, Serialize)]

@@ -277,7 +277,7 @@ impl Default for SkillOptions {
         motion.lr = 1e-3;
         motion.lr_schedule = LrSchedule::Constant;
         motion.steps = 1500;
-        // ... with one length scale for its cosine features and its gates.
+        // It was also trained with one length scale for its cosine features and its gates.
         motion.flow.gate_length_scale = None;
         Self {
             motion,
