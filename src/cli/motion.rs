@@ -184,7 +184,7 @@ pub(super) fn parse_numbers(text: &str, n: usize, form: &str) -> Result<Vec<f64>
 }
 
 /// Method and model options shared by `train` and `bench`; unset options take the method's
-/// defaults (sdsef: 8 layers x 128 features, length scale 0.8, gate length scale 0.3, path loss, 3000 steps of 128 samples, lr 1e-3;
+/// defaults (sdsef: 8 layers x 128 features, length scale 0.8, gate length scale 0.25, path loss, 3000 steps of 128 samples, lr 3e-3;
 /// sdsef-velocity, `bench` only: the public reference's pipeline and model, 10 x 200, length
 /// scale 0.45, lr 1e-4, full batch, 5000 epochs).
 #[derive(Debug, Clone, Args, Serialize)]
@@ -203,7 +203,7 @@ pub struct ModelArgs {
     #[arg(long, allow_hyphen_values = true)]
     pub length_scale: Option<f64>,
     /// Length scale of the swish gates of the translations (sdsef), normalised units
-    /// (default 0.3; the length scale's value gives the paper's one scale).
+    /// (default 0.25; the length scale's value gives the paper's one scale).
     #[arg(long, allow_hyphen_values = true)]
     pub gate_length_scale: Option<f64>,
     /// Seed of the features and of the mini-batches.
@@ -215,7 +215,7 @@ pub struct ModelArgs {
     /// Mini-batch size (sdsef).
     #[arg(long)]
     pub batch: Option<usize>,
-    /// Learning rate.
+    /// Learning rate (sdsef: default 3e-3; sdsef-velocity: 1e-4).
     #[arg(long, allow_hyphen_values = true)]
     pub lr: Option<f64>,
     /// AdamW's decoupled weight decay (sdsef), >= 0.

@@ -144,6 +144,15 @@ fn block_features<E: Elementary>(
     (sin, cos, sg)
 }
 
+/// The sum of a block's partial sums in one fixed order (a tree of pairs), so that every
+/// build adds the same numbers the same way.
+#[inline(always)]
+fn lane_sum(lanes: &[f64; FEATURE_BLOCK]) -> f64 {
+    const { assert!(FEATURE_BLOCK == 8, "the tree below adds eight lanes") };
+    let quad: [f64; 4] = std::array::from_fn(|j| lanes[j] + lanes[j + 4]);
+    (quad[0] + quad[2]) + (quad[1] + quad[3])
+}
+
 /// Where [`Coupling::st`] puts each feature it evaluates: nowhere (`()`), or the training
 /// tape. `SIN`: the sink needs the sines too.
 pub trait FeatureSink {
@@ -242,9 +251,10 @@ impl Coupling {
         if al == 1 && bl == 1 {
             // The 2-D case, `c` outside the sums, in blocks of `FEATURE_BLOCK` features: a
             // block's features first (a loop without a running sum, which vectorises with
-            // [`FastMath`]), then the two sums over it in index order.
+            // [`FastMath`]), then the products added lane by lane into `FEATURE_BLOCK`
+            // partial sums (vectorised too), which [`lane_sum`] adds up at the end.
             let z = za[0];
-            let (mut ss, mut tt) = (0.0, 0.0);
+            let (mut ss, mut tt) = ([0.0; FEATURE_BLOCK], [0.0; FEATURE_BLOCK]);
             let mut start = 0;
             while start < m {
                 let n = FEATURE_BLOCK.min(m - start);
@@ -262,16 +272,19 @@ impl Coupling {
                 let arg = std::array::from_fn(|j| freq[j] * z + phase[j]);
                 let gate_arg = std::array::from_fn(|j| gate[j] * z);
                 let (sin, cos, sg) = block_features::<E>(&arg, &gate_arg, F::SIN);
+                // The padding's weights are zero, so its features add nothing.
+                let (wsb, wtb) = (block(ws), block(wt));
+                for j in 0..FEATURE_BLOCK {
+                    ss[j] += cos[j] * wsb[j];
+                    tt[j] += sg[j] * wtb[j];
+                }
                 for j in 0..n {
-                    let i = start + j;
-                    sink.put(i, cos[j], sin[j], sg[j]);
-                    ss += cos[j] * ws[i];
-                    tt += sg[j] * wt[i];
+                    sink.put(start + j, cos[j], sin[j], sg[j]);
                 }
                 start += n;
             }
-            s[0] = c * ss;
-            t[0] = c * tt * z;
+            s[0] = c * lane_sum(&ss);
+            t[0] = c * lane_sum(&tt) * z;
             return;
         }
         // In blocks too: a block's arguments (those of [`Coupling::feature`]), their
@@ -407,17 +420,43 @@ impl Coupling {
         if al == 1 && bl == 1 {
             let z0 = za[0];
             let (gs0, gt0) = (gs[0], gt[0]);
-            let mut acc = 0.0;
-            for i in 0..m {
-                let ws = theta[ws_off + i];
-                let wt = theta[wt_off + i];
-                grad[ws_off + i] += c * cs[i] * gs0;
-                grad[wt_off + i] += c * sg[i] * z0 * gt0;
+            let (ws, wt) = self.weights(theta);
+            let (head, tail) = grad.split_at_mut(wt_off);
+            let (gws, gwt) = (&mut head[ws_off..ws_off + m], &mut tail[..m]);
+            let (cs, sn, sg) = (&cs[..m], &sn[..m], &sg[..m]);
+            let (freq, gate) = (&self.freq[..m], &self.gate[..m]);
+            // Feature `i`'s two weight gradients and its share of dL/dz^a.
+            let feature = |i: usize| {
                 let g = sg[i];
-                acc += -sn[i] * self.freq[i] * ws * gs0
-                    + wt * gt0 * (g * (1.0 - g) * self.gate[i] * z0 + g);
+                (
+                    c * cs[i] * gs0,
+                    c * g * z0 * gt0,
+                    -sn[i] * freq[i] * ws[i] * gs0
+                        + wt[i] * gt0 * (g * (1.0 - g) * gate[i] * z0 + g),
+                )
+            };
+            // dL/dz^a in `FEATURE_BLOCK` partial sums, feature `i` into lane
+            // `i % FEATURE_BLOCK` (whole blocks in a loop that vectorises), added up by
+            // [`lane_sum`].
+            let mut lanes = [0.0; FEATURE_BLOCK];
+            let mut start = 0;
+            while start + FEATURE_BLOCK <= m {
+                for (j, lane) in lanes.iter_mut().enumerate() {
+                    let i = start + j;
+                    let (dws, dwt, dz) = feature(i);
+                    gws[i] += dws;
+                    gwt[i] += dwt;
+                    *lane += dz;
+                }
+                start += FEATURE_BLOCK;
             }
-            gza[0] = c * acc;
+            for (i, lane) in (start..m).zip(lanes.iter_mut()) {
+                let (dws, dwt, dz) = feature(i);
+                gws[i] += dws;
+                gwt[i] += dwt;
+                *lane += dz;
+            }
+            gza[0] = c * lane_sum(&lanes);
             return;
         }
         for i in 0..m {

@@ -151,11 +151,18 @@ pub const DEFAULT_LENGTH_SCALE: f64 = 0.8;
 /// ([`FlowConfig::gate_length_scale`]), normalised units. Sharper ramps than the cosine
 /// features' 0.8 let the translations bend the paths close to the goal, where LASA shapes
 /// such as Snake turn about it (README, "Measured").
-pub const DEFAULT_GATE_LENGTH_SCALE: f64 = 0.3;
+pub const DEFAULT_GATE_LENGTH_SCALE: f64 = 0.25;
+
+/// Learning rate of [`TrainConfig::default`]: 3e-3, three times the paper's 1e-3. With the
+/// sharper gates of [`DEFAULT_GATE_LENGTH_SCALE`] the fit at 3000 steps gains from larger
+/// steps up to about 3e-3 and loses a little at 4e-3; a cosine decay from 2e-3 or 3e-3
+/// gains less than the constant rate (README, "Measured").
+pub const DEFAULT_LR: f64 = 3e-3;
 
 /// Training settings. `Default` is the paper's LASA setting (8 layers, 128 features,
-/// lr 1e-3, AdamW) with this project's path loss, [`DEFAULT_STEPS`] steps, gate length
-/// scale [`DEFAULT_GATE_LENGTH_SCALE`] and feature length scale 0.8 (the
+/// AdamW) with this project's path loss, [`DEFAULT_STEPS`] steps, learning rate
+/// [`DEFAULT_LR`], gate length scale [`DEFAULT_GATE_LENGTH_SCALE`] and feature length
+/// scale 0.8 (the
 /// reference's 0.45 gives the same DTW / SEA within 5 % but spiky reproductions near the
 /// starts, where `G` has to stretch most; see the README).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -247,7 +254,7 @@ impl Default for TrainConfig {
             arrival_fraction: DEFAULT_ARRIVAL_FRACTION,
             steps: DEFAULT_STEPS,
             batch: 128,
-            lr: 1e-3,
+            lr: DEFAULT_LR,
             lr_schedule: LrSchedule::Constant,
             weight_decay: 0.01,
             seed: 0,
