@@ -252,7 +252,8 @@ impl Coupling {
             // The 2-D case, `c` outside the sums, in blocks of `FEATURE_BLOCK` features: a
             // block's features first (a loop without a running sum, which vectorises with
             // [`FastMath`]), then the products added lane by lane into `FEATURE_BLOCK`
-            // partial sums (vectorised too), which [`lane_sum`] adds up at the end.
+            // partial sums (independent chains of additions, not one running sum), which
+            // [`lane_sum`] adds up at the end.
             let z = za[0];
             let (mut ss, mut tt) = ([0.0; FEATURE_BLOCK], [0.0; FEATURE_BLOCK]);
             let mut start = 0;
@@ -436,8 +437,8 @@ impl Coupling {
                 )
             };
             // dL/dz^a in `FEATURE_BLOCK` partial sums, feature `i` into lane
-            // `i % FEATURE_BLOCK` (whole blocks in a loop that vectorises), added up by
-            // [`lane_sum`].
+            // `i % FEATURE_BLOCK` (independent chains of additions, as in [`Coupling::st`]),
+            // added up by [`lane_sum`].
             let mut lanes = [0.0; FEATURE_BLOCK];
             let mut start = 0;
             while start + FEATURE_BLOCK <= m {

@@ -35,8 +35,9 @@
 //!
 //! Side by side at 1000 epochs (README, "The SDS-EF baseline"): DTW / SEA within 8 % of the
 //! reference's own run on Angle and Sshape, +13 % / +24 % on GShape at the same final loss;
-//! over five seeds of each on GShape +5 % / +10.1 % on the means, the draws of features and
-//! initialisation spreading more than that (three seeds on Angle: 9 % better).
+//! over eight seeds of each on GShape -0.2 % / -3 % on the means (+7 % / +4 % on the
+//! medians), the draws of features and initialisation spreading more than that (three seeds
+//! on Angle: 9 % better).
 //!
 //! The model is a velocity field, not a [`super::LatentMotion`] (its speed is learned
 //! apart from `G` and it is integrated numerically), so it serves `lasa bench` only, with
