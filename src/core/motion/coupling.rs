@@ -438,7 +438,9 @@ impl Coupling {
             };
             // dL/dz^a in `FEATURE_BLOCK` partial sums, feature `i` into lane
             // `i % FEATURE_BLOCK` (independent chains of additions, as in [`Coupling::st`]),
-            // added up by [`lane_sum`].
+            // added up by [`lane_sum`]. Whole blocks run in a loop of fixed length and the
+            // rest apart: one loop over blocks of variable length, with the same sums, made
+            // training about 4 % slower (README, "Measured").
             let mut lanes = [0.0; FEATURE_BLOCK];
             let mut start = 0;
             while start + FEATURE_BLOCK <= m {
