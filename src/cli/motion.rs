@@ -763,6 +763,7 @@ fn score_cells(s: &ShapeScores, seconds: f64) -> Vec<String> {
         format!("{:.4}", s.final_error_mm),
         format!("{:.5}", s.smoothness_cp),
         format!("{:.3}", s.cp_ratio()),
+        format!("{:.3}", s.path_length_ratio),
         format!("{:.2}", s.peak_speed_ratio),
         format!("{:.1}/{:.1}", s.max_turn_deg, s.demo_max_turn_deg),
         format!("{:.3}", s.converged_fraction),
@@ -770,7 +771,7 @@ fn score_cells(s: &ShapeScores, seconds: f64) -> Vec<String> {
     ]
 }
 
-const COLUMNS: [&str; 11] = [
+const COLUMNS: [&str; 12] = [
     "shape",
     "dtw_mm",
     "sea_mm2",
@@ -778,6 +779,7 @@ const COLUMNS: [&str; 11] = [
     "final_error_mm",
     "smoothness_cp",
     "cp/demo",
+    "length/demo",
     "peak_speed/demo",
     "turn_deg rep/demo",
     "converged",

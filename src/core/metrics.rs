@@ -293,6 +293,15 @@ pub fn smoothness_cp(x: &[f64], dim: usize) -> Result<f64, MetricError> {
     Ok(sum / n as f64)
 }
 
+/// Length of the polyline through the samples: the sum of the distances between consecutive
+/// samples.
+pub fn path_length(x: &[f64], dim: usize) -> Result<f64, MetricError> {
+    let n = samples("path length", x, dim, 2)?;
+    Ok((0..n - 1)
+        .map(|k| dist(&x[k * dim..(k + 1) * dim], &x[(k + 1) * dim..(k + 2) * dim]))
+        .sum())
+}
+
 /// The largest distance between consecutive samples (peak speed x sample time).
 pub fn peak_step(x: &[f64], dim: usize) -> Result<f64, MetricError> {
     let n = samples("peak step", x, dim, 2)?;
@@ -409,6 +418,11 @@ pub struct ShapeScores {
     /// Largest over demos of [`max_turn_deg`] of the demonstration, degrees.
     #[serde(default)]
     pub demo_max_turn_deg: f64,
+    /// Mean over demos of [`path_length`] of the reproduction / [`path_length`] of the demo.
+    /// Below 1 the reproduction cuts corners or swings less than its demo; at equal sample
+    /// times [`smoothness_cp`] goes with the square of the length.
+    #[serde(default)]
+    pub path_length_ratio: f64,
 }
 
 impl ShapeScores {
@@ -427,6 +441,7 @@ impl ShapeScores {
             m.peak_speed_ratio += s.peak_speed_ratio / n;
             m.max_turn_deg += s.max_turn_deg / n;
             m.demo_max_turn_deg += s.demo_max_turn_deg / n;
+            m.path_length_ratio += s.path_length_ratio / n;
         }
         m
     }
@@ -491,6 +506,7 @@ where
             peak_speed_ratio: peak_step(&rep, dim)? / peak_step(d.pos, dim)?,
             max_turn_deg: max_turn_deg(&rep, dim)?,
             demo_max_turn_deg: max_turn_deg(d.pos, dim)?,
+            path_length_ratio: path_length(&rep, dim)? / path_length(d.pos, dim)?,
         });
     }
     let mut mean = ShapeScores::mean(&all);
@@ -745,11 +761,49 @@ mod tests {
         assert!((swept_error_area(&a3, &b3, 3).unwrap() - 40.0).abs() < 1e-12);
     }
 
+    /// A reproduction that covers half of each straight demo at the demo's times: half the
+    /// path length, a quarter of its c_p, half its peak speed (closed forms).
+    #[test]
+    fn score_relates_the_reproductions_smoothness_to_the_demos() {
+        let t: Vec<f64> = (0..11).map(|k| k as f64 / 10.0).collect();
+        let line = |s: [f64; 2]| -> Vec<f64> {
+            t.iter()
+                .flat_map(|&tk| [s[0] * (1.0 - tk), s[1] * (1.0 - tk)])
+                .collect()
+        };
+        let (a, b) = (line([10.0, 0.0]), line([0.0, 10.0]));
+        let vel = vec![0.0; a.len()];
+        let demos = [
+            ScoredDemo {
+                pos: &a,
+                vel: &vel,
+                t: &t,
+            },
+            ScoredDemo {
+                pos: &b,
+                vel: &vel,
+                t: &t,
+            },
+        ];
+        let s = score(&demos, &[0.0, 0.0], 2, 1.0, 1.0, |start, times, out| {
+            for (p, &tk) in out.chunks_exact_mut(2).zip(times) {
+                p[0] = start[0] * (1.0 - 0.5 * tk);
+                p[1] = start[1] * (1.0 - 0.5 * tk);
+            }
+        })
+        .unwrap();
+        assert!((s.path_length_ratio - 0.5).abs() < 1e-12, "{s:?}");
+        assert!((s.cp_ratio() - 0.25).abs() < 1e-12, "{s:?}");
+        assert!((s.peak_speed_ratio - 0.5).abs() < 1e-12, "{s:?}");
+    }
+
     #[test]
     fn smoothness_velocity_and_distances_follow_their_definitions() {
         let x = [0.0, 0.0, 1.0, 0.0, 1.0, 2.0];
         // (1 + 4) / 3
         assert!((smoothness_cp(&x, 2).unwrap() - 5.0 / 3.0).abs() < 1e-12);
+        // 1 + 2
+        assert!((path_length(&x, 2).unwrap() - 3.0).abs() < 1e-12);
         assert!((final_distance(&x, &[1.0, 0.0]).unwrap() - 2.0).abs() < 1e-12);
         let v = finite_difference_velocity(&[0.0, 1.0, 4.0], 1, 0.5).unwrap();
         assert_eq!(v, vec![2.0, 4.0, 6.0]);

@@ -3,7 +3,7 @@
 
 use super::common::{TINY_REFERENCE, run, run_failing, run_json};
 
-const METRIC_KEYS: [&str; 11] = [
+const METRIC_KEYS: [&str; 12] = [
     "dtw_mm",
     "sea_mm2",
     "vel_rmse_mm_s",
@@ -15,6 +15,7 @@ const METRIC_KEYS: [&str; 11] = [
     "peak_speed_ratio",
     "max_turn_deg",
     "demo_max_turn_deg",
+    "path_length_ratio",
 ];
 
 const SMALL: [&str; 6] = ["--layers", "2", "--features", "16", "--steps", "40"];
