@@ -420,7 +420,8 @@ pub struct ShapeScores {
     pub demo_max_turn_deg: f64,
     /// Mean over demos of [`path_length`] of the reproduction / [`path_length`] of the demo.
     /// Below 1 the reproduction cuts corners or swings less than its demo; at equal sample
-    /// times [`smoothness_cp`] goes with the square of the length.
+    /// times and an equally uneven speed along the path, [`smoothness_cp`] goes with the
+    /// square of the length.
     #[serde(default)]
     pub path_length_ratio: f64,
 }
