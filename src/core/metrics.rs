@@ -283,31 +283,32 @@ pub fn final_distance(x: &[f64], goal: &[f64]) -> Result<f64, MetricError> {
     Ok(dist(&x[(n - 1) * dim..], goal))
 }
 
+/// The distances between consecutive samples of `x` (row-major, `dim` per sample), in order.
+fn step_lengths(x: &[f64], dim: usize) -> impl Iterator<Item = f64> + '_ {
+    x.chunks_exact(dim)
+        .zip(x.chunks_exact(dim).skip(1))
+        .map(|(a, b)| dist(a, b))
+}
+
 /// Position smoothness `c_p = 1/K sum_{k=1}^{K-1} |x_{k+1} - x_k|^2` (Table 1), `K` the
 /// number of samples; mm^2 for LASA.
 pub fn smoothness_cp(x: &[f64], dim: usize) -> Result<f64, MetricError> {
     let n = samples("smoothness", x, dim, 2)?;
-    let sum: f64 = (0..n - 1)
-        .map(|k| dist(&x[k * dim..(k + 1) * dim], &x[(k + 1) * dim..(k + 2) * dim]).powi(2))
-        .sum();
+    let sum: f64 = step_lengths(x, dim).map(|s| s.powi(2)).sum();
     Ok(sum / n as f64)
 }
 
 /// Length of the polyline through the samples: the sum of the distances between consecutive
 /// samples.
 pub fn path_length(x: &[f64], dim: usize) -> Result<f64, MetricError> {
-    let n = samples("path length", x, dim, 2)?;
-    Ok((0..n - 1)
-        .map(|k| dist(&x[k * dim..(k + 1) * dim], &x[(k + 1) * dim..(k + 2) * dim]))
-        .sum())
+    samples("path length", x, dim, 2)?;
+    Ok(step_lengths(x, dim).sum())
 }
 
 /// The largest distance between consecutive samples (peak speed x sample time).
 pub fn peak_step(x: &[f64], dim: usize) -> Result<f64, MetricError> {
-    let n = samples("peak step", x, dim, 2)?;
-    Ok((0..n - 1)
-        .map(|k| dist(&x[k * dim..(k + 1) * dim], &x[(k + 1) * dim..(k + 2) * dim]))
-        .fold(0.0, f64::max))
+    samples("peak step", x, dim, 2)?;
+    Ok(step_lengths(x, dim).fold(0.0, f64::max))
 }
 
 /// Steps shorter than this share of [`peak_step`] are not counted by [`max_turn_deg`]: near
