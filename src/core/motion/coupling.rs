@@ -16,7 +16,9 @@
 //! [`uncouple`], [`Coupling::step`]), and for 2-D the tangent form the reference SDS-EF's
 //! engine uses ([`coupling_forward`] / [`coupling_backward`], [`solve_with_tangents`]). Every function is generic over the
 //! [`Elementary`] functions it runs on (the std library's, or the branch-free [`FastMath`]
-//! that vectorises), and inlined, so the engines cost what their hand-written copies did.
+//! that vectorises; its kernels [`sin_cos_fast`] and [`exp_fast`] are generic over the
+//! [`Arithmetic`], [`Rounded`] or [`Fused`]), and inlined, so the engines cost what their
+//! hand-written copies did.
 //! The reverse mode of the training ([`super::train`]'s tape) is here too: the adjoints of
 //! the step ([`Coupling::step_backward`]) and of `s, t` with respect to `z^a` and the
 //! weights ([`Coupling::st_backward`], from the features the tape recorded). The candle
@@ -83,23 +85,24 @@ impl Elementary for StdMath {
     }
 }
 
-/// [`sin_cos_fast`] and [`exp_fast`]: branch-free, so loops over them vectorise (the
-/// velocity engines and the training tape).
+/// [`sin_cos_fast`] and [`exp_fast`] with [`Fused`] arithmetic: branch-free, so loops over
+/// them vectorise (the training tape; the reference SDS-EF's engine calls the kernels with
+/// [`Rounded`] arithmetic).
 #[derive(Debug, Clone, Copy)]
 pub struct FastMath;
 
 impl Elementary for FastMath {
     #[inline(always)]
     fn sin_cos(x: f64) -> (f64, f64) {
-        sin_cos_fast(x)
+        sin_cos_fast::<Fused>(x)
     }
     #[inline(always)]
     fn cos(x: f64) -> f64 {
-        sin_cos_fast(x).1
+        sin_cos_fast::<Fused>(x).1
     }
     #[inline(always)]
     fn exp(x: f64) -> f64 {
-        exp_fast(x)
+        exp_fast::<Fused>(x)
     }
 }
 
@@ -111,37 +114,63 @@ pub fn feature_1d<E: Elementary>(freq: f64, phase: f64, gate: f64, z: f64) -> (f
     (sin, cos, E::sigmoid(gate * z))
 }
 
-/// Features per block in [`Coupling::st`] (one block is evaluated before it is summed, so
-/// the evaluation vectorises).
+/// The partial sums of a layer's features (feature `i` adds into lane `i % FEATURE_BLOCK`),
+/// and the features per block of the layers of more than two dimensions, each evaluated
+/// before it is summed, so that the evaluation vectorises.
 const FEATURE_BLOCK: usize = 8;
 
-/// The functions of one block of features from their arguments: `(sin, cos)` of `arg`
-/// (the sines 0 unless `with_sin`) and `sigmoid(gate_arg)`, one loop that vectorises with
-/// [`FastMath`].
+/// Features per chunk in the 2-D case of [`Coupling::st`] (a multiple of
+/// `FEATURE_BLOCK`, so feature `i` of a chunk adds into lane `i % FEATURE_BLOCK` whatever
+/// the chunk's start).
+const FEATURE_CHUNK: usize = 64;
+
+/// The features `start..start + arg.len()` from their arguments: `cos(arg)`, `sin(arg)` (0
+/// unless the sink needs it) and `sigmoid(gate_arg)`, evaluated in one loop (which vectorises
+/// with [`FastMath`]) into the sink's slots, or into `scratch` where the sink keeps nothing;
+/// returns `[cos, sin, sigmoid]`.
 #[inline(always)]
-fn block_features<E: Elementary>(
-    arg: &[f64; FEATURE_BLOCK],
-    gate_arg: &[f64; FEATURE_BLOCK],
-    with_sin: bool,
-) -> (
-    [f64; FEATURE_BLOCK],
-    [f64; FEATURE_BLOCK],
-    [f64; FEATURE_BLOCK],
-) {
-    let (mut sin, mut cos, mut sg) = (
-        [0.0; FEATURE_BLOCK],
-        [0.0; FEATURE_BLOCK],
-        [0.0; FEATURE_BLOCK],
+fn feature_functions<'a, E: Elementary, F: FeatureSink, const N: usize>(
+    sink: &'a mut F,
+    scratch: &'a mut [[f64; N]; 3],
+    start: usize,
+    arg: &[f64],
+    gate_arg: &[f64],
+) -> [&'a mut [f64]; 3] {
+    let n = arg.len();
+    let [cos, sin, sigmoid] = sink.slots(start, n).unwrap_or_else(|| {
+        let [c, s, g] = scratch;
+        [&mut c[..n], &mut s[..n], &mut g[..n]]
+    });
+    let (gate_arg, sin_n, cos_n, sigmoid_n) = (
+        &gate_arg[..n],
+        &mut sin[..n],
+        &mut cos[..n],
+        &mut sigmoid[..n],
     );
-    for j in 0..FEATURE_BLOCK {
-        (sin[j], cos[j]) = if with_sin {
+    for j in 0..n {
+        (sin_n[j], cos_n[j]) = if F::SIN {
             E::sin_cos(arg[j])
         } else {
             (0.0, E::cos(arg[j]))
         };
-        sg[j] = E::sigmoid(gate_arg[j]);
+        sigmoid_n[j] = E::sigmoid(gate_arg[j]);
     }
-    (sin, cos, sg)
+    [cos, sin, sigmoid]
+}
+
+/// Adds `values[i]` into `lanes[i % FEATURE_BLOCK]`, a block at a time.
+#[inline(always)]
+fn add_into_lanes(lanes: &mut [f64; FEATURE_BLOCK], values: &[f64]) {
+    let blocks = values.chunks_exact(FEATURE_BLOCK);
+    let rest = blocks.remainder();
+    for block in blocks {
+        for (lane, v) in lanes.iter_mut().zip(block) {
+            *lane += v;
+        }
+    }
+    for (lane, v) in lanes.iter_mut().zip(rest) {
+        *lane += v;
+    }
 }
 
 /// The sum of a block's partial sums in one fixed order (a tree of pairs), so that every
@@ -157,14 +186,19 @@ fn lane_sum(lanes: &[f64; FEATURE_BLOCK]) -> f64 {
 /// tape. `SIN`: the sink needs the sines too.
 pub trait FeatureSink {
     const SIN: bool;
-    /// Feature `i`: `cos(a_i^T z + b_i)`, its sine (0 unless `SIN`), `sigmoid(g_i^T z)`.
-    fn put(&mut self, i: usize, cos: f64, sin: f64, sigmoid: f64);
+    /// The sink's slots for features `start..start + n`, `[cos, sin, sigmoid]` (`n` each),
+    /// which [`Coupling::st`] evaluates the features into: `cos(a_i^T z + b_i)`, its sine
+    /// (0 unless `SIN`), `sigmoid(g_i^T z)`. `None`: the sink keeps nothing, and the
+    /// features go to scratch space.
+    fn slots(&mut self, start: usize, n: usize) -> Option<[&mut [f64]; 3]>;
 }
 
 impl FeatureSink for () {
     const SIN: bool = false;
     #[inline(always)]
-    fn put(&mut self, _: usize, _: f64, _: f64, _: f64) {}
+    fn slots(&mut self, _: usize, _: usize) -> Option<[&mut [f64]; 3]> {
+        None
+    }
 }
 
 /// `z^b e^s + t`, the coupling step of one coordinate (`e_s = e^s`).
@@ -249,39 +283,46 @@ impl Coupling {
         s[..bl].fill(0.0);
         t[..bl].fill(0.0);
         if al == 1 && bl == 1 {
-            // The 2-D case, `c` outside the sums, in blocks of `FEATURE_BLOCK` features: a
-            // block's features first (a loop without a running sum, which vectorises with
+            // The 2-D case, `c` outside the sums, in chunks of up to `FEATURE_CHUNK`
+            // features: the chunk's arguments, then their functions (loops of a length
+            // known only at run time, which the compiler vectorises whole, with
             // [`FastMath`]), then the products added lane by lane into `FEATURE_BLOCK`
-            // partial sums (independent chains of additions, not one running sum), which
-            // [`lane_sum`] adds up at the end.
+            // partial sums, feature `i` into lane `i % FEATURE_BLOCK` (independent chains
+            // of additions, not one running sum), which [`lane_sum`] adds up at the end.
             let z = za[0];
             let (mut ss, mut tt) = ([0.0; FEATURE_BLOCK], [0.0; FEATURE_BLOCK]);
             let mut start = 0;
             while start < m {
-                let n = FEATURE_BLOCK.min(m - start);
-                // A partial last block is padded with zero frequencies, phases and gates.
-                let block = |v: &[f64]| -> [f64; FEATURE_BLOCK] {
-                    let part = &v[start..start + n];
-                    part.try_into().unwrap_or_else(|_| {
-                        let mut padded = [0.0; FEATURE_BLOCK];
-                        padded[..n].copy_from_slice(part);
-                        padded
-                    })
-                };
-                let (freq, phase, gate) =
-                    (block(&self.freq), block(&self.phase), block(&self.gate));
-                let arg = std::array::from_fn(|j| freq[j] * z + phase[j]);
-                let gate_arg = std::array::from_fn(|j| gate[j] * z);
-                let (sin, cos, sg) = block_features::<E>(&arg, &gate_arg, F::SIN);
-                // The padding's weights are zero, so its features add nothing.
-                let (wsb, wtb) = (block(ws), block(wt));
-                for j in 0..FEATURE_BLOCK {
-                    ss[j] += cos[j] * wsb[j];
-                    tt[j] += sg[j] * wtb[j];
-                }
+                let n = FEATURE_CHUNK.min(m - start);
+                let range = start..start + n;
+                let (freq, phase, gate) = (
+                    &self.freq[range.clone()],
+                    &self.phase[range.clone()],
+                    &self.gate[range.clone()],
+                );
+                let (mut arg, mut gate_arg) = ([0.0; FEATURE_CHUNK], [0.0; FEATURE_CHUNK]);
                 for j in 0..n {
-                    sink.put(start + j, cos[j], sin[j], sg[j]);
+                    arg[j] = freq[j] * z + phase[j];
+                    gate_arg[j] = gate[j] * z;
                 }
+                let mut scratch = [[0.0; FEATURE_CHUNK]; 3];
+                let [cos, _, sg] = feature_functions::<E, F, FEATURE_CHUNK>(
+                    sink,
+                    &mut scratch,
+                    start,
+                    &arg[..n],
+                    &gate_arg[..n],
+                );
+                let (ws, wt) = (&ws[range.clone()], &wt[range]);
+                let mut product = [0.0; FEATURE_CHUNK];
+                for j in 0..n {
+                    product[j] = cos[j] * ws[j];
+                }
+                add_into_lanes(&mut ss, &product[..n]);
+                for j in 0..n {
+                    product[j] = sg[j] * wt[j];
+                }
+                add_into_lanes(&mut tt, &product[..n]);
                 start += n;
             }
             s[0] = c * lane_sum(&ss);
@@ -297,10 +338,16 @@ impl Coupling {
             for j in 0..n {
                 (arg[j], gate_arg[j]) = self.feature_arguments(start + j, za);
             }
-            let (sin, cos, sg) = block_features::<E>(&arg, &gate_arg, F::SIN);
+            let mut scratch = [[0.0; FEATURE_BLOCK]; 3];
+            let [cos, _, sg] = feature_functions::<E, F, FEATURE_BLOCK>(
+                sink,
+                &mut scratch,
+                start,
+                &arg[..n],
+                &gate_arg[..n],
+            );
             for j in 0..n {
                 let i = start + j;
-                sink.put(i, cos[j], sin[j], sg[j]);
                 for b in 0..bl {
                     s[b] += c * cos[j] * ws[i * bl + b];
                 }
@@ -426,38 +473,31 @@ impl Coupling {
             let (gws, gwt) = (&mut head[ws_off..ws_off + m], &mut tail[..m]);
             let (cs, sn, sg) = (&cs[..m], &sn[..m], &sg[..m]);
             let (freq, gate) = (&self.freq[..m], &self.gate[..m]);
-            // Feature `i`'s two weight gradients and its share of dL/dz^a.
-            let feature = |i: usize| {
-                let g = sg[i];
-                (
-                    c * cs[i] * gs0,
-                    c * g * z0 * gt0,
-                    -sn[i] * freq[i] * ws[i] * gs0
-                        + wt[i] * gt0 * (g * (1.0 - g) * gate[i] * z0 + g),
-                )
-            };
-            // dL/dz^a in `FEATURE_BLOCK` partial sums, feature `i` into lane
-            // `i % FEATURE_BLOCK` (independent chains of additions, as in [`Coupling::st`]),
-            // added up by [`lane_sum`]. Whole blocks run in a loop of fixed length and the
-            // rest apart: one loop over blocks of variable length, with the same sums, made
-            // training about 4 % slower (README, "Measured").
+            // The two weight gradients, feature by feature (a loop the compiler vectorises).
+            for i in 0..m {
+                gws[i] += c * cs[i] * gs0;
+                gwt[i] += c * sg[i] * z0 * gt0;
+            }
+            // dL/dz^a in chunks: each feature's share, then the shares added into
+            // `FEATURE_BLOCK` partial sums, feature `i` into lane `i % FEATURE_BLOCK`
+            // (independent chains of additions, as in [`Coupling::st`]), which [`lane_sum`]
+            // adds up.
             let mut lanes = [0.0; FEATURE_BLOCK];
             let mut start = 0;
-            while start + FEATURE_BLOCK <= m {
-                for (j, lane) in lanes.iter_mut().enumerate() {
-                    let i = start + j;
-                    let (dws, dwt, dz) = feature(i);
-                    gws[i] += dws;
-                    gwt[i] += dwt;
-                    *lane += dz;
+            while start < m {
+                let n = FEATURE_CHUNK.min(m - start);
+                let range = start..start + n;
+                let (sn, sg) = (&sn[range.clone()], &sg[range.clone()]);
+                let (freq, gate) = (&freq[range.clone()], &gate[range.clone()]);
+                let (ws, wt) = (&ws[range.clone()], &wt[range]);
+                let mut share = [0.0; FEATURE_CHUNK];
+                for j in 0..n {
+                    let g = sg[j];
+                    share[j] = -sn[j] * freq[j] * ws[j] * gs0
+                        + wt[j] * gt0 * (g * (1.0 - g) * gate[j] * z0 + g);
                 }
-                start += FEATURE_BLOCK;
-            }
-            for (i, lane) in (start..m).zip(lanes.iter_mut()) {
-                let (dws, dwt, dz) = feature(i);
-                gws[i] += dws;
-                gwt[i] += dwt;
-                *lane += dz;
+                add_into_lanes(&mut lanes, &share[..n]);
+                start += n;
             }
             gza[0] = c * lane_sum(&lanes);
             return;
@@ -581,6 +621,73 @@ pub fn coupling_backward(
     [gs, gsp, gt, gtp]
 }
 
+/// How [`sin_cos_fast`] and [`exp_fast`] multiply and add.
+pub trait Arithmetic {
+    /// `a b + c`.
+    fn mul_add(a: f64, b: f64, c: f64) -> f64;
+    /// `c[0] + c[1] z + ... + c[5] z^5`.
+    fn poly_6(c: &[f64; 6], z: f64) -> f64;
+    /// `c[0] + c[1] r + ... + c[12] r^12`.
+    fn poly_13(c: &[f64; 13], r: f64) -> f64;
+}
+
+/// Every product rounded before it is added, polynomials by Horner's rule: the arithmetic of
+/// the reference SDS-EF's engine ([`super::reference_ef`]), whose measured figures rest on
+/// it, on any x86-64 build.
+#[derive(Debug, Clone, Copy)]
+pub struct Rounded;
+
+impl Arithmetic for Rounded {
+    #[inline(always)]
+    fn mul_add(a: f64, b: f64, c: f64) -> f64 {
+        a * b + c
+    }
+    #[inline(always)]
+    fn poly_6(c: &[f64; 6], z: f64) -> f64 {
+        c[0] + z * (c[1] + z * (c[2] + z * (c[3] + z * (c[4] + z * c[5]))))
+    }
+    #[inline(always)]
+    fn poly_13(c: &[f64; 13], r: f64) -> f64 {
+        let mut p = c[12];
+        for &ck in c[..12].iter().rev() {
+            p = p * r + ck;
+        }
+        p
+    }
+}
+
+/// Fused multiply-adds (one rounding each), polynomials by Estrin's scheme (powers of the
+/// argument times independent pairs, so the chain of dependent operations is three long for
+/// six coefficients, not five, and four for thirteen, not twelve): the training tape's
+/// ([`FastMath`]), on the AVX2 build with FMA where the CPU has them (README, "Measured").
+/// Every build gives the same bits; where the CPU has no FMA instruction `f64::mul_add` is a
+/// library call, correct but slow.
+#[derive(Debug, Clone, Copy)]
+pub struct Fused;
+
+impl Arithmetic for Fused {
+    #[inline(always)]
+    fn mul_add(a: f64, b: f64, c: f64) -> f64 {
+        a.mul_add(b, c)
+    }
+    #[inline(always)]
+    fn poly_6(c: &[f64; 6], z: f64) -> f64 {
+        let z2 = z * z;
+        z2.mul_add(
+            z2.mul_add(c[5].mul_add(z, c[4]), c[3].mul_add(z, c[2])),
+            c[1].mul_add(z, c[0]),
+        )
+    }
+    #[inline(always)]
+    fn poly_13(c: &[f64; 13], r: f64) -> f64 {
+        let (r2, r4) = (r * r, r * r * (r * r));
+        let pair = |k: usize| c[k + 1].mul_add(r, c[k]);
+        let low = r4.mul_add(pair(6).mul_add(r2, pair(4)), pair(2).mul_add(r2, pair(0)));
+        let high = r4.mul_add(c[12], pair(10).mul_add(r2, pair(8)));
+        (r4 * r4).mul_add(high, low)
+    }
+}
+
 /// `(sin x, cos x)` without branches (so loops over it vectorise): Cody-Waite reduction by
 /// `pi/2` with a three-part constant (exact products for `|x| < 2^20`), fdlibm's kernel
 /// polynomials on `[-pi/4, pi/4]`, quadrant by bit operations. Within a few ulp of
@@ -590,7 +697,7 @@ pub fn coupling_backward(
     clippy::excessive_precision,
     reason = "fdlibm's constants, as published"
 )]
-pub fn sin_cos_fast(x: f64) -> (f64, f64) {
+pub fn sin_cos_fast<A: Arithmetic>(x: f64) -> (f64, f64) {
     // 1.5 * 2^52: adding it rounds to an integer, whose low bits the mantissa then holds.
     const MAGIC: f64 = 6_755_399_441_055_744.0;
     const PIO2_1: f64 = 1.570_796_326_734_125_614_17;
@@ -612,15 +719,13 @@ pub fn sin_cos_fast(x: f64) -> (f64, f64) {
         2.087_572_321_298_174_827_90e-9,
         -1.135_964_755_778_819_482_65e-11,
     ];
-    let kf = x * std::f64::consts::FRAC_2_PI + MAGIC;
+    let kf = A::mul_add(x, std::f64::consts::FRAC_2_PI, MAGIC);
     let q = kf.to_bits();
     let k = kf - MAGIC;
     let r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_2T;
     let z = r * r;
-    let sp = S[0] + z * (S[1] + z * (S[2] + z * (S[3] + z * (S[4] + z * S[5]))));
-    let sin = r + r * z * sp;
-    let cp = C[0] + z * (C[1] + z * (C[2] + z * (C[3] + z * (C[4] + z * C[5]))));
-    let cos = (1.0 - 0.5 * z) + z * z * cp;
+    let sin = A::mul_add(r * z, A::poly_6(&S, z), r);
+    let cos = A::mul_add(z * z, A::poly_6(&C, z), A::mul_add(-0.5, z, 1.0));
     // Quadrant q mod 4: (s, c), (c, -s), (-s, -c), (-c, s).
     let swap = 0u64.wrapping_sub(q & 1);
     let (sb, cb) = (sin.to_bits(), cos.to_bits());
@@ -631,6 +736,23 @@ pub fn sin_cos_fast(x: f64) -> (f64, f64) {
         f64::from_bits(out_c ^ ((q.wrapping_add(1) & 2) << 62)),
     )
 }
+
+/// `1 / k!` for `k = 0..=12`, the Taylor coefficients of [`exp_fast`].
+const INV_FACTORIAL: [f64; 13] = [
+    1.0,
+    1.0,
+    1.0 / 2.0,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5040.0,
+    1.0 / 40_320.0,
+    1.0 / 362_880.0,
+    1.0 / 3_628_800.0,
+    1.0 / 39_916_800.0,
+    1.0 / 479_001_600.0,
+];
 
 /// `e^x` without branches, `x` clamped to `[-700, 700]`: reduction by `ln 2` (two-part
 /// constant), degree-12 Taylor polynomial on `|r| <= ln(2) / 2`, scaling by building
@@ -644,41 +766,38 @@ pub fn sin_cos_fast(x: f64) -> (f64, f64) {
     clippy::manual_clamp,
     reason = "max / min rather than clamp: a NaN argument gives e^-700, not NaN, as always"
 )]
-pub fn exp_fast(x: f64) -> f64 {
+pub fn exp_fast<A: Arithmetic>(x: f64) -> f64 {
     const MAGIC: f64 = 6_755_399_441_055_744.0;
     const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
     const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
     let x = x.max(-700.0).min(700.0);
-    let nf = x * std::f64::consts::LOG2_E + MAGIC;
+    let nf = A::mul_add(x, std::f64::consts::LOG2_E, MAGIC);
     let n = nf - MAGIC;
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    let mut p = 1.0 / 479_001_600.0;
-    for d in [
-        39_916_800.0,
-        3_628_800.0,
-        362_880.0,
-        40_320.0,
-        5040.0,
-        720.0,
-        120.0,
-        24.0,
-        6.0,
-        2.0,
-        1.0,
-        1.0,
-    ] {
-        p = p * r + 1.0 / d;
-    }
+    let p = A::poly_13(&INV_FACTORIAL, r);
     // The low 12 bits of nf's mantissa are n mod 4096; n + 1023 lies in [1, 2046].
     let scale = f64::from_bits((nf.to_bits().wrapping_add(1023) & 0x7ff) << 52);
     p * scale
 }
 
-/// Whether the AVX2 builds of the kernels may run here.
+/// Whether the AVX2 builds of the reference SDS-EF's kernels may run here.
 pub(super) fn have_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether the AVX2 builds of the training tape's kernels (with fused multiply-adds) may run
+/// here.
+pub(super) fn have_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -691,8 +810,8 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    #[test]
-    fn fast_sin_cos_and_exp_agree_with_std() {
+    /// Both arithmetics' kernels: worst error against the std library's.
+    fn worst_errors<A: Arithmetic>() -> (f64, f64) {
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         let ulp = |a: f64, b: f64| (a - b).abs() / b.abs().max(f64::MIN_POSITIVE) / f64::EPSILON;
         let (mut worst_sc, mut worst_e) = (0.0f64, 0.0f64);
@@ -702,16 +821,46 @@ mod tests {
             } else {
                 rng.random_range(-1e5..1e5)
             };
-            let (s, c) = sin_cos_fast(x);
+            let (s, c) = sin_cos_fast::<A>(x);
             let (s0, c0) = x.sin_cos();
             worst_sc = worst_sc.max((s - s0).abs()).max((c - c0).abs());
             let y = rng.random_range(-700.0..700.0);
-            worst_e = worst_e.max(ulp(exp_fast(y), y.exp()));
+            worst_e = worst_e.max(ulp(exp_fast::<A>(y), y.exp()));
         }
-        assert!(worst_sc < 4.0 * f64::EPSILON, "sin/cos error {worst_sc:e}");
-        assert!(worst_e < 8.0, "exp error {worst_e} ulp");
-        assert_eq!(exp_fast(0.0), 1.0);
-        assert_eq!(sin_cos_fast(0.0), (0.0, 1.0));
-        assert!(exp_fast(-1e4) > 0.0 && exp_fast(1e4).is_finite());
+        assert_eq!(exp_fast::<A>(0.0), 1.0);
+        assert_eq!(sin_cos_fast::<A>(0.0), (0.0, 1.0));
+        assert!(exp_fast::<A>(-1e4) > 0.0 && exp_fast::<A>(1e4).is_finite());
+        (worst_sc, worst_e)
+    }
+
+    #[test]
+    fn fast_sin_cos_and_exp_agree_with_std() {
+        for (name, (worst_sc, worst_e)) in [
+            ("rounded", worst_errors::<Rounded>()),
+            ("fused", worst_errors::<Fused>()),
+        ] {
+            assert!(
+                worst_sc < 4.0 * f64::EPSILON,
+                "{name}: sin/cos error {worst_sc:e}"
+            );
+            assert!(worst_e < 8.0, "{name}: exp error {worst_e} ulp");
+        }
+    }
+
+    /// [`Rounded`] is, bit for bit, the arithmetic the reference SDS-EF's engine was measured
+    /// with: a hash of the bits of 60 000 values against the one the kernels gave before
+    /// [`Fused`] was added (commit 0054a7d).
+    #[test]
+    fn the_rounded_kernels_give_the_bits_they_always_gave() {
+        let mut h: u64 = 0;
+        for k in 0..20_000u64 {
+            let x = (k as f64 - 10_000.0) * 0.0123;
+            let (s, c) = sin_cos_fast::<Rounded>(x);
+            let e = exp_fast::<Rounded>(x * 0.05);
+            for b in [s.to_bits(), c.to_bits(), e.to_bits()] {
+                h = (h.rotate_left(7) ^ b).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+            }
+        }
+        assert_eq!(h, 0x1909_43d7_f4c0_51fd);
     }
 }

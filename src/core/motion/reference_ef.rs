@@ -51,7 +51,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
 use super::coupling::{
-    LayerRec, coupling_backward, coupling_forward, exp_fast, sin_cos_fast,
+    LayerRec, Rounded, coupling_backward, coupling_forward, exp_fast, sin_cos_fast,
     solve_transposed_with_tangents, solve_with_tangents,
 };
 use super::train::{TrainError, TrainReport};
@@ -708,10 +708,10 @@ fn features(model: &ReferenceEf, l: &RefCoupling, za: f64, feats: &mut [f64]) ->
     );
     let mut acc = [0.0f64; 6];
     for i in 0..m {
-        let (sn, co) = sin_cos_fast(sf[i] * za + sph[i]);
+        let (sn, co) = sin_cos_fast::<Rounded>(sf[i] * za + sph[i]);
         cs[i] = co;
         ss[i] = sn * sf[i];
-        let (tn, tc) = sin_cos_fast(tf[i] * za + tph[i]);
+        let (tn, tc) = sin_cos_fast::<Rounded>(tf[i] * za + tph[i]);
         ct[i] = tc;
         st[i] = tn * tf[i];
     }
@@ -760,7 +760,7 @@ fn sample_loss_grad(
         let (p, q) = (l.cond, l.out);
         let feats = &mut ws.feats[4 * m * k..4 * m * (k + 1)];
         let [s, sp, spp, t, tp, tpp] = features(model, l, z[p], feats);
-        let e = exp_fast(s);
+        let e = exp_fast::<Rounded>(s);
         let zb = z[q];
         ws.recs[k] = LayerRec {
             za: z[p],
@@ -912,7 +912,7 @@ impl ReferenceEngine {
         for (k, l) in model.layers.iter().enumerate() {
             let feats = &mut goal_feats[4 * m * k..4 * m * (k + 1)];
             let [s, sp, _, t, tp, _] = features(model, l, z0[l.cond], feats);
-            let e = exp_fast(s);
+            let e = exp_fast::<Rounded>(s);
             goal_recs[k] = (z0[l.out], e, sp, tp);
             z0[l.out] = z0[l.out] * e + t;
         }

@@ -141,7 +141,9 @@ pub const DEFAULT_ONSET_FRACTION: f64 = 0.0;
 /// Optimiser steps of [`TrainConfig::default`]: 3000. The number of updates is what the
 /// fit gains most from (README, "Measured": 3000 steps of 128 samples beat 1500 of 256, and
 /// a larger or deeper flow at the same cost); the tape's vectorised features made the
-/// steps cheap enough for 3000 within the 10 s per shape.
+/// steps cheap enough for 3000 within the 10 s per shape, and with fused multiply-adds they
+/// take about half that. 6000 steps keep the reproductions' c_p within 10 % of the demos'
+/// on more shapes but twist the field away from the demonstrations (README, "Measured").
 pub const DEFAULT_STEPS: usize = 3000;
 
 /// Feature length scale of [`TrainConfig::default`], normalised units.
@@ -652,32 +654,36 @@ struct TapeFeatures<'a> {
 impl FeatureSink for TapeFeatures<'_> {
     const SIN: bool = true;
     #[inline(always)]
-    fn put(&mut self, i: usize, cos: f64, sin: f64, sigmoid: f64) {
-        self.cos[i] = cos;
-        self.sin[i] = sin;
-        self.sigmoid[i] = sigmoid;
+    fn slots(&mut self, start: usize, n: usize) -> Option<[&mut [f64]; 3]> {
+        let range = start..start + n;
+        Some([
+            &mut self.cos[range.clone()],
+            &mut self.sin[range.clone()],
+            &mut self.sigmoid[range],
+        ])
     }
 }
 
 /// Runs layer `l` on `z` in place (forward or inverse), recording into `rec`: the
-/// features with [`FastMath`] (within a few ulp of the std library's), on the AVX2 build
-/// where the CPU has it.
+/// features with [`FastMath`] (within a few ulp of the std library's), on the AVX2 and FMA
+/// build where the CPU has them.
 #[inline]
 fn layer_recorded(flow: &Flow, k: usize, z: &mut [f64], rec: &mut [f64], inverse: bool) {
     #[cfg(target_arch = "x86_64")]
-    if super::coupling::have_avx2() {
-        // SAFETY: the CPU has AVX2 (checked just above).
+    if super::coupling::have_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above).
         return unsafe { layer_recorded_avx2(flow, k, z, rec, inverse) };
     }
     layer_recorded_with(flow, k, z, rec, inverse);
 }
 
-/// [`layer_recorded_with`] compiled for AVX2 (the same results, a faster feature loop).
+/// [`layer_recorded_with`] compiled for AVX2 and FMA (the same results: `f64::mul_add` is
+/// one rounding on every build; a faster feature loop).
 ///
 /// # Safety
-/// The CPU must support AVX2.
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn layer_recorded_avx2(
     flow: &Flow,
     k: usize,
@@ -715,7 +721,7 @@ fn layer_recorded_with(flow: &Flow, k: usize, z: &mut [f64], rec: &mut [f64], in
 
 /// Backward through layer `k`: `gz` holds dL/d(layer output) on entry and dL/d(layer input)
 /// on exit; `zout` is the layer output; parameter gradients are added to `grad`.
-#[inline]
+#[inline(always)]
 fn layer_backward(
     flow: &Flow,
     k: usize,
@@ -760,8 +766,37 @@ fn pass_recorded(flow: &Flow, input: &[f64], tape: &mut Tape, inverse: bool) {
     tape.out[..d].copy_from_slice(&z[..d]);
 }
 
-/// Backward through a recorded pass: `g` is dL/d(output) on entry, dL/d(input) on exit.
+/// Backward through a recorded pass: `g` is dL/d(output) on entry, dL/d(input) on exit;
+/// on the AVX2 and FMA build where the CPU has them.
 fn pass_backward(flow: &Flow, tape: &Tape, g: &mut [f64], grad: &mut [f64], inverse: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if super::coupling::have_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above).
+        return unsafe { pass_backward_avx2(flow, tape, g, grad, inverse) };
+    }
+    pass_backward_with(flow, tape, g, grad, inverse);
+}
+
+/// [`pass_backward_with`] compiled for AVX2 and FMA (the same results: it has no fused
+/// multiply-adds, and Rust never forms them on its own; a vectorised loop).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pass_backward_avx2(
+    flow: &Flow,
+    tape: &Tape,
+    g: &mut [f64],
+    grad: &mut [f64],
+    inverse: bool,
+) {
+    pass_backward_with(flow, tape, g, grad, inverse);
+}
+
+/// The body of [`pass_backward`].
+#[inline(always)]
+fn pass_backward_with(flow: &Flow, tape: &Tape, g: &mut [f64], grad: &mut [f64], inverse: bool) {
     let d = flow.dim();
     let n = flow.layers.len();
     let stride = tape.stride;
@@ -1746,17 +1781,18 @@ mod tests {
         }
     }
 
-    /// The training tape's passes (the features with `FastMath`, in blocks) agree with the
-    /// exact flow (the std library's functions) to 1e-13, forward and inverse, in 2-D and
-    /// 3-D, with a feature count that leaves a partial block; where the CPU has AVX2, its
-    /// build records the same tape bit for bit.
+    /// The training tape's passes (the features with `FastMath`, in chunks and blocks) agree
+    /// with the exact flow (the std library's functions) to 1e-13, forward and inverse, in
+    /// 2-D and 3-D, with feature counts that leave a partial block and a partial chunk;
+    /// where the CPU has AVX2 and FMA, its build records the same tape, and its backward pass
+    /// gives the same gradients, bit for bit.
     #[test]
     fn the_recorded_passes_agree_with_the_exact_flow_on_every_build() {
-        for dim in [2, 3] {
+        for (dim, features) in [(2, 37), (2, 150), (3, 37)] {
             let mut flow = Flow::new(FlowConfig {
                 dim,
                 layers: 4,
-                features: 37,
+                features,
                 length_scale: 0.5,
                 gate_length_scale: None,
                 seed: 9,
@@ -1801,6 +1837,16 @@ mod tests {
                             .zip(&tape.out)
                             .all(|(a, b)| a.to_bits() == b.to_bits())
                     );
+                    // And the backward pass, dispatched and portable.
+                    let seed: Vec<f64> = (0..dim).map(|a| 0.5 - a as f64).collect();
+                    let (mut g, mut g_portable) = (seed.clone(), seed);
+                    let mut grad = vec![0.0; flow.theta.len()];
+                    let mut grad_portable = grad.clone();
+                    pass_backward(&flow, &tape, &mut g, &mut grad, inverse);
+                    pass_backward_with(&flow, &tape, &mut g_portable, &mut grad_portable, inverse);
+                    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&g), bits(&g_portable), "dim {dim}: dL/dx");
+                    assert_eq!(bits(&grad), bits(&grad_portable), "dim {dim}: dL/dtheta");
                 }
             }
         }
