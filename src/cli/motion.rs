@@ -250,6 +250,15 @@ pub struct ModelArgs {
     /// Gradient threads.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Independent draws (sdsef) trained side by side, seeds `seed`, `seed + 1`, ..., the
+    /// threads shared among them; the one with the lowest loss over its last 5 % of steps
+    /// is kept. 1 to 16, default 1.
+    #[arg(long)]
+    pub draws: Option<usize>,
+    /// Keep the parameters at the end of the lowest-loss window (5 % of the steps) of the
+    /// second half, not the last step's (sdsef).
+    #[arg(long)]
+    pub keep_best: bool,
     /// Onset trimming (sdsef): each demo's clock starts when its speed reaches this share
     /// of its peak; 0 = off.
     #[arg(long)]
@@ -354,6 +363,12 @@ impl ModelArgs {
         if let Some(v) = self.threads {
             c.threads = v;
         }
+        if let Some(v) = self.draws {
+            c.draws = v;
+        }
+        if self.keep_best {
+            c.keep_best = true;
+        }
         if let Some(v) = finite("onset-fraction", self.onset_fraction)? {
             c.onset_fraction = v;
         }
@@ -408,9 +423,11 @@ impl ModelArgs {
             || self.latent_law.is_some()
             || self.arrival_fraction.is_some()
             || self.gate_length_scale.is_some()
+            || self.draws.is_some()
+            || self.keep_best
         {
             anyhow::bail!(
-                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law, --arrival-fraction and --gate-length-scale apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
+                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law, --arrival-fraction, --gate-length-scale, --draws and --keep-best apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
             );
         }
         if self.end_ratio.is_some() {

@@ -65,6 +65,21 @@ fn lasa_train_saves_a_model_and_reports_its_metrics() {
     args.push("--force");
     let text = String::from_utf8(run(&args).stdout).unwrap();
     assert!(text.contains("dtw_mm") && text.contains("Angle"), "{text}");
+    // Two draws, each kept at its best window: the sidecar says which draw was kept, and
+    // its features' seed is that draw's.
+    args.extend(["--draws", "2", "--keep-best", "--seed", "4"]);
+    run(&args);
+    let sidecar: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("model.json")).unwrap()).unwrap();
+    let draws = &sidecar["training"]["draws"];
+    assert_eq!(draws["count"], 2, "{sidecar}");
+    let kept = draws["kept"].as_u64().unwrap();
+    assert_eq!(sidecar["flow"]["seed"], 4 + kept, "{sidecar}");
+    assert_eq!(
+        sidecar["training"]["config"]["keep_best"], true,
+        "{sidecar}"
+    );
+    assert_eq!(draws["tail_losses"].as_array().unwrap().len(), 2);
 }
 
 #[test]
@@ -165,6 +180,8 @@ fn bad_motion_input_is_a_clear_error() {
         (["--weight-decay", "NaN"], "--weight-decay"),
         (["--gate-length-scale", "0"], "gate_length_scale"),
         (["--gate-length-scale", "inf"], "--gate-length-scale"),
+        (["--draws", "0"], "draws"),
+        (["--draws", "17"], "draws"),
     ] {
         let err =
             run_failing(&[["lasa", "train", "--shape", "Angle"].as_slice(), &option].concat());
@@ -178,6 +195,7 @@ fn bad_motion_input_is_a_clear_error() {
         ["--path-warmup", "0.5"],
         ["--weight-decay", "0.1"],
         ["--gate-length-scale", "0.3"],
+        ["--draws", "2"],
     ] {
         let bench = [
             "lasa",

@@ -1050,6 +1050,7 @@ pub fn train_reference(
             final_loss: best_loss,
             seconds: started.elapsed().as_secs_f64(),
             loss: "velocity".into(),
+            tail_loss: best_loss,
         },
     ))
 }

@@ -143,7 +143,8 @@ pub const DEFAULT_ONSET_FRACTION: f64 = 0.0;
 /// a larger or deeper flow at the same cost); the tape's vectorised features made the
 /// steps cheap enough for 3000 within the 10 s per shape, and with fused multiply-adds they
 /// take about half that. 6000 steps keep the reproductions' c_p within 10 % of the demos'
-/// on more shapes but twist the field away from the demonstrations (README, "Measured").
+/// on more shapes but twist the field away from the demonstrations, and 6000 steps of 64
+/// features generalise worse to held-out starts (README, "Why c_p stays short").
 pub const DEFAULT_STEPS: usize = 3000;
 
 /// Feature length scale of [`TrainConfig::default`], normalised units.
@@ -232,9 +233,33 @@ pub struct TrainConfig {
     /// [`Demos::with_onset`]); `alpha` then uses the trimmed durations.
     #[serde(default)]
     pub onset_fraction: f64,
+    /// Independent draws trained side by side, the `k`-th with `seed + k` for the batches
+    /// and `flow.seed + k` for the features, `threads / draws` threads each; the draw with
+    /// the lowest mean loss over its last [`TAIL_SHARE`] of the steps is kept (a draw
+    /// now and then stalls in a poor minimum; README, "Why c_p stays short"). 1 = one draw.
+    #[serde(default = "default_draws")]
+    pub draws: usize,
+    /// Keep the parameters at the end of the window of [`TAIL_SHARE`] of the steps, in the
+    /// second half, whose mean mini-batch loss is lowest, rather than the last step's (a
+    /// constant learning rate now and then throws the fit off in its last hundreds of
+    /// steps; README, "Why c_p stays short"). Absent in older sidecars: false.
+    #[serde(default)]
+    pub keep_best: bool,
     /// Worker threads for the gradient.
     pub threads: usize,
 }
+
+fn default_draws() -> usize {
+    1
+}
+
+/// Largest [`TrainConfig::draws`].
+pub const MAX_DRAWS: usize = 16;
+
+/// The share of the steps in one window of mean mini-batch losses, which ranks the draws
+/// ([`TrainConfig::draws`]) and the kept parameters ([`TrainConfig::keep_best`],
+/// [`TrainReport::tail_loss`]).
+pub const TAIL_SHARE: f64 = 0.05;
 
 impl Default for TrainConfig {
     fn default() -> Self {
@@ -263,6 +288,8 @@ impl Default for TrainConfig {
             end_ratio: DEFAULT_END_RATIO,
             stride: 1,
             onset_fraction: DEFAULT_ONSET_FRACTION,
+            draws: 1,
+            keep_best: false,
             threads: 2,
         }
     }
@@ -414,6 +441,9 @@ impl TrainConfig {
         }
         if self.stride == 0 {
             return bad("stride", "0".into(), "must be positive");
+        }
+        if self.draws == 0 || self.draws > MAX_DRAWS {
+            return bad("draws", self.draws.to_string(), "must be between 1 and 16");
         }
         if !(self.onset_fraction.is_finite() && (0.0..1.0).contains(&self.onset_fraction)) {
             return bad(
@@ -1423,6 +1453,10 @@ pub struct TrainReport {
     pub seconds: f64,
     /// `trajectory`, `latent` or `velocity`.
     pub loss: String,
+    /// The mean mini-batch loss over the window of [`TAIL_SHARE`] of the steps at whose end
+    /// the parameters were kept ([`TrainConfig::keep_best`]; else the last window), of the
+    /// draw kept ([`TrainConfig::draws`]); the rebuilt reference SDS-EF: its best epoch's.
+    pub tail_loss: f64,
 }
 
 /// Draws the mini-batch of step `step` (uniform over all samples of all demos).
@@ -1454,13 +1488,70 @@ pub fn mean_start_radius(flow: &Flow, demos: &Demos) -> f64 {
         / demos.pos.len() as f64
 }
 
-/// Trains the modified SDS-EF on `demos`. `progress(step, loss)` is called after every step.
+/// Trains the modified SDS-EF on `demos`. `progress(step, loss)` is called after every step
+/// (of the first draw, with [`TrainConfig::draws`]).
 pub fn train(
     demos: &Demos,
     config: &TrainConfig,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<(MotionModel, TrainReport), TrainError> {
     config.validate()?;
+    if config.draws == 1 {
+        return train_draw(demos, config, progress);
+    }
+    let started = Instant::now();
+    let configs: Vec<TrainConfig> = (0..config.draws as u64)
+        .map(|k| TrainConfig {
+            flow: FlowConfig {
+                seed: config.flow.seed.wrapping_add(k),
+                ..config.flow.clone()
+            },
+            seed: config.seed.wrapping_add(k),
+            threads: (config.threads / config.draws).max(1),
+            draws: 1,
+            ..config.clone()
+        })
+        .collect();
+    let results: Vec<_> = std::thread::scope(|scope| {
+        let others: Vec<_> = configs[1..]
+            .iter()
+            .map(|c| scope.spawn(move || train_draw(demos, c, |_, _| {})))
+            .collect();
+        let first = train_draw(demos, &configs[0], &mut progress);
+        std::iter::once(first)
+            .chain(others.into_iter().map(|h| h.join().expect("training draw")))
+            .collect()
+    });
+    let tails: Vec<f64> = results
+        .iter()
+        .map(|r| r.as_ref().map_or(f64::INFINITY, |(_, rep)| rep.tail_loss))
+        .collect();
+    let kept = (0..tails.len())
+        .min_by(|&a, &b| tails[a].total_cmp(&tails[b]))
+        .unwrap_or(0);
+    let mut results = results;
+    let (mut model, mut report) = results.swap_remove(kept)?;
+    report.seconds = started.elapsed().as_secs_f64();
+    if let serde_json::Value::Object(training) = &mut model.meta.training {
+        training.insert(
+            "draws".into(),
+            serde_json::json!({
+                "count": config.draws,
+                "kept": kept,
+                "tail_losses": tails.iter().map(|t| t.is_finite().then_some(*t)).collect::<Vec<_>>(),
+            }),
+        );
+        training.insert("seconds".into(), serde_json::json!(report.seconds));
+    }
+    Ok((model, report))
+}
+
+/// One draw of [`train`] (`config.draws` is not read).
+fn train_draw(
+    demos: &Demos,
+    config: &TrainConfig,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<(MotionModel, TrainReport), TrainError> {
     if config.flow.dim != demos.dim {
         return Err(TrainError::BadOption {
             field: "dim",
@@ -1492,6 +1583,12 @@ pub fn train(
     let mut rng = rand::rngs::StdRng::seed_from_u64(config.seed);
     let mut grad = vec![0.0; flow.theta.len()];
     let mut last = f64::NAN;
+    // Windows of `window` steps, the last ending at the last step; with `keep_best`, the
+    // parameters at the end of the second half's window of lowest mean loss are kept.
+    let window = ((config.steps as f64 * TAIL_SHARE).ceil() as usize).clamp(1, config.steps);
+    let (mut window_sum, mut window_len) = (0.0, 0usize);
+    let mut kept_loss = f64::INFINITY;
+    let mut kept_theta: Option<Vec<f64>> = None;
     for step in 0..config.steps {
         let batch = sample_batch(demos, config.batch, &mut rng);
         let engine = LossEngine {
@@ -1523,7 +1620,23 @@ pub fn train(
         opt.set_learning_rate(config.lr * config.lr_schedule.factor(step, config.steps));
         opt.step(&store)?;
         flow.theta = var.as_tensor().to_dtype(DType::F64)?.to_vec1()?;
+        window_sum += last;
+        window_len += 1;
+        let last_step = step + 1 == config.steps;
+        if (config.steps - 1 - step).is_multiple_of(window) {
+            let mean = window_sum / window_len as f64;
+            (window_sum, window_len) = (0.0, 0);
+            let candidate = last_step || (config.keep_best && 2 * (step + 1) >= config.steps);
+            if candidate && (mean < kept_loss || !config.keep_best) {
+                kept_loss = mean;
+                // The last window's parameters are the ones training ends with.
+                kept_theta = (!last_step).then(|| flow.theta.clone());
+            }
+        }
         progress(step, last);
+    }
+    if let Some(theta) = kept_theta {
+        flow.theta = theta;
     }
     let latent_offset = offset_ratio * mean_start_radius(&flow, demos);
     let seconds = started.elapsed().as_secs_f64();
@@ -1535,6 +1648,7 @@ pub fn train(
             .ok()
             .and_then(|v| v.as_str().map(str::to_owned))
             .unwrap_or_default(),
+        tail_loss: kept_loss,
     };
     let meta = ModelMeta {
         format_version: super::model::FORMAT_VERSION,
@@ -2138,6 +2252,126 @@ mod tests {
     }
 
     #[test]
+    fn training_draws_keep_the_independent_draw_of_lowest_tail_loss() {
+        let demos = Demos::from_lasa(&lasa("Angle"), 1).unwrap();
+        let config = TrainConfig {
+            draws: 3,
+            threads: 3,
+            seed: 5,
+            ..small_config()
+        };
+        let mut steps = 0;
+        let (kept, report) = train(&demos, &config, |_, _| steps += 1).unwrap();
+        assert_eq!(steps, config.steps, "progress follows the first draw");
+        // Each draw alone: seeds 5 + k and 1 + k, one thread each.
+        let alone: Vec<(MotionModel, TrainReport)> = (0..3)
+            .map(|k| {
+                let mut c = TrainConfig {
+                    draws: 1,
+                    threads: 1,
+                    seed: 5 + k,
+                    ..small_config()
+                };
+                c.flow.seed = 1 + k;
+                train(&demos, &c, |_, _| {}).unwrap()
+            })
+            .collect();
+        let best = (0..3)
+            .min_by(|&a, &b| alone[a].1.tail_loss.total_cmp(&alone[b].1.tail_loss))
+            .unwrap();
+        assert_eq!(kept.flow.theta, alone[best].0.flow.theta);
+        assert_eq!(
+            kept.meta.flow.seed,
+            1 + best as u64,
+            "the kept draw's features"
+        );
+        assert_eq!(report.tail_loss, alone[best].1.tail_loss);
+        assert_eq!(kept.meta.training["draws"]["kept"], best);
+        assert_eq!(kept.meta.training["draws"]["count"], 3);
+        let tails = alone.iter().map(|(_, r)| r.tail_loss).collect::<Vec<_>>();
+        assert_eq!(
+            kept.meta.training["draws"]["tail_losses"],
+            serde_json::json!(tails)
+        );
+        assert!(tails.iter().all(|t| *t >= report.tail_loss));
+        // Without `keep_best` the tail loss is the mean of the last 5 % of the steps' losses.
+        let mut losses = Vec::new();
+        let c = TrainConfig {
+            draws: 1,
+            threads: 1,
+            seed: 5,
+            keep_best: false,
+            ..small_config()
+        };
+        let (_, r) = train(&demos, &c, |_, l| losses.push(l)).unwrap();
+        let tail = &losses[losses.len() - 8..];
+        assert_eq!(r.tail_loss, tail.iter().sum::<f64>() / 8.0);
+        for draws in [0, MAX_DRAWS + 1] {
+            let bad = TrainConfig {
+                draws,
+                ..small_config()
+            };
+            let err = train(&demos, &bad, |_, _| {}).unwrap_err().to_string();
+            assert!(err.contains("draws"), "{err}");
+        }
+    }
+
+    #[test]
+    fn keeping_the_best_window_keeps_the_parameters_at_its_end() {
+        let demos = Demos::from_lasa(&lasa("Angle"), 1).unwrap();
+        // The trajectory loss at a constant rate: the first `k` steps of a run are a run of
+        // `k` steps.
+        let base = TrainConfig {
+            loss: LossKind::Trajectory,
+            lr_schedule: LrSchedule::Constant,
+            keep_best: true,
+            threads: 1,
+            steps: 200,
+            ..small_config()
+        };
+        let mut losses = Vec::new();
+        let (kept, report) = train(&demos, &base, |_, l| losses.push(l)).unwrap();
+        // Windows of 10 steps; those ending in the second half are candidates.
+        let (end, best) = (10..=20)
+            .map(|w| {
+                (
+                    w * 10,
+                    losses[w * 10 - 10..w * 10].iter().sum::<f64>() / 10.0,
+                )
+            })
+            .fold(
+                (0, f64::INFINITY),
+                |a, (e, m)| if m < a.1 { (e, m) } else { a },
+            );
+        assert_eq!(report.tail_loss, best);
+        let prefix = TrainConfig {
+            steps: end,
+            keep_best: false,
+            ..base.clone()
+        };
+        let (at_end, _) = train(&demos, &prefix, |_, _| {}).unwrap();
+        assert_eq!(
+            kept.flow.theta, at_end.flow.theta,
+            "the parameters after {end} steps"
+        );
+        let last = losses[190..].iter().sum::<f64>() / 10.0;
+        assert!(report.tail_loss <= last);
+        let (ended, plain) = train(
+            &demos,
+            &TrainConfig {
+                keep_best: false,
+                ..base
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        assert_eq!(plain.tail_loss, last);
+        if end < 200 {
+            assert_ne!(ended.flow.theta, kept.flow.theta);
+        }
+    }
+
+    #[test]
     fn training_is_deterministic_and_lowers_the_loss() {
         let demos = Demos::from_lasa(&lasa("Angle"), 1).unwrap();
         let config = small_config();
@@ -2367,6 +2601,8 @@ mod experiments {
                     "pvel" => c.path_velocity_weight = v.parse().unwrap(),
                     "endw" => c.end_weight = v.parse().unwrap(),
                     "sched" => c.lr_schedule = v.parse().unwrap(),
+                    "draws" => c.draws = v.parse().unwrap(),
+                    "best" => c.keep_best = v == "1",
                     "seed" => {
                         c.seed = v.parse().unwrap();
                         c.flow.seed = c.seed;
@@ -2449,7 +2685,24 @@ mod experiments {
                     }
                 }
                 let demos = Demos::from_lasa(&stretched, c.stride).unwrap();
-                let (model, rep) = train(&demos, &c, |_, _| {}).unwrap();
+                // `MOTION_CURVE=N`: print the mean loss of every N steps.
+                let window: usize = std::env::var("MOTION_CURVE")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(0);
+                let mut sum = 0.0;
+                let mut curve = Vec::new();
+                let (model, rep) = train(&demos, &c, |step, l| {
+                    sum += l;
+                    if window > 0 && (step + 1).is_multiple_of(window) {
+                        curve.push(format!("{:.2e}", sum / window as f64));
+                        sum = 0.0;
+                    }
+                })
+                .unwrap();
+                if window > 0 {
+                    println!("  curve {item} {name}: {}", curve.join(" "));
+                }
                 let s = t.elapsed().as_secs_f64();
                 secs += s;
                 let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
