@@ -251,8 +251,8 @@ pub struct ModelArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Independent draws (sdsef) trained side by side, seeds `seed`, `seed + 1`, ..., the
-    /// threads shared among them; the one with the lowest loss over its last 5 % of steps
-    /// is kept. 1 to 16, default 1.
+    /// threads shared among them; the one whose kept window (its last 5 % of the steps, or
+    /// with --keep-best its best) has the lowest mean loss is kept. 1 to 16, default 1.
     #[arg(long)]
     pub draws: Option<usize>,
     /// Keep the parameters at the end of the lowest-loss window (5 % of the steps) of the

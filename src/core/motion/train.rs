@@ -234,9 +234,9 @@ pub struct TrainConfig {
     #[serde(default)]
     pub onset_fraction: f64,
     /// Independent draws trained side by side, the `k`-th with `seed + k` for the batches
-    /// and `flow.seed + k` for the features, `threads / draws` threads each; the draw with
-    /// the lowest mean loss over its last [`TAIL_SHARE`] of the steps is kept (a draw
-    /// now and then stalls in a poor minimum; README, "Why c_p stays short"). 1 = one draw.
+    /// and `flow.seed + k` for the features, `threads / draws` threads each; the draw of
+    /// lowest [`TrainReport::tail_loss`] is kept (a draw now and then goes astray; README,
+    /// "Why c_p stays short"). 1 = one draw.
     #[serde(default = "default_draws")]
     pub draws: usize,
     /// Keep the parameters at the end of the window of [`TAIL_SHARE`] of the steps, in the
