@@ -2576,6 +2576,9 @@ mod experiments {
             // `x (|x|^2 + D^2)^(-1/4) D^(1/2)` (D in mm; nearly the identity within D of the
             // goal, a square root beyond; velocities by its Jacobian), score back in mm.
             let mut warp = 0.0f64;
+            // `proto=1`: train on demos 1-4 and score under `lasa-protocol v1`
+            // (`crate::protocol::score_flow`), as `lasa bench --protocol v1` does.
+            let mut proto = false;
             for kv in item.split(',') {
                 let (k, v) = kv.split_once('=').unwrap();
                 match k {
@@ -2609,6 +2612,7 @@ mod experiments {
                     }
                     "aniso" => aniso = v == "1",
                     "warp" => warp = v.parse().unwrap(),
+                    "proto" => proto = v == "1",
                     other => panic!("{other}"),
                 }
             }
@@ -2684,6 +2688,13 @@ mod experiments {
                         d.pos[i].y = p[1];
                     }
                 }
+                if proto {
+                    assert!(
+                        !aniso && warp <= 0.0,
+                        "proto=1 scores the shape as recorded"
+                    );
+                    stretched = crate::protocol::training_shape(&stretched).unwrap();
+                }
                 let demos = Demos::from_lasa(&stretched, c.stride).unwrap();
                 // `MOTION_CURVE=N`: print the mean loss of every N steps.
                 let window: usize = std::env::var("MOTION_CURVE")
@@ -2705,6 +2716,20 @@ mod experiments {
                 }
                 let s = t.elapsed().as_secs_f64();
                 secs += s;
+                if proto {
+                    let p = crate::protocol::score_flow(&model, &shape).unwrap();
+                    println!(
+                        "  {item} {name}: proto train dtw {:.3} held-out dtw {:.3} sea {:.1} frechet {:.2} spurious {} moving {} loss {:.2e} {s:.2}s",
+                        p.train.dtw_per_point_mm,
+                        p.test.dtw_per_point_mm,
+                        p.test.sea_mm2,
+                        p.test.frechet_mm,
+                        p.start_grid.spurious,
+                        p.start_grid.moving,
+                        rep.final_loss
+                    );
+                    continue;
+                }
                 let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
                 let mut goal = [model.goal()[0], model.goal()[1]];
                 unwarp(&mut goal);
