@@ -2617,6 +2617,7 @@ mod experiments {
                 }
             }
             let mut all = Vec::new();
+            let mut all_proto = Vec::new();
             let mut secs = 0.0;
             for name in shapes.split(',') {
                 let shape = crate::lasa::load_shape(name, &dir).unwrap();
@@ -2728,6 +2729,7 @@ mod experiments {
                         p.start_grid.moving,
                         rep.final_loss
                     );
+                    all_proto.push(p);
                     continue;
                 }
                 let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
@@ -2759,6 +2761,19 @@ mod experiments {
                     rep.final_loss
                 );
                 all.push(sc);
+            }
+            if proto {
+                let m = crate::protocol::ProtocolMean::of(&all_proto);
+                println!(
+                    "{item}: MEAN proto train dtw {:.3} held-out dtw {:.3} sea {:.1} frechet {:.2} spurious {:.2} time {:.2}s",
+                    m.train.dtw_per_point_mm,
+                    m.test.dtw_per_point_mm,
+                    m.test.sea_mm2,
+                    m.test.frechet_mm,
+                    m.start_grid.spurious,
+                    secs / all_proto.len().max(1) as f64
+                );
+                continue;
             }
             let m = crate::metrics::ShapeScores::mean(&all);
             println!(
