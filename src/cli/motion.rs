@@ -780,6 +780,7 @@ fn score_cells(s: &ShapeScores, seconds: f64) -> Vec<String> {
         format!("{:.4}", s.final_error_mm),
         format!("{:.5}", s.smoothness_cp),
         format!("{:.3}", s.cp_ratio()),
+        format!("{:.3}-{:.3}", s.cp_ratio_lowest, s.cp_ratio_highest),
         format!("{:.3}", s.path_length_ratio),
         format!("{:.2}", s.peak_speed_ratio),
         format!("{:.1}/{:.1}", s.max_turn_deg, s.demo_max_turn_deg),
@@ -788,7 +789,7 @@ fn score_cells(s: &ShapeScores, seconds: f64) -> Vec<String> {
     ]
 }
 
-const COLUMNS: [&str; 12] = [
+const COLUMNS: [&str; 13] = [
     "shape",
     "dtw_mm",
     "sea_mm2",
@@ -796,6 +797,7 @@ const COLUMNS: [&str; 12] = [
     "final_error_mm",
     "smoothness_cp",
     "cp/demo",
+    "cp/demo per start",
     "length/demo",
     "peak_speed/demo",
     "turn_deg rep/demo",

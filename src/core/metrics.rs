@@ -425,10 +425,20 @@ pub struct ShapeScores {
     /// square of the length.
     #[serde(default)]
     pub path_length_ratio: f64,
+    /// Lowest over demo starts of the reproduction's [`smoothness_cp`] over its own demo's:
+    /// the per-start reading of the c_p bound, where [`ShapeScores::cp_ratio`] is the ratio
+    /// of the means. In a [`ShapeScores::mean`], the lowest of the entries'.
+    #[serde(default)]
+    pub cp_ratio_lowest: f64,
+    /// Highest over demo starts of the same per-start ratio; in a [`ShapeScores::mean`], the
+    /// highest of the entries'.
+    #[serde(default)]
+    pub cp_ratio_highest: f64,
 }
 
 impl ShapeScores {
-    /// Field-wise mean.
+    /// Field-wise mean, but for the per-start c_p extremes, which are the extremes of the
+    /// entries' ([`ShapeScores::cp_ratio_lowest`], [`ShapeScores::cp_ratio_highest`]).
     pub fn mean(all: &[ShapeScores]) -> ShapeScores {
         let n = all.len().max(1) as f64;
         let mut m = ShapeScores::default();
@@ -444,6 +454,16 @@ impl ShapeScores {
             m.max_turn_deg += s.max_turn_deg / n;
             m.demo_max_turn_deg += s.demo_max_turn_deg / n;
             m.path_length_ratio += s.path_length_ratio / n;
+        }
+        if !all.is_empty() {
+            m.cp_ratio_lowest = all
+                .iter()
+                .map(|s| s.cp_ratio_lowest)
+                .fold(f64::INFINITY, f64::min);
+            m.cp_ratio_highest = all
+                .iter()
+                .map(|s| s.cp_ratio_highest)
+                .fold(f64::NEG_INFINITY, f64::max);
         }
         m
     }
@@ -497,6 +517,7 @@ where
         rollout(&d.pos[..dim], d.t, &mut rep);
         let dt = (d.t[n - 1] - d.t[0]) / (n - 1) as f64;
         let vel = finite_difference_velocity(&rep, dim, dt)?;
+        let cp_ratio = smoothness_cp(&rep, dim)? / smoothness_cp(d.pos, dim)?;
         all.push(ShapeScores {
             dtw_mm: dtw_distance(d.pos, &rep, dim)?,
             sea_mm2: swept_error_area(d.pos, &rep, dim)?,
@@ -509,6 +530,8 @@ where
             max_turn_deg: max_turn_deg(&rep, dim)?,
             demo_max_turn_deg: max_turn_deg(d.pos, dim)?,
             path_length_ratio: path_length(&rep, dim)? / path_length(d.pos, dim)?,
+            cp_ratio_lowest: cp_ratio,
+            cp_ratio_highest: cp_ratio,
         });
     }
     let mut mean = ShapeScores::mean(&all);
@@ -796,7 +819,50 @@ mod tests {
         .unwrap();
         assert!((s.path_length_ratio - 0.5).abs() < 1e-12, "{s:?}");
         assert!((s.cp_ratio() - 0.25).abs() < 1e-12, "{s:?}");
+        assert!((s.cp_ratio_lowest - 0.25).abs() < 1e-12, "{s:?}");
+        assert!((s.cp_ratio_highest - 0.25).abs() < 1e-12, "{s:?}");
         assert!((s.peak_speed_ratio - 0.5).abs() < 1e-12, "{s:?}");
+    }
+
+    #[test]
+    fn per_start_cp_extremes_bound_the_ratio_of_means_on_random_rollouts() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        for _ in 0..200 {
+            let n_demos = rng.random_range(1..6);
+            let curves: Vec<(Vec<f64>, Vec<f64>)> = (0..n_demos)
+                .map(|_| {
+                    let n = rng.random_range(2..30);
+                    let pos = (0..2 * n).map(|_| rng.random_range(-5.0..5.0)).collect();
+                    let t = (0..n).map(|k| k as f64 * 0.1).collect();
+                    (pos, t)
+                })
+                .collect();
+            let vel: Vec<Vec<f64>> = curves.iter().map(|(p, _)| vec![0.0; p.len()]).collect();
+            let demos: Vec<ScoredDemo<'_>> = curves
+                .iter()
+                .zip(&vel)
+                .map(|((pos, t), v)| ScoredDemo { pos, vel: v, t })
+                .collect();
+            let mut noise = rand::rngs::StdRng::seed_from_u64(rng.random());
+            let s = score(&demos, &[0.0, 0.0], 2, 1.0, 1.0, |start, _, out| {
+                for p in out.chunks_exact_mut(2) {
+                    p[0] = start[0] + noise.random_range(-3.0..3.0);
+                    p[1] = start[1] + noise.random_range(-3.0..3.0);
+                }
+            })
+            .unwrap();
+            let (lo, hi, mid) = (s.cp_ratio_lowest, s.cp_ratio_highest, s.cp_ratio());
+            assert!(lo <= hi, "{s:?}");
+            // The ratio of the sums lies between the smallest and largest of the ratios.
+            assert!(
+                lo <= mid * (1.0 + 1e-12) && mid <= hi * (1.0 + 1e-12),
+                "{s:?}"
+            );
+            if n_demos == 1 {
+                assert!((lo - mid).abs() <= 1e-12 * mid && (hi - mid).abs() <= 1e-12 * mid);
+            }
+        }
     }
 
     #[test]

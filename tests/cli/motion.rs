@@ -3,7 +3,7 @@
 
 use super::common::{TINY_REFERENCE, run, run_failing, run_json};
 
-const METRIC_KEYS: [&str; 12] = [
+const METRIC_KEYS: [&str; 14] = [
     "dtw_mm",
     "sea_mm2",
     "vel_rmse_mm_s",
@@ -16,6 +16,8 @@ const METRIC_KEYS: [&str; 12] = [
     "max_turn_deg",
     "demo_max_turn_deg",
     "path_length_ratio",
+    "cp_ratio_lowest",
+    "cp_ratio_highest",
 ];
 
 const SMALL: [&str; 6] = ["--layers", "2", "--features", "16", "--steps", "40"];

@@ -2747,13 +2747,15 @@ mod experiments {
                 })
                 .unwrap();
                 println!(
-                    "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} cp/demo {:.3} len/demo {:.3} peak {:.2} turn {:.1}/{:.1} loss {:.2e} {s:.2}s",
+                    "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} cp/demo {:.3} per start {:.3}-{:.3} len/demo {:.3} peak {:.2} turn {:.1}/{:.1} loss {:.2e} {s:.2}s",
                     sc.dtw_mm,
                     sc.sea_mm2,
                     sc.vel_rmse_mm_s,
                     sc.final_error_mm,
                     sc.converged_fraction,
                     sc.smoothness_cp / sc.demo_smoothness_cp,
+                    sc.cp_ratio_lowest,
+                    sc.cp_ratio_highest,
                     sc.path_length_ratio,
                     sc.peak_speed_ratio,
                     sc.max_turn_deg,
