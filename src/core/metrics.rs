@@ -517,21 +517,21 @@ where
         rollout(&d.pos[..dim], d.t, &mut rep);
         let dt = (d.t[n - 1] - d.t[0]) / (n - 1) as f64;
         let vel = finite_difference_velocity(&rep, dim, dt)?;
-        let cp_ratio = smoothness_cp(&rep, dim)? / smoothness_cp(d.pos, dim)?;
+        let (cp, demo_cp) = (smoothness_cp(&rep, dim)?, smoothness_cp(d.pos, dim)?);
         all.push(ShapeScores {
             dtw_mm: dtw_distance(d.pos, &rep, dim)?,
             sea_mm2: swept_error_area(d.pos, &rep, dim)?,
             vel_rmse_mm_s: rmse(d.vel, &vel, dim)?,
             final_error_mm: final_distance(&rep, goal)?,
-            smoothness_cp: smoothness_cp(&rep, dim)?,
+            smoothness_cp: cp,
             converged_fraction: 0.0,
-            demo_smoothness_cp: smoothness_cp(d.pos, dim)?,
+            demo_smoothness_cp: demo_cp,
             peak_speed_ratio: peak_step(&rep, dim)? / peak_step(d.pos, dim)?,
             max_turn_deg: max_turn_deg(&rep, dim)?,
             demo_max_turn_deg: max_turn_deg(d.pos, dim)?,
             path_length_ratio: path_length(&rep, dim)? / path_length(d.pos, dim)?,
-            cp_ratio_lowest: cp_ratio,
-            cp_ratio_highest: cp_ratio,
+            cp_ratio_lowest: cp / demo_cp,
+            cp_ratio_highest: cp / demo_cp,
         });
     }
     let mut mean = ShapeScores::mean(&all);

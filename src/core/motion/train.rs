@@ -2753,7 +2753,7 @@ mod experiments {
                     sc.vel_rmse_mm_s,
                     sc.final_error_mm,
                     sc.converged_fraction,
-                    sc.smoothness_cp / sc.demo_smoothness_cp,
+                    sc.cp_ratio(),
                     sc.cp_ratio_lowest,
                     sc.cp_ratio_highest,
                     sc.path_length_ratio,
