@@ -781,6 +781,13 @@ fn score_cells(s: &ShapeScores, seconds: f64) -> Vec<String> {
         format!("{:.5}", s.smoothness_cp),
         format!("{:.3}", s.cp_ratio()),
         format!("{:.3}-{:.3}", s.cp_ratio_lowest, s.cp_ratio_highest),
+        match (
+            s.nearest_demo_cp_ratio_lowest,
+            s.nearest_demo_cp_ratio_highest,
+        ) {
+            (Some(lo), Some(hi)) => format!("{lo:.3}-{hi:.3}"),
+            _ => "-".to_owned(),
+        },
         format!("{:.3}", s.path_length_ratio),
         format!("{:.2}", s.peak_speed_ratio),
         format!("{:.1}/{:.1}", s.max_turn_deg, s.demo_max_turn_deg),
@@ -789,7 +796,7 @@ fn score_cells(s: &ShapeScores, seconds: f64) -> Vec<String> {
     ]
 }
 
-const COLUMNS: [&str; 13] = [
+const COLUMNS: [&str; 14] = [
     "shape",
     "dtw_mm",
     "sea_mm2",
@@ -798,6 +805,7 @@ const COLUMNS: [&str; 13] = [
     "smoothness_cp",
     "cp/demo",
     "cp/demo per start",
+    "nearest demo cp/demo",
     "length/demo",
     "peak_speed/demo",
     "turn_deg rep/demo",
@@ -960,7 +968,37 @@ fn bench_command(shapes: &str, model: &ModelArgs, json: bool) -> anyhow::Result<
     row.extend(score_cells(&mean.scores, mean.train_seconds));
     table.row(row);
     table.print();
+    println!("{}", cp_bound_summary(&all));
     Ok(())
+}
+
+/// Share of the c_p bound's tolerance ([`cp_bound_summary`]): within 10 % of the demos'.
+const CP_TOLERANCE: f64 = 0.1;
+
+/// How many shapes meet the c_p bound (within [`CP_TOLERANCE`] of the demonstrations') in
+/// each reading: the ratio of the means, every demo start, and, as the demonstrator's own
+/// repeatability, every demo start with the nearest other demo as its reproduction.
+fn cp_bound_summary(all: &[ShapeScores]) -> String {
+    let within = |r: f64| (r - 1.0).abs() <= CP_TOLERANCE;
+    let per_shape = all.iter().filter(|s| within(s.cp_ratio())).count();
+    let per_start = all
+        .iter()
+        .filter(|s| within(s.cp_ratio_lowest) && within(s.cp_ratio_highest))
+        .count();
+    let nearest = all
+        .iter()
+        .filter(|s| {
+            s.nearest_demo_cp_ratio_lowest.is_some_and(within)
+                && s.nearest_demo_cp_ratio_highest.is_some_and(within)
+        })
+        .count();
+    format!(
+        "c_p within {:.0} % of the demos' on {per_shape} of {n} shapes (ratio of the means), \
+         {per_start} of {n} from every demo start; the nearest other demo, as a reproduction \
+         of each demo, on {nearest} of {n}",
+        CP_TOLERANCE * 100.0,
+        n = all.len()
+    )
 }
 
 /// `lasa reproduce`: motions from a saved (or freshly trained) model through via points

@@ -434,6 +434,16 @@ pub struct ShapeScores {
     /// highest of the entries'.
     #[serde(default)]
     pub cp_ratio_highest: f64,
+    /// The demonstrator's own repeatability under the per-start reading: over demo starts,
+    /// the lowest [`smoothness_cp`] of the demonstration that starts nearest to this one
+    /// (another demo, taken as the reproduction) over this demo's. `None` with fewer than
+    /// two demos; in a [`ShapeScores::mean`], the lowest of the entries'.
+    #[serde(default)]
+    pub nearest_demo_cp_ratio_lowest: Option<f64>,
+    /// Highest over demo starts of the same ratio; in a [`ShapeScores::mean`], the highest
+    /// of the entries'.
+    #[serde(default)]
+    pub nearest_demo_cp_ratio_highest: Option<f64>,
 }
 
 impl ShapeScores {
@@ -465,6 +475,11 @@ impl ShapeScores {
                 .map(|s| s.cp_ratio_highest)
                 .fold(f64::NEG_INFINITY, f64::max);
         }
+        let extreme = |f: fn(&ShapeScores) -> Option<f64>, pick: fn(f64, f64) -> f64| {
+            all.iter().filter_map(f).reduce(pick)
+        };
+        m.nearest_demo_cp_ratio_lowest = extreme(|s| s.nearest_demo_cp_ratio_lowest, f64::min);
+        m.nearest_demo_cp_ratio_highest = extreme(|s| s.nearest_demo_cp_ratio_highest, f64::max);
         m
     }
 
@@ -532,9 +547,14 @@ where
             path_length_ratio: path_length(&rep, dim)? / path_length(d.pos, dim)?,
             cp_ratio_lowest: cp / demo_cp,
             cp_ratio_highest: cp / demo_cp,
+            nearest_demo_cp_ratio_lowest: None,
+            nearest_demo_cp_ratio_highest: None,
         });
     }
     let mut mean = ShapeScores::mean(&all);
+    let nearest = nearest_demo_cp_ratios(demos, &all, dim);
+    mean.nearest_demo_cp_ratio_lowest = nearest.iter().copied().reduce(f64::min);
+    mean.nearest_demo_cp_ratio_highest = nearest.iter().copied().reduce(f64::max);
     // The smoothness bounds hold for every demo start: report the worst, not the mean.
     let worst = |f: fn(&ShapeScores) -> f64| all.iter().map(f).fold(0.0, f64::max);
     mean.peak_speed_ratio = worst(|s| s.peak_speed_ratio);
@@ -547,6 +567,31 @@ where
     }
     mean.converged_fraction = converged_fraction(&finals, goal, tol)?;
     Ok(mean)
+}
+
+/// Per demo, the [`smoothness_cp`] of the other demo whose first sample is nearest to its
+/// own (ties: the earlier) over its own, from the scores' `demo_smoothness_cp`; empty with
+/// fewer than two demos.
+fn nearest_demo_cp_ratios(
+    demos: &[ScoredDemo<'_>],
+    scores: &[ShapeScores],
+    dim: usize,
+) -> Vec<f64> {
+    let start_gap = |a: &ScoredDemo<'_>, b: &ScoredDemo<'_>| {
+        a.pos[..dim]
+            .iter()
+            .zip(&b.pos[..dim])
+            .map(|(x, y)| (x - y) * (x - y))
+            .sum::<f64>()
+    };
+    (0..demos.len())
+        .filter_map(|i| {
+            let nearest = (0..demos.len()).filter(|&j| j != i).min_by(|&a, &b| {
+                start_gap(&demos[i], &demos[a]).total_cmp(&start_gap(&demos[i], &demos[b]))
+            })?;
+            Some(scores[nearest].demo_smoothness_cp / scores[i].demo_smoothness_cp)
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -822,6 +867,56 @@ mod tests {
         assert!((s.cp_ratio_lowest - 0.25).abs() < 1e-12, "{s:?}");
         assert!((s.cp_ratio_highest - 0.25).abs() < 1e-12, "{s:?}");
         assert!((s.peak_speed_ratio - 0.5).abs() < 1e-12, "{s:?}");
+    }
+
+    /// Three straight demos to the goal: two start near each other at lengths 10 and 12, one
+    /// far off at about 32. Each demo's nearest-start partner: the first and second are each
+    /// other's, the third's is the second (nearer than the first); the c_p of a straight
+    /// demo at uniform speed goes with its squared length (closed form, `(L/n)^2 (n-1)/n`).
+    #[test]
+    fn nearest_demo_cp_ratio_pairs_each_start_with_the_nearest_other_demo() {
+        let t: Vec<f64> = (0..11).map(|k| k as f64 / 10.0).collect();
+        let line = |s: [f64; 2]| -> Vec<f64> {
+            t.iter()
+                .flat_map(|&tk| [s[0] * (1.0 - tk), s[1] * (1.0 - tk)])
+                .collect()
+        };
+        let (a, b, c) = (line([10.0, 0.0]), line([12.0, 0.1]), line([12.0, 30.0]));
+        let vel = vec![0.0; a.len()];
+        let demo = |pos| ScoredDemo {
+            pos,
+            vel: &vel,
+            t: &t,
+        };
+        let demos = [demo(&a), demo(&b), demo(&c)];
+        // The reproductions are the demos themselves.
+        let as_demo = |start: &[f64], times: &[f64], out: &mut [f64]| {
+            for (p, &tk) in out.chunks_exact_mut(2).zip(times) {
+                p[0] = start[0] * (1.0 - tk);
+                p[1] = start[1] * (1.0 - tk);
+            }
+        };
+        let s = score(&demos, &[0.0, 0.0], 2, 1.0, 1.0, as_demo).unwrap();
+        let len2 = |x: f64, y: f64| x * x + y * y;
+        let (la, lb, lc) = (len2(10.0, 0.0), len2(12.0, 0.1), len2(12.0, 30.0));
+        // Ratios: a -> b, b -> a, c -> b.
+        let expect_lo = (la / lb).min(lb / lc);
+        let expect_hi = lb / la;
+        let (lo, hi) = (
+            s.nearest_demo_cp_ratio_lowest.unwrap(),
+            s.nearest_demo_cp_ratio_highest.unwrap(),
+        );
+        assert!((lo - expect_lo).abs() < 1e-12, "{s:?}");
+        assert!((hi - expect_hi).abs() < 1e-12, "{s:?}");
+        // Every per-start model ratio is 1.
+        assert!((s.cp_ratio_lowest - 1.0).abs() < 1e-12, "{s:?}");
+        // One demo has no other to compare with.
+        let one = score(&demos[..1], &[0.0, 0.0], 2, 1.0, 1.0, as_demo).unwrap();
+        assert_eq!(one.nearest_demo_cp_ratio_lowest, None);
+        assert_eq!(
+            ShapeScores::mean(&[s, one]).nearest_demo_cp_ratio_lowest,
+            Some(lo)
+        );
     }
 
     #[test]

@@ -3,7 +3,7 @@
 
 use super::common::{TINY_REFERENCE, run, run_failing, run_json};
 
-const METRIC_KEYS: [&str; 14] = [
+const METRIC_KEYS: [&str; 16] = [
     "dtw_mm",
     "sea_mm2",
     "vel_rmse_mm_s",
@@ -18,6 +18,8 @@ const METRIC_KEYS: [&str; 14] = [
     "path_length_ratio",
     "cp_ratio_lowest",
     "cp_ratio_highest",
+    "nearest_demo_cp_ratio_lowest",
+    "nearest_demo_cp_ratio_highest",
 ];
 
 const SMALL: [&str; 6] = ["--layers", "2", "--features", "16", "--steps", "40"];
@@ -214,6 +216,27 @@ fn bad_motion_input_is_a_clear_error() {
     assert!(err.contains("--shapes"), "{err}");
     let err = run_failing(&["lasa", "bench", "--shapes", "Angle,Nope", "--steps", "1"]);
     assert!(err.contains("Nope"), "{err}");
+}
+
+/// The table ends with the c_p bound's three counts. From the data alone: Snake's demos,
+/// each taken as the reproduction of the demo starting nearest to it, keep 0.916-1.092 of
+/// its c_p (within 10 %), Line's 0.766-1.306 (not).
+#[test]
+fn lasa_bench_counts_the_cp_bound_in_each_reading() {
+    let out = run(&["lasa", "bench", "--shapes", "Snake,Line", "--method", "kmp"]);
+    assert!(out.status.success(), "{out:?}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("nearest demo cp/demo"), "{stdout}");
+    assert!(stdout.contains("0.916-1.092"), "{stdout}");
+    let summary = stdout.lines().last().unwrap();
+    assert!(
+        summary.starts_with("c_p within 10 % of the demos' on "),
+        "{summary}"
+    );
+    assert!(
+        summary.ends_with("the nearest other demo, as a reproduction of each demo, on 1 of 2"),
+        "{summary}"
+    );
 }
 
 #[test]
