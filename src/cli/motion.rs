@@ -259,6 +259,11 @@ pub struct ModelArgs {
     /// second half, not the last step's (sdsef).
     #[arg(long)]
     pub keep_best: bool,
+    /// Gradient guard (sdsef): after 50 steps, a gradient longer than this many times the
+    /// running mean of the norms is scaled down to that bound; 0 (the default) = off, else
+    /// above 1 (README, "Why c_p stays short": 10 rescues a draw that goes astray).
+    #[arg(long)]
+    pub clip_ratio: Option<f64>,
     /// Onset trimming (sdsef): each demo's clock starts when its speed reaches this share
     /// of its peak; 0 = off.
     #[arg(long)]
@@ -369,6 +374,9 @@ impl ModelArgs {
         if self.keep_best {
             c.keep_best = true;
         }
+        if let Some(v) = finite("clip-ratio", self.clip_ratio)? {
+            c.clip_ratio = v;
+        }
         if let Some(v) = finite("onset-fraction", self.onset_fraction)? {
             c.onset_fraction = v;
         }
@@ -425,9 +433,10 @@ impl ModelArgs {
             || self.gate_length_scale.is_some()
             || self.draws.is_some()
             || self.keep_best
+            || self.clip_ratio.is_some()
         {
             anyhow::bail!(
-                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law, --arrival-fraction, --gate-length-scale, --draws and --keep-best apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
+                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law, --arrival-fraction, --gate-length-scale, --draws, --keep-best and --clip-ratio apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
             );
         }
         if self.end_ratio.is_some() {

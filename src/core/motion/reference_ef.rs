@@ -1051,6 +1051,7 @@ pub fn train_reference(
             seconds: started.elapsed().as_secs_f64(),
             loss: "velocity".into(),
             tail_loss: best_loss,
+            clipped_steps: 0,
         },
     ))
 }

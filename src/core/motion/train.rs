@@ -245,8 +245,62 @@ pub struct TrainConfig {
     /// steps; README, "Why c_p stays short"). Absent in older sidecars: false.
     #[serde(default)]
     pub keep_best: bool,
+    /// Gradient guard (0 = off): after [`CLIP_WARMUP_STEPS`] steps, a mini-batch gradient
+    /// whose norm exceeds this many times the running mean of the norms seen is scaled down
+    /// to that bound (a step off a cliff of the loss otherwise throws the fit out of its
+    /// basin; README, "Why c_p stays short"). Absent in older sidecars: off.
+    #[serde(default)]
+    pub clip_ratio: f64,
     /// Worker threads for the gradient.
     pub threads: usize,
+}
+
+/// Steps before the gradient guard ([`TrainConfig::clip_ratio`]) acts, while its running
+/// mean of the gradient norms settles.
+pub const CLIP_WARMUP_STEPS: usize = 50;
+
+/// The running mean's weight on the newest gradient norm ([`TrainConfig::clip_ratio`]).
+const CLIP_NORM_SMOOTHING: f64 = 0.01;
+
+/// The gradient guard of [`TrainConfig::clip_ratio`]: an exponential running mean of the
+/// gradient norms (each clipped norm enters as its bound), and the steps it clipped.
+#[derive(Debug, Clone)]
+struct GradientGuard {
+    ratio: f64,
+    norm_mean: f64,
+    clipped_steps: usize,
+}
+
+impl GradientGuard {
+    fn new(ratio: f64) -> Self {
+        Self {
+            ratio,
+            norm_mean: 0.0,
+            clipped_steps: 0,
+        }
+    }
+
+    /// Scales `grad` of step `step` down to `ratio` times the running mean of the norms
+    /// if it is longer and the warm-up is over; off (`ratio` 0): leaves it.
+    fn apply(&mut self, step: usize, grad: &mut [f64]) {
+        if self.ratio <= 0.0 {
+            return;
+        }
+        let norm = grad.iter().map(|g| g * g).sum::<f64>().sqrt();
+        let bound = self.ratio * self.norm_mean;
+        let seen = if step >= CLIP_WARMUP_STEPS && norm > bound {
+            grad.iter_mut().for_each(|g| *g *= bound / norm);
+            self.clipped_steps += 1;
+            bound
+        } else {
+            norm
+        };
+        self.norm_mean = if step == 0 {
+            seen
+        } else {
+            self.norm_mean + CLIP_NORM_SMOOTHING * (seen - self.norm_mean)
+        };
+    }
 }
 
 fn default_draws() -> usize {
@@ -290,6 +344,7 @@ impl Default for TrainConfig {
             onset_fraction: DEFAULT_ONSET_FRACTION,
             draws: 1,
             keep_best: false,
+            clip_ratio: 0.0,
             threads: 2,
         }
     }
@@ -377,6 +432,13 @@ impl TrainConfig {
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad("lr", self.lr.to_string(), "must be finite and positive");
+        }
+        if !(self.clip_ratio == 0.0 || (self.clip_ratio.is_finite() && self.clip_ratio > 1.0)) {
+            return bad(
+                "clip_ratio",
+                self.clip_ratio.to_string(),
+                "must be 0 (off) or finite and above 1",
+            );
         }
         if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
             return bad(
@@ -1457,6 +1519,8 @@ pub struct TrainReport {
     /// the parameters were kept ([`TrainConfig::keep_best`]; else the last window), of the
     /// draw kept ([`TrainConfig::draws`]); the rebuilt reference SDS-EF: its best epoch's.
     pub tail_loss: f64,
+    /// Steps whose gradient the guard scaled down ([`TrainConfig::clip_ratio`]).
+    pub clipped_steps: usize,
 }
 
 /// Draws the mini-batch of step `step` (uniform over all samples of all demos).
@@ -1589,6 +1653,7 @@ fn train_draw(
     let (mut window_sum, mut window_len) = (0.0, 0usize);
     let mut kept_loss = f64::INFINITY;
     let mut kept_theta: Option<Vec<f64>> = None;
+    let mut guard = GradientGuard::new(config.clip_ratio);
     for step in 0..config.steps {
         let batch = sample_batch(demos, config.batch, &mut rng);
         let engine = LossEngine {
@@ -1612,6 +1677,7 @@ fn train_draw(
             });
         }
         last = parts.total;
+        guard.apply(step, &mut grad);
         let mut store = candle_core::backprop::GradStore::default();
         store.insert(
             var.as_tensor(),
@@ -1649,6 +1715,7 @@ fn train_draw(
             .and_then(|v| v.as_str().map(str::to_owned))
             .unwrap_or_default(),
         tail_loss: kept_loss,
+        clipped_steps: guard.clipped_steps,
     };
     let meta = ModelMeta {
         format_version: super::model::FORMAT_VERSION,
@@ -2235,6 +2302,76 @@ mod tests {
         assert!(s.dtw_mm < 3.0, "{report}");
     }
 
+    /// The guard leaves gradients alone during its warm-up and below the bound, and scales
+    /// a long one to exactly `ratio` times the running mean, which a constant norm holds at
+    /// that norm (closed form); off, it never acts.
+    #[test]
+    fn gradient_guard_clips_only_outliers_after_its_warm_up() {
+        let mut guard = GradientGuard::new(10.0);
+        // Norm 5 (3-4-5) for every step but outliers.
+        let unit = [3.0, 4.0];
+        let mut g = [300.0, 400.0];
+        guard.apply(0, &mut g);
+        assert_eq!(g, [300.0, 400.0], "step 0 sets the mean");
+        let mut guard = GradientGuard::new(10.0);
+        for step in 0..CLIP_WARMUP_STEPS {
+            let mut g = unit;
+            guard.apply(step, &mut g);
+            assert_eq!(g, unit);
+        }
+        let mut early = GradientGuard::new(10.0);
+        let mut g = unit;
+        early.apply(0, &mut g);
+        let mut g = [3000.0, 4000.0];
+        early.apply(CLIP_WARMUP_STEPS - 1, &mut g);
+        assert_eq!(g, [3000.0, 4000.0], "no clipping in the warm-up");
+        let mut g = [30.0, 40.0];
+        guard.apply(CLIP_WARMUP_STEPS, &mut g);
+        assert_eq!(
+            g,
+            [30.0, 40.0],
+            "norm 50 = 10 x 5 is at the bound, not over it"
+        );
+        assert_eq!(guard.clipped_steps, 0);
+        let mean = guard.norm_mean;
+        let mut g = [3000.0, 4000.0];
+        guard.apply(CLIP_WARMUP_STEPS + 1, &mut g);
+        let norm = (g[0] * g[0] + g[1] * g[1]).sqrt();
+        assert!((norm - 10.0 * mean).abs() < 1e-9, "{norm} {mean}");
+        assert!((g[0] / g[1] - 0.75).abs() < 1e-12, "the direction is kept");
+        assert_eq!(guard.clipped_steps, 1);
+        let mut off = GradientGuard::new(0.0);
+        for step in 0..200 {
+            let mut g = [3.0 * (step as f64 + 1.0).powi(3), 4.0];
+            let before = g;
+            off.apply(step, &mut g);
+            assert_eq!(g, before);
+        }
+        assert_eq!(off.clipped_steps, 0);
+    }
+
+    /// A guard that never trips leaves training bit for bit as without it; one that trips
+    /// on every step after the warm-up says so in the report.
+    #[test]
+    fn an_untripped_gradient_guard_changes_nothing() {
+        let demos = synthetic(2);
+        let off = small_config();
+        let loose = TrainConfig {
+            clip_ratio: 1e12,
+            ..small_config()
+        };
+        let (a, ra) = train(&demos, &off, |_, _| {}).unwrap();
+        let (b, rb) = train(&demos, &loose, |_, _| {}).unwrap();
+        assert_eq!(a.flow.theta, b.flow.theta);
+        assert_eq!((ra.clipped_steps, rb.clipped_steps), (0, 0));
+        let tight = TrainConfig {
+            clip_ratio: 1.0 + 1e-9,
+            ..small_config()
+        };
+        let (_, rt) = train(&demos, &tight, |_, _| {}).unwrap();
+        assert!(rt.clipped_steps > 0, "{rt:?}");
+    }
+
     fn small_config() -> TrainConfig {
         TrainConfig {
             flow: FlowConfig {
@@ -2511,6 +2648,8 @@ mod tests {
             }),
             ("path_warmup", |c| c.path_warmup = 1.5),
             ("path_step_share", |c| c.path_step_share = f64::NAN),
+            ("clip_ratio", |c| c.clip_ratio = 0.5),
+            ("clip_ratio", |c| c.clip_ratio = f64::NAN),
         ] {
             let mut config = small_config();
             set(&mut config);
@@ -2606,6 +2745,7 @@ mod experiments {
                     "sched" => c.lr_schedule = v.parse().unwrap(),
                     "draws" => c.draws = v.parse().unwrap(),
                     "best" => c.keep_best = v == "1",
+                    "clip" => c.clip_ratio = v.parse().unwrap(),
                     "seed" => {
                         c.seed = v.parse().unwrap();
                         c.flow.seed = c.seed;
@@ -2720,14 +2860,15 @@ mod experiments {
                 if proto {
                     let p = crate::protocol::score_flow(&model, &shape).unwrap();
                     println!(
-                        "  {item} {name}: proto train dtw {:.3} held-out dtw {:.3} sea {:.1} frechet {:.2} spurious {} moving {} loss {:.2e} {s:.2}s",
+                        "  {item} {name}: proto train dtw {:.3} held-out dtw {:.3} sea {:.1} frechet {:.2} spurious {} moving {} loss {:.2e} clipped {} {s:.2}s",
                         p.train.dtw_per_point_mm,
                         p.test.dtw_per_point_mm,
                         p.test.sea_mm2,
                         p.test.frechet_mm,
                         p.start_grid.spurious,
                         p.start_grid.moving,
-                        rep.final_loss
+                        rep.final_loss,
+                        rep.clipped_steps
                     );
                     all_proto.push(p);
                     continue;
@@ -2747,7 +2888,7 @@ mod experiments {
                 })
                 .unwrap();
                 println!(
-                    "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} cp/demo {:.3} per start {:.3}-{:.3} len/demo {:.3} peak {:.2} turn {:.1}/{:.1} loss {:.2e} {s:.2}s",
+                    "  {item} {name}: dtw {:.3} sea {:.1} vel {:.2} fin {:.3} conv {:.3} cp/demo {:.3} per start {:.3}-{:.3} len/demo {:.3} peak {:.2} turn {:.1}/{:.1} loss {:.2e} clipped {} {s:.2}s",
                     sc.dtw_mm,
                     sc.sea_mm2,
                     sc.vel_rmse_mm_s,
@@ -2760,7 +2901,8 @@ mod experiments {
                     sc.peak_speed_ratio,
                     sc.max_turn_deg,
                     sc.demo_max_turn_deg,
-                    rep.final_loss
+                    rep.final_loss,
+                    rep.clipped_steps
                 );
                 all.push(sc);
             }
