@@ -926,6 +926,33 @@ pub struct LossEngine<'a> {
     pub threads: usize,
 }
 
+impl<'a> LossEngine<'a> {
+    /// The engine of training step `step` under `config` (its loss kind, weights and
+    /// threads) on `flow` and `demos`.
+    pub fn at_step(
+        config: &TrainConfig,
+        step: usize,
+        flow: &'a Flow,
+        demos: &'a Demos,
+        alpha: f64,
+        offset_ratio: f64,
+    ) -> Self {
+        Self {
+            flow,
+            demos,
+            alpha,
+            loss: config.loss_at(step),
+            energy_weight: config.energy_weight,
+            velocity_weight: config.velocity_weight,
+            clock_weight: config.clock_weight,
+            path_velocity_weight: config.path_velocity_weight,
+            end_weight: config.end_weight,
+            offset_ratio,
+            threads: config.threads,
+        }
+    }
+}
+
 /// The latent rollout at time `t` from the latent start `y0`: the scale `c` of
 /// [`super::latent_scale`], `dc / d|y0|`, `dc / d eps` and `|y0|`.
 #[derive(Debug, Clone, Copy)]
@@ -1656,19 +1683,7 @@ fn train_draw(
     let mut guard = GradientGuard::new(config.clip_ratio);
     for step in 0..config.steps {
         let batch = sample_batch(demos, config.batch, &mut rng);
-        let engine = LossEngine {
-            flow: &flow,
-            demos,
-            alpha,
-            loss: config.loss_at(step),
-            energy_weight: config.energy_weight,
-            velocity_weight: config.velocity_weight,
-            clock_weight: config.clock_weight,
-            path_velocity_weight: config.path_velocity_weight,
-            end_weight: config.end_weight,
-            offset_ratio,
-            threads: config.threads,
-        };
+        let engine = LossEngine::at_step(config, step, &flow, demos, alpha, offset_ratio);
         let parts = engine.loss_and_grad(&batch, &mut grad);
         if !parts.total.is_finite() || grad.iter().any(|g| !g.is_finite()) {
             return Err(TrainError::Diverged {
