@@ -981,7 +981,7 @@ fn bench_command(shapes: &str, model: &ModelArgs, json: bool) -> anyhow::Result<
     Ok(())
 }
 
-/// Share of the c_p bound's tolerance ([`cp_bound_summary`]): within 10 % of the demos'.
+/// The c_p bound's tolerance ([`cp_bound_summary`]): within 10 % of the demonstrations'.
 const CP_TOLERANCE: f64 = 0.1;
 
 /// How many shapes meet the c_p bound (within [`CP_TOLERANCE`] of the demonstrations') in
