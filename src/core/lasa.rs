@@ -482,6 +482,26 @@ mod tests {
         }
     }
 
+    /// What the per-start reading of the c_p bound asks on JShape_2: its demos 3 and 7
+    /// (1-based) start at the same sample, yet their c_p differ by more than 1.1 / 0.9 times
+    /// the ratio of their sample times. A motion from that start that has come to rest within
+    /// both demos' durations has, sampled at their times, c_p about in the ratio of the
+    /// sample times (c_p is about `dt` times the integral of the squared speed over K), so it
+    /// cannot be within 10 % of both (figures checked with SciPy: c_p 0.0095640 and
+    /// 0.0134744 mm^2, sample times 3.7119 and 4.2054 ms).
+    #[test]
+    fn two_jshape_2_demos_share_their_start_but_not_their_cp() {
+        let shape = load_shape("JShape_2", &lasa_dir()).unwrap();
+        let (a, b) = (&shape.demos[2], &shape.demos[6]);
+        assert_eq!(a.pos[0], b.pos[0]);
+        let cp = |d: &LasaDemo| crate::metrics::smoothness_cp(&d.pos_row_major(), 2).unwrap();
+        let (cp_a, cp_b) = (cp(a), cp(b));
+        assert!((cp_a - 0.0095640).abs() < 1e-6, "{cp_a}");
+        assert!((cp_b - 0.0134744).abs() < 1e-6, "{cp_b}");
+        assert!((a.dt - 3.7119e-3).abs() < 1e-7 && (b.dt - 4.2054e-3).abs() < 1e-7);
+        assert!(cp_b / cp_a > 1.1 / 0.9 * (b.dt / a.dt), "{cp_a} {cp_b}");
+    }
+
     #[test]
     fn names_resolve_case_insensitively_and_unknown_names_are_errors() {
         assert!(
