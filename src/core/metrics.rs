@@ -577,13 +577,7 @@ fn nearest_demo_cp_ratios(
     scores: &[ShapeScores],
     dim: usize,
 ) -> Vec<f64> {
-    let start_gap = |a: &ScoredDemo<'_>, b: &ScoredDemo<'_>| {
-        a.pos[..dim]
-            .iter()
-            .zip(&b.pos[..dim])
-            .map(|(x, y)| (x - y) * (x - y))
-            .sum::<f64>()
-    };
+    let start_gap = |a: &ScoredDemo<'_>, b: &ScoredDemo<'_>| dist(&a.pos[..dim], &b.pos[..dim]);
     (0..demos.len())
         .filter_map(|i| {
             let nearest = (0..demos.len()).filter(|&j| j != i).min_by(|&a, &b| {
