@@ -2733,6 +2733,8 @@ mod experiments {
             // `proto=1`: train on demos 1-4 and score under `lasa-protocol v1`
             // (`crate::protocol::score_flow`), as `lasa bench --protocol v1` does.
             let mut proto = false;
+            // `rot=DEG`: train on the shape turned by DEG about the goal, score turned back.
+            let mut rot = 0.0f64;
             for kv in item.split(',') {
                 let (k, v) = kv.split_once('=').unwrap();
                 match k {
@@ -2768,6 +2770,7 @@ mod experiments {
                     "aniso" => aniso = v == "1",
                     "warp" => warp = v.parse().unwrap(),
                     "proto" => proto = v == "1",
+                    "rot" => rot = v.parse::<f64>().unwrap().to_radians(),
                     other => panic!("{other}"),
                 }
             }
@@ -2790,6 +2793,9 @@ mod experiments {
                 } else {
                     [1.0, 1.0]
                 };
+                // Stretched, then turned (the warp below is radial, so it commutes with the
+                // turn).
+                let (rs, rc) = rot.sin_cos();
                 let mut stretched = shape.clone();
                 for d in &mut stretched.demos {
                     for p in d
@@ -2798,8 +2804,9 @@ mod experiments {
                         .chain(d.vel.iter_mut())
                         .chain(d.acc.iter_mut())
                     {
-                        p.x *= k[0];
-                        p.y *= k[1];
+                        let (a, b) = (p.x * k[0], p.y * k[1]);
+                        p.x = rc * a - rs * b;
+                        p.y = rs * a + rc * b;
                     }
                 }
                 let warp_point = |x: [f64; 2]| -> ([f64; 2], [[f64; 2]; 2]) {
@@ -2846,7 +2853,7 @@ mod experiments {
                 }
                 if proto {
                     assert!(
-                        !aniso && warp <= 0.0,
+                        !aniso && warp <= 0.0 && rot == 0.0,
                         "proto=1 scores the shape as recorded"
                     );
                     stretched = crate::protocol::training_shape(&stretched).unwrap();
@@ -2889,13 +2896,18 @@ mod experiments {
                     continue;
                 }
                 let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
-                let mut goal = [model.goal()[0], model.goal()[1]];
+                let (ga, gb) = (model.goal()[0], model.goal()[1]);
+                let mut goal = [rc * ga + rs * gb, -rs * ga + rc * gb];
                 unwarp(&mut goal);
                 let goal = [goal[0] / k[0], goal[1] / k[1]];
                 let sc = score_lasa_rollout(&shape, &goal, horizon, |start, times, out| {
                     let (st, _) = warp_point([start[0] * k[0], start[1] * k[1]]);
+                    let st = [rc * st[0] - rs * st[1], rs * st[0] + rc * st[1]];
                     model.generate(&st, times, out);
                     for p in out.chunks_exact_mut(2) {
+                        let (a, b) = (p[0], p[1]);
+                        p[0] = rc * a + rs * b;
+                        p[1] = -rs * a + rc * b;
                         unwarp(p);
                         p[0] /= k[0];
                         p[1] /= k[1];
