@@ -2795,7 +2795,10 @@ mod experiments {
                 };
                 // Stretched, then turned (the warp below is radial, so it commutes with the
                 // turn).
-                let (rs, rc) = rot.sin_cos();
+                let (turn, turn_back) = (
+                    nalgebra::Rotation2::new(rot),
+                    nalgebra::Rotation2::new(-rot),
+                );
                 let mut stretched = shape.clone();
                 for d in &mut stretched.demos {
                     for p in d
@@ -2804,9 +2807,7 @@ mod experiments {
                         .chain(d.vel.iter_mut())
                         .chain(d.acc.iter_mut())
                     {
-                        let (a, b) = (p.x * k[0], p.y * k[1]);
-                        p.x = rc * a - rs * b;
-                        p.y = rs * a + rc * b;
+                        *p = turn * nalgebra::Vector2::new(p.x * k[0], p.y * k[1]);
                     }
                 }
                 let warp_point = |x: [f64; 2]| -> ([f64; 2], [[f64; 2]; 2]) {
@@ -2896,18 +2897,17 @@ mod experiments {
                     continue;
                 }
                 let horizon = CONVERGENCE_HORIZON_FACTOR * model.meta.data.duration_s;
-                let (ga, gb) = (model.goal()[0], model.goal()[1]);
-                let mut goal = [rc * ga + rs * gb, -rs * ga + rc * gb];
+                let goal = turn_back * nalgebra::Vector2::new(model.goal()[0], model.goal()[1]);
+                let mut goal = [goal.x, goal.y];
                 unwarp(&mut goal);
                 let goal = [goal[0] / k[0], goal[1] / k[1]];
                 let sc = score_lasa_rollout(&shape, &goal, horizon, |start, times, out| {
                     let (st, _) = warp_point([start[0] * k[0], start[1] * k[1]]);
-                    let st = [rc * st[0] - rs * st[1], rs * st[0] + rc * st[1]];
-                    model.generate(&st, times, out);
+                    let st = turn * nalgebra::Vector2::from(st);
+                    model.generate(st.as_slice(), times, out);
                     for p in out.chunks_exact_mut(2) {
-                        let (a, b) = (p[0], p[1]);
-                        p[0] = rc * a + rs * b;
-                        p[1] = -rs * a + rc * b;
+                        let back = turn_back * nalgebra::Vector2::new(p[0], p[1]);
+                        (p[0], p[1]) = (back.x, back.y);
                         unwarp(p);
                         p[0] /= k[0];
                         p[1] /= k[1];
