@@ -465,19 +465,16 @@ impl ShapeScores {
             m.demo_max_turn_deg += s.demo_max_turn_deg / n;
             m.path_length_ratio += s.path_length_ratio / n;
         }
-        if !all.is_empty() {
-            m.cp_ratio_lowest = all
-                .iter()
-                .map(|s| s.cp_ratio_lowest)
-                .fold(f64::INFINITY, f64::min);
-            m.cp_ratio_highest = all
-                .iter()
-                .map(|s| s.cp_ratio_highest)
-                .fold(f64::NEG_INFINITY, f64::max);
-        }
+        // The extremes of the entries' extremes (`None` where no entry has one).
         let extreme = |f: fn(&ShapeScores) -> Option<f64>, pick: fn(f64, f64) -> f64| {
             all.iter().filter_map(f).reduce(pick)
         };
+        if let Some(v) = extreme(|s| Some(s.cp_ratio_lowest), f64::min) {
+            m.cp_ratio_lowest = v;
+        }
+        if let Some(v) = extreme(|s| Some(s.cp_ratio_highest), f64::max) {
+            m.cp_ratio_highest = v;
+        }
         m.nearest_demo_cp_ratio_lowest = extreme(|s| s.nearest_demo_cp_ratio_lowest, f64::min);
         m.nearest_demo_cp_ratio_highest = extreme(|s| s.nearest_demo_cp_ratio_highest, f64::max);
         m
@@ -911,6 +908,25 @@ mod tests {
             ShapeScores::mean(&[s, one]).nearest_demo_cp_ratio_lowest,
             Some(lo)
         );
+    }
+
+    #[test]
+    fn the_mean_keeps_the_extremes_of_the_entries_extremes() {
+        let entry = |lo, hi, nearest| ShapeScores {
+            dtw_mm: 2.0 * hi,
+            cp_ratio_lowest: lo,
+            cp_ratio_highest: hi,
+            nearest_demo_cp_ratio_lowest: nearest,
+            nearest_demo_cp_ratio_highest: nearest,
+            ..ShapeScores::default()
+        };
+        let m = ShapeScores::mean(&[entry(0.9, 1.1, Some(0.7)), entry(0.8, 1.2, None)]);
+        assert_eq!((m.cp_ratio_lowest, m.cp_ratio_highest), (0.8, 1.2));
+        assert_eq!(m.nearest_demo_cp_ratio_lowest, Some(0.7));
+        assert_eq!(m.nearest_demo_cp_ratio_highest, Some(0.7));
+        assert!((m.dtw_mm - 2.3).abs() < 1e-12);
+        let none = ShapeScores::mean(&[]);
+        assert_eq!(none, ShapeScores::default());
     }
 
     #[test]
