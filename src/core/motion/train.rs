@@ -2795,10 +2795,8 @@ mod experiments {
                 };
                 // Stretched, then turned (the warp below is radial, so it commutes with the
                 // turn).
-                let (turn, turn_back) = (
-                    nalgebra::Rotation2::new(rot),
-                    nalgebra::Rotation2::new(-rot),
-                );
+                let turn = nalgebra::Rotation2::new(rot);
+                let turn_back = turn.inverse();
                 let mut stretched = shape.clone();
                 for d in &mut stretched.demos {
                     for p in d
