@@ -42,7 +42,7 @@ fn main() {
             t.elapsed().as_secs_f64()
         })
         .collect();
-    // The exact flow, without the inference tables, for comparison.
+    // The exact flow, without the inference tables or the local correction, for comparison.
     let exact: Vec<f64> = (0..20)
         .map(|_| {
             let t = Instant::now();
@@ -59,7 +59,7 @@ fn main() {
         })
         .collect();
     println!(
-        "generate 1000 samples: {:.3} ms (inference tables), {:.3} ms (exact flow), median",
+        "generate 1000 samples: {:.3} ms (inference tables, the local correction's too), {:.3} ms (exact flow, without the correction), median",
         1e3 * median(fast),
         1e3 * median(exact)
     );

@@ -241,6 +241,10 @@ pub struct ModelArgs {
     /// Weight of the velocity term of the path loss (sdsef), 0 = off.
     #[arg(long, allow_hyphen_values = true)]
     pub path_velocity_weight: Option<f64>,
+    /// Bandwidth of the local correction fitted after training (sdsef), normalised units
+    /// (the data divided by its largest distance from the goal); 0 = none. Default 0.1.
+    #[arg(long, allow_hyphen_values = true)]
+    pub local_correction: Option<f64>,
     /// Weight of the start-energy constraint (sdsef), 0 = off.
     #[arg(long, allow_hyphen_values = true)]
     pub energy_weight: Option<f64>,
@@ -398,6 +402,9 @@ impl ModelArgs {
         if let Some(v) = finite("path-velocity-weight", self.path_velocity_weight)? {
             c.path_velocity_weight = v;
         }
+        if let Some(v) = finite("local-correction", self.local_correction)? {
+            c.local_correction = v;
+        }
         if let Some(v) = finite("arrival-fraction", self.arrival_fraction)? {
             c.arrival_fraction = v;
         }
@@ -428,6 +435,7 @@ impl ModelArgs {
             || self.path_warmup.is_some()
             || self.path_step_share.is_some()
             || self.path_velocity_weight.is_some()
+            || self.local_correction.is_some()
             || self.latent_law.is_some()
             || self.arrival_fraction.is_some()
             || self.gate_length_scale.is_some()
@@ -436,7 +444,7 @@ impl ModelArgs {
             || self.clip_ratio.is_some()
         {
             anyhow::bail!(
-                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --latent-law, --arrival-fraction, --gate-length-scale, --draws, --keep-best and --clip-ratio apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
+                "--loss, --batch, --lr-schedule, --weight-decay, --energy-weight, --onset-fraction, --velocity-weight, --end-weight, --clock-weight, --path-warmup, --path-step-share, --path-velocity-weight, --local-correction, --latent-law, --arrival-fraction, --gate-length-scale, --draws, --keep-best and --clip-ratio apply to --method sdsef only (sdsef-velocity is the reference's full-batch velocity matching)"
             );
         }
         if self.end_ratio.is_some() {

@@ -277,8 +277,11 @@ impl Default for SkillOptions {
         motion.lr = 1e-3;
         motion.lr_schedule = LrSchedule::Constant;
         motion.steps = 1500;
-        // It was also trained with one length scale for its cosine features and its gates.
+        // It was also trained with one length scale for its cosine features and its gates,
+        // and without the local correction of the LASA motions (its plans and phase
+        // reference were measured on the flow alone).
         motion.flow.gate_length_scale = None;
+        motion.local_correction = 0.0;
         Self {
             motion,
             stiffness: StiffnessOptions {

@@ -5,6 +5,7 @@
 //! it can be tested with a hand-made diffeomorphism as well as a trained network.
 
 pub mod analytic;
+pub mod correction;
 pub mod coupling;
 pub mod figures;
 pub mod kmp;

@@ -349,6 +349,8 @@ impl Flow {
 pub(crate) struct FastTables {
     /// Per layer: `None` (exact evaluation) or the table.
     layers: Vec<Option<LayerTable>>,
+    /// The local correction's table (2-D), if the model has one.
+    correction: Option<super::correction::CorrectionTable>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -421,7 +423,10 @@ impl FastTables {
                 })
             })
             .collect();
-        Self { layers }
+        Self {
+            layers,
+            correction: None,
+        }
     }
 }
 
@@ -499,6 +504,10 @@ pub struct ModelMeta {
     /// older sidecars): eq. (4) as in the paper.
     #[serde(default)]
     pub latent_offset: f64,
+    /// The local correction in front of `G` ([`super::correction`]; absent: none, as in
+    /// older sidecars).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub correction: Option<super::correction::LocalCorrection>,
     pub data: DataInfo,
     /// Training settings and outcome (loss name, steps, seconds...), free-form.
     pub training: serde_json::Value,
@@ -547,7 +556,13 @@ impl MotionModel {
                 region.push((v - self.meta.goal[a]) / self.meta.scale);
             }
         }
-        self.fast = Some(FastTables::build(&self.flow, &region));
+        let mut fast = FastTables::build(&self.flow, &region);
+        fast.correction = self
+            .meta
+            .correction
+            .as_ref()
+            .and_then(super::correction::CorrectionTable::build);
+        self.fast = Some(fast);
     }
 
     /// Dimension.
@@ -603,7 +618,28 @@ impl MotionModel {
             z[a] = (x[a] - self.meta.goal[a]) / self.meta.scale;
         }
         let mut jac = [0.0; MAX_DIM * MAX_DIM];
-        self.flow.jacobian(&z[..d], &mut jac);
+        let mut jac_l = [0.0; MAX_DIM * MAX_DIM];
+        for a in 0..d {
+            jac_l[a * d + a] = 1.0;
+        }
+        if let Some(c) = &self.meta.correction {
+            let mut dz = [0.0; MAX_DIM];
+            let mut dj = [0.0; MAX_DIM * MAX_DIM];
+            c.displacement(&z[..d], &mut dz[..d], Some(&mut dj[..d * d]));
+            for a in 0..d {
+                z[a] += dz[a];
+                for b in 0..d {
+                    jac_l[a * d + b] += dj[a * d + b];
+                }
+            }
+        }
+        let mut jg = [0.0; MAX_DIM * MAX_DIM];
+        self.flow.jacobian(&z[..d], &mut jg);
+        for a in 0..d {
+            for b in 0..d {
+                jac[a * d + b] = (0..d).map(|k| jg[a * d + k] * jac_l[k * d + b]).sum();
+            }
+        }
         let mut y = z;
         self.flow.forward_point(&mut y[..d]);
         let r = y[..d].iter().map(|c| c * c).sum::<f64>().sqrt();
@@ -766,6 +802,15 @@ fn check_model_meta(meta: &ModelMeta, sidecar: &Path) -> Result<(), ModelError> 
             reason: "must be finite and positive",
         });
     }
+    if let Some(c) = &meta.correction
+        && let Err(reason) = c.validate(d)
+    {
+        return Err(ModelError::BadConfig {
+            field: "correction",
+            value: sidecar.display().to_string(),
+            reason,
+        });
+    }
     if !(meta.latent_offset.is_finite() && meta.latent_offset >= 0.0) {
         return Err(ModelError::BadConfig {
             field: "latent_offset",
@@ -877,6 +922,11 @@ impl LatentMotion for MotionModel {
         for a in 0..d {
             y[a] = x[a] * inv;
         }
+        if let Some(table) = self.fast.as_ref().and_then(|f| f.correction.as_ref()) {
+            table.forward(&mut y[..d]);
+        } else if let Some(c) = &self.meta.correction {
+            c.forward(&mut y[..d]);
+        }
         let mut s = [0.0; MAX_DIM];
         let mut t = [0.0; MAX_DIM];
         let mut za = [0.0; MAX_DIM];
@@ -898,6 +948,11 @@ impl LatentMotion for MotionModel {
             za[..l.a_len].copy_from_slice(&x[l.a_off..l.a_off + l.a_len]);
             self.st(k, &za[..l.a_len], &mut s, &mut t);
             l.step(x, &s, &t, true);
+        }
+        if let Some(table) = self.fast.as_ref().and_then(|f| f.correction.as_ref()) {
+            table.inverse(&mut x[..d]);
+        } else if let Some(c) = &self.meta.correction {
+            c.inverse(&mut x[..d]);
         }
         for v in &mut x[..d] {
             *v *= self.meta.scale;
@@ -938,6 +993,7 @@ mod tests {
             scale: 40.0,
             alpha: 2.0,
             latent_offset: 0.0,
+            correction: None,
             data: DataInfo {
                 name: "Angle".into(),
                 path: "Angle.mat".into(),
@@ -948,6 +1004,24 @@ mod tests {
                 duration_s: 3.0,
             },
             training: serde_json::Value::Null,
+        }
+    }
+
+    /// `model.velocity(x)` against central differences of `model.generate` about `t = 0`.
+    fn assert_field_is_the_rollouts_derivative(model: &MotionModel, x: &[f64], label: &str) {
+        let dim = model.dim();
+        let h = 1e-5;
+        let mut out = vec![0.0; 2 * dim];
+        model.generate(x, &[-h, h], &mut out);
+        let mut v = vec![0.0; dim];
+        model.velocity(x, &mut v);
+        for a in 0..dim {
+            let fd = (out[dim + a] - out[a]) / (2.0 * h);
+            assert!(
+                (fd - v[a]).abs() <= 1e-5 * (1.0 + fd.abs()),
+                "dim {dim} {label} axis {a}: {fd} vs {}",
+                v[a]
+            );
         }
     }
 
@@ -966,19 +1040,7 @@ mod tests {
                 let mut rng = rand::rngs::StdRng::seed_from_u64(3);
                 for _ in 0..20 {
                     let x: Vec<f64> = (0..dim).map(|_| rng.random_range(-40.0..10.0)).collect();
-                    let h = 1e-5;
-                    let mut out = vec![0.0; 2 * dim];
-                    model.generate(&x, &[-h, h], &mut out);
-                    let mut v = vec![0.0; dim];
-                    model.velocity(&x, &mut v);
-                    for a in 0..dim {
-                        let fd = (out[dim + a] - out[a]) / (2.0 * h);
-                        assert!(
-                            (fd - v[a]).abs() <= 1e-5 * (1.0 + fd.abs()),
-                            "dim {dim} eps {eps} axis {a}: {fd} vs {}",
-                            v[a]
-                        );
-                    }
+                    assert_field_is_the_rollouts_derivative(&model, &x, &format!("eps {eps}"));
                 }
                 let mut v = vec![1.0; dim];
                 let goal = model.meta.goal.clone();
@@ -1076,6 +1138,125 @@ mod tests {
             }
         }
         assert!(worst < 1e-7, "table error {worst}");
+    }
+
+    /// A random flow's local correction fitted to three bent synthetic demos (normalised,
+    /// relative to the goal), in `dim` dimensions.
+    fn corrected_model(dim: usize) -> MotionModel {
+        let flow = random_flow(dim, 6, 32, 20 + dim as u64);
+        let demos: Vec<Vec<f64>> = (0..3)
+            .map(|n| {
+                (0..200)
+                    .flat_map(|k| {
+                        let s = k as f64 / 199.0;
+                        (0..dim)
+                            .map(move |a| {
+                                let start = -0.8 + 0.3 * n as f64 + 0.2 * a as f64;
+                                (1.0 - s) * start + 0.1 * (std::f64::consts::PI * s).sin()
+                            })
+                            .collect::<Vec<_>>()
+                    })
+                    .collect()
+            })
+            .collect();
+        let correction = super::super::correction::LocalCorrection::fit(
+            &flow,
+            &demos,
+            0.1,
+            super::super::correction::FADE,
+            super::super::correction::CENTRE_STRIDE,
+        );
+        let mut meta = meta_for(&flow);
+        meta.goal = (0..dim).map(|a| 1.5 * a as f64 - 2.0).collect();
+        meta.correction = Some(correction);
+        let mut model = MotionModel::new(flow, meta);
+        model.fast = None;
+        model
+    }
+
+    /// With a local correction the field is still the rollout's derivative, the goal
+    /// still maps to the latent origin, the map still inverts, and the correction is saved
+    /// with the model and checked when loaded.
+    #[test]
+    fn a_local_correction_keeps_the_field_the_rollouts_derivative_and_saves_with_the_model() {
+        for dim in [2, 3] {
+            let model = corrected_model(dim);
+            let c = model.meta.correction.as_ref().unwrap();
+            assert!(!c.is_empty());
+            let bound = c.lipschitz_bound(60);
+            assert!(bound <= 0.5 + 1e-9 && bound > 0.0, "{bound}");
+            let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+            let mut moved: f64 = 0.0;
+            for _ in 0..40 {
+                // Within the demos' region (data units: goal + 40 x normalised).
+                let x: Vec<f64> = (0..dim)
+                    .map(|a| model.meta.goal[a] + 40.0 * rng.random_range(-0.8..0.2))
+                    .collect();
+                assert_field_is_the_rollouts_derivative(&model, &x, "corrected");
+                let rel: Vec<f64> = (0..dim).map(|a| x[a] - model.meta.goal[a]).collect();
+                let mut y = vec![0.0; dim];
+                model.to_latent(&rel, &mut y);
+                let mut back = vec![0.0; dim];
+                model.from_latent(&y, &mut back);
+                for a in 0..dim {
+                    assert!(
+                        (back[a] - rel[a]).abs() < 1e-9,
+                        "dim {dim}: {back:?} vs {rel:?}"
+                    );
+                }
+                let mut plain = rel.iter().map(|v| v / model.meta.scale).collect::<Vec<_>>();
+                model.flow.forward_point(&mut plain);
+                moved = moved.max(plain.iter().zip(&y).map(|(a, b)| (a - b).abs()).sum());
+            }
+            assert!(
+                moved > 1e-4,
+                "dim {dim}: the correction must move some points"
+            );
+            // With the inference tables (the correction's too, in 2-D) the rollouts stay
+            // within 0.01 mm of the exact ones.
+            let mut tabled = model.clone();
+            tabled.rebuild_tables();
+            assert_eq!(
+                tabled.fast.as_ref().is_some_and(|f| f.correction.is_some()),
+                dim == 2
+            );
+            let times: Vec<f64> = (0..100).map(|k| k as f64 * 0.03).collect();
+            let start: Vec<f64> = (0..dim).map(|a| model.meta.goal[a] - 25.0).collect();
+            let (mut a, mut b) = (vec![0.0; 100 * dim], vec![0.0; 100 * dim]);
+            model.generate(&start, &times, &mut a);
+            tabled.generate(&start, &times, &mut b);
+            let gap = a
+                .iter()
+                .zip(&b)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0, f64::max);
+            assert!(gap < 0.01, "dim {dim}: {gap} mm");
+            let mut y = vec![1.0; dim];
+            model.to_latent(&vec![0.0; dim], &mut y);
+            assert!(y.iter().all(|v| v.abs() < 1e-15), "{y:?}");
+
+            let dir = crate::fsutil::scratch_dir("motion-model-correction").unwrap();
+            model.save(&dir).unwrap();
+            let back = MotionModel::load(&dir).unwrap();
+            assert_eq!(back.meta, model.meta);
+            // A correction that would not invert is refused, naming the file and field.
+            let sidecar = dir.join(SIDECAR_FILE);
+            let mut raw: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&sidecar).unwrap()).unwrap();
+            for r in raw["correction"]["residuals"].as_array_mut().unwrap() {
+                *r = serde_json::json!(r.as_f64().unwrap() * 50.0);
+            }
+            std::fs::write(&sidecar, raw.to_string()).unwrap();
+            let err = MotionModel::load(&dir).unwrap_err().to_string();
+            assert!(
+                err.contains("correction") && err.contains(SIDECAR_FILE),
+                "{err}"
+            );
+            raw["correction"]["bandwidth"] = serde_json::json!(-1.0);
+            std::fs::write(&sidecar, raw.to_string()).unwrap();
+            let err = MotionModel::load(&dir).unwrap_err().to_string();
+            assert!(err.contains("bandwidth"), "{err}");
+        }
     }
 
     #[test]

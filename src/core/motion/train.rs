@@ -117,6 +117,11 @@ pub const DEFAULT_END_RATIO: f64 = 0.05;
 /// Velocity weight of [`TrainConfig::default`].
 pub const DEFAULT_VELOCITY_WEIGHT: f64 = 1.0;
 
+/// Bandwidth of the local correction of [`TrainConfig::default`]
+/// ([`TrainConfig::local_correction`]), normalised units: 2.7-5.0 mm on the LASA shapes
+/// (README, "Local correction").
+pub const DEFAULT_LOCAL_CORRECTION: f64 = 0.1;
+
 /// Clock weight of [`TrainConfig::default`] ([`TrainConfig::clock_weight`]).
 pub const DEFAULT_CLOCK_WEIGHT: f64 = 1.0;
 
@@ -197,6 +202,10 @@ pub struct TrainConfig {
     /// quotient against the demonstrated velocity, as in [`TrainConfig::velocity_weight`].
     #[serde(default)]
     pub path_velocity_weight: f64,
+    /// Bandwidth of the local correction fitted after training ([`super::correction`]),
+    /// normalised units; 0 = none (and absent in older configs).
+    #[serde(default)]
+    pub local_correction: f64,
     /// Weight of the end term of the trajectory loss (0 = off): per demonstration, the
     /// rollout at its last time against its last sample, squared, mean over demos.
     #[serde(default)]
@@ -330,6 +339,7 @@ impl Default for TrainConfig {
             path_warmup: DEFAULT_PATH_WARMUP,
             path_step_share: DEFAULT_PATH_STEP_SHARE,
             path_velocity_weight: DEFAULT_PATH_VELOCITY_WEIGHT,
+            local_correction: DEFAULT_LOCAL_CORRECTION,
             end_weight: DEFAULT_END_WEIGHT,
             finite_time: DEFAULT_FINITE_TIME,
             arrival_fraction: DEFAULT_ARRIVAL_FRACTION,
@@ -464,6 +474,7 @@ impl TrainConfig {
         for (field, value) in [
             ("clock_weight", self.clock_weight),
             ("path_velocity_weight", self.path_velocity_weight),
+            ("local_correction", self.local_correction),
         ] {
             if !(value.is_finite() && value >= 0.0) {
                 return bad(field, value.to_string(), "must be finite and >= 0");
@@ -1720,6 +1731,7 @@ fn train_draw(
         flow.theta = theta;
     }
     let latent_offset = offset_ratio * mean_start_radius(&flow, demos);
+    let correction = local_correction(config, &flow, demos);
     let seconds = started.elapsed().as_secs_f64();
     let report = TrainReport {
         steps: config.steps,
@@ -1740,6 +1752,7 @@ fn train_draw(
         scale: demos.scale,
         alpha,
         latent_offset,
+        correction,
         data: demos.info.clone(),
         training: serde_json::json!({
             "config": config,
@@ -1748,6 +1761,23 @@ fn train_draw(
         }),
     };
     Ok((MotionModel::new(flow, meta), report))
+}
+
+/// The local correction of `flow` on `demos` that `config` asks for (none at bandwidth 0).
+fn local_correction(
+    config: &TrainConfig,
+    flow: &Flow,
+    demos: &Demos,
+) -> Option<super::correction::LocalCorrection> {
+    (config.local_correction > 0.0).then(|| {
+        super::correction::LocalCorrection::fit(
+            flow,
+            &demos.pos,
+            config.local_correction,
+            super::correction::FADE,
+            super::correction::CENTRE_STRIDE,
+        )
+    })
 }
 
 /// Rollouts of the convergence grid run for this many mean demonstration durations.
@@ -2735,6 +2765,9 @@ mod experiments {
             let mut proto = false;
             // `rot=DEG`: train on the shape turned by DEG about the goal, score turned back.
             let mut rot = 0.0f64;
+            // `corr=H`: fit a local correction of bandwidth H mm after training
+            // (`fade=K`, `cstride=N`).
+            let (mut corr, mut fade, mut cstride) = (0.0f64, 0.5f64, 4usize);
             for kv in item.split(',') {
                 let (k, v) = kv.split_once('=').unwrap();
                 match k {
@@ -2758,6 +2791,7 @@ mod experiments {
                     "warm" => c.path_warmup = v.parse().unwrap(),
                     "share" => c.path_step_share = v.parse().unwrap(),
                     "pvel" => c.path_velocity_weight = v.parse().unwrap(),
+                    "lc" => c.local_correction = v.parse().unwrap(),
                     "endw" => c.end_weight = v.parse().unwrap(),
                     "sched" => c.lr_schedule = v.parse().unwrap(),
                     "draws" => c.draws = v.parse().unwrap(),
@@ -2771,6 +2805,9 @@ mod experiments {
                     "warp" => warp = v.parse().unwrap(),
                     "proto" => proto = v == "1",
                     "rot" => rot = v.parse::<f64>().unwrap().to_radians(),
+                    "corr" => corr = v.parse().unwrap(),
+                    "fade" => fade = v.parse().unwrap(),
+                    "cstride" => cstride = v.parse().unwrap(),
                     other => panic!("{other}"),
                 }
             }
@@ -2865,7 +2902,7 @@ mod experiments {
                     .unwrap_or(0);
                 let mut sum = 0.0;
                 let mut curve = Vec::new();
-                let (model, rep) = train(&demos, &c, |step, l| {
+                let (mut model, rep) = train(&demos, &c, |step, l| {
                     sum += l;
                     if window > 0 && (step + 1).is_multiple_of(window) {
                         curve.push(format!("{:.2e}", sum / window as f64));
@@ -2875,6 +2912,15 @@ mod experiments {
                 .unwrap();
                 if window > 0 {
                     println!("  curve {item} {name}: {}", curve.join(" "));
+                }
+                if corr > 0.0 {
+                    model.meta.correction = Some(super::super::correction::LocalCorrection::fit(
+                        &model.flow,
+                        &demos.pos,
+                        corr / model.meta.scale,
+                        fade,
+                        cstride,
+                    ));
                 }
                 let s = t.elapsed().as_secs_f64();
                 secs += s;
