@@ -32,8 +32,10 @@ pub const CENTRE_STRIDE: usize = 4;
 /// correction is near its full size where a demo passes and fades within about 2 h.
 pub const FADE: f64 = 0.5;
 
-/// The most kernel centres a loaded correction may have.
-pub const MAX_CENTRES: usize = 100_000;
+/// The most kernel centres a correction may have: a fit thins its centres to stay within
+/// it, and a loaded one with more is refused, so checking one on load stays cheap (the
+/// LASA shapes have 1750).
+pub const MAX_CENTRES: usize = 20_000;
 
 /// The fitted correction, normalised units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,7 +51,8 @@ pub struct LocalCorrection {
 
 impl LocalCorrection {
     /// Fits the correction of `flow` to the demos `pos` (per demo, row-major normalised
-    /// samples relative to the goal), every `stride`-th sample a centre.
+    /// samples relative to the goal), every `stride`-th sample a centre (every more, if
+    /// that would exceed [`MAX_CENTRES`]).
     pub fn fit(flow: &Flow, pos: &[Vec<f64>], bandwidth: f64, fade: f64, stride: usize) -> Self {
         let mut out = Self::residuals_of(flow, pos, bandwidth, fade, stride);
         let worst = out.lipschitz_bound(120);
@@ -71,6 +74,10 @@ impl LocalCorrection {
         stride: usize,
     ) -> Self {
         let d = flow.dim();
+        let samples: usize = pos.iter().map(|demo| demo.len() / d).sum();
+        // At most ceil(n / stride) centres a demo: within the budget plus one per demo.
+        let budget = MAX_CENTRES.saturating_sub(pos.len()).max(1);
+        let stride = stride.max(1).max(samples.div_ceil(budget));
         let mut centres = Vec::new();
         let mut residuals = Vec::new();
         for demo in pos {
@@ -81,7 +88,7 @@ impl LocalCorrection {
             if r0sq <= 0.0 {
                 continue;
             }
-            for x in demo.chunks_exact(d).step_by(stride.max(1)) {
+            for x in demo.chunks_exact(d).step_by(stride) {
                 let mut y = [0.0; MAX_DIM];
                 y[..d].copy_from_slice(x);
                 flow.forward_point(&mut y[..d]);
@@ -109,14 +116,7 @@ impl LocalCorrection {
     /// `n`-per-side grid (`n / 4` in 3-D) over their bounding box plus 3 h.
     pub fn lipschitz_bound(&self, n: usize) -> f64 {
         let d = self.dim;
-        let mut lo = [f64::INFINITY; MAX_DIM];
-        let mut hi = [f64::NEG_INFINITY; MAX_DIM];
-        for c in self.centres.chunks_exact(d) {
-            for a in 0..d {
-                lo[a] = lo[a].min(c[a] - 3.0 * self.bandwidth);
-                hi[a] = hi[a].max(c[a] + 3.0 * self.bandwidth);
-            }
-        }
+        let (lo, hi) = self.support_box(3.0);
         let mut worst: f64 = 0.0;
         let mut jac = [0.0; MAX_DIM * MAX_DIM];
         let mut dz = [0.0; MAX_DIM];
@@ -146,6 +146,21 @@ impl LocalCorrection {
         worst
     }
 
+    /// The centres' bounding box widened by `bandwidths` times the bandwidth on each side
+    /// (per axis; the first `dim` entries).
+    fn support_box(&self, bandwidths: f64) -> ([f64; MAX_DIM], [f64; MAX_DIM]) {
+        let reach = bandwidths * self.bandwidth;
+        let mut lo = [f64::INFINITY; MAX_DIM];
+        let mut hi = [f64::NEG_INFINITY; MAX_DIM];
+        for c in self.centres.chunks_exact(self.dim) {
+            for a in 0..self.dim {
+                lo[a] = lo[a].min(c[a] - reach);
+                hi[a] = hi[a].max(c[a] + reach);
+            }
+        }
+        (lo, hi)
+    }
+
     /// Checks a loaded correction for `dim` dimensions: sizes, finite values, a positive
     /// bandwidth and a Lipschitz bound below 1 (so `L` is invertible).
     pub fn validate(&self, dim: usize) -> Result<(), &'static str> {
@@ -156,7 +171,7 @@ impl LocalCorrection {
             return Err("centres and residuals must both hold dim numbers per centre");
         }
         if self.len() > MAX_CENTRES {
-            return Err("more than 100000 centres");
+            return Err("more than 20000 centres");
         }
         if !(self.bandwidth.is_finite() && self.bandwidth > 0.0) {
             return Err("bandwidth must be finite and positive");
@@ -257,8 +272,8 @@ impl LocalCorrection {
         }
     }
 
-    /// `L^{-1}(y)` in place, by Newton's method from `y` (fixed-point steps where a Newton
-    /// step would not reduce the residual); converges since `delta` is a contraction.
+    /// `L^{-1}(y)` in place, by Newton's method from `y` (a fixed-point step `z = y -
+    /// delta(z)` where `I + d delta / dz` cannot be solved); `delta` is a contraction.
     pub fn inverse(&self, y: &mut [f64]) {
         let d = self.dim;
         let mut target = [0.0; MAX_DIM];
@@ -324,15 +339,8 @@ impl CorrectionTable {
         if c.dim != 2 || c.is_empty() {
             return None;
         }
-        let reach = 6.0 * c.bandwidth;
-        let mut lo = [f64::INFINITY; 2];
-        let mut hi = [f64::NEG_INFINITY; 2];
-        for p in c.centres.chunks_exact(2) {
-            for a in 0..2 {
-                lo[a] = lo[a].min(p[a] - reach);
-                hi[a] = hi[a].max(p[a] + reach);
-            }
-        }
+        let (lo, hi) = c.support_box(6.0);
+        let (lo, hi) = ([lo[0], lo[1]], [hi[0], hi[1]]);
         let span = (hi[0] - lo[0]).max(hi[1] - lo[1]);
         let step = (c.bandwidth / TABLE_STEPS_PER_BANDWIDTH).max(span / TABLE_MAX_SIDE as f64);
         let side = [0, 1].map(|a| ((hi[a] - lo[a]) / step).ceil() as usize + 1);
@@ -430,6 +438,34 @@ mod tests {
             let gap = (y[0] - z[0]).abs().max((y[1] - z[1]).abs());
             assert!(gap < 1e-12, "{z:?} -> {y:?}");
         }
+    }
+
+    #[test]
+    fn a_fit_thins_its_centres_to_the_bound() {
+        let flow = Flow::new(super::super::model::FlowConfig {
+            dim: 2,
+            layers: 2,
+            features: 8,
+            ..super::super::model::FlowConfig::default()
+        })
+        .unwrap();
+        // Eleven demos of 9001 samples: 24761 centres at stride 4, more than the bound.
+        let pos: Vec<Vec<f64>> = (0..11)
+            .map(|n| {
+                (0..9001)
+                    .flat_map(|k| {
+                        let s = 1.0 - k as f64 / 9000.0;
+                        [s * (0.5 + 0.01 * n as f64), s * 0.3]
+                    })
+                    .collect()
+            })
+            .collect();
+        let c = LocalCorrection::residuals_of(&flow, &pos, 0.1, FADE, CENTRE_STRIDE);
+        assert!(
+            c.len() <= MAX_CENTRES && c.len() > MAX_CENTRES / 2,
+            "{}",
+            c.len()
+        );
     }
 
     #[test]

@@ -575,6 +575,20 @@ impl MotionModel {
         &self.meta.goal
     }
 
+    /// The local correction `L` (or with `inverse`, `L^{-1}`) in place on normalised `z`:
+    /// through its table when the inference tables have one, else exactly; nothing without
+    /// a correction.
+    fn apply_correction(&self, z: &mut [f64], inverse: bool) {
+        let table = self.fast.as_ref().and_then(|f| f.correction.as_ref());
+        match (table, &self.meta.correction, inverse) {
+            (Some(t), _, false) => t.forward(z),
+            (Some(t), _, true) => t.inverse(z),
+            (None, Some(c), false) => c.forward(z),
+            (None, Some(c), true) => c.inverse(z),
+            (None, None, _) => {}
+        }
+    }
+
     fn st(&self, k: usize, za: &[f64], s: &mut [f64], t: &mut [f64]) {
         let l = &self.flow.layers[k];
         if let Some(Some(table)) = self.fast.as_ref().map(|f| &f.layers[k])
@@ -922,11 +936,7 @@ impl LatentMotion for MotionModel {
         for a in 0..d {
             y[a] = x[a] * inv;
         }
-        if let Some(table) = self.fast.as_ref().and_then(|f| f.correction.as_ref()) {
-            table.forward(&mut y[..d]);
-        } else if let Some(c) = &self.meta.correction {
-            c.forward(&mut y[..d]);
-        }
+        self.apply_correction(&mut y[..d], false);
         let mut s = [0.0; MAX_DIM];
         let mut t = [0.0; MAX_DIM];
         let mut za = [0.0; MAX_DIM];
@@ -949,11 +959,7 @@ impl LatentMotion for MotionModel {
             self.st(k, &za[..l.a_len], &mut s, &mut t);
             l.step(x, &s, &t, true);
         }
-        if let Some(table) = self.fast.as_ref().and_then(|f| f.correction.as_ref()) {
-            table.inverse(&mut x[..d]);
-        } else if let Some(c) = &self.meta.correction {
-            c.inverse(&mut x[..d]);
-        }
+        self.apply_correction(&mut x[..d], true);
         for v in &mut x[..d] {
             *v *= self.meta.scale;
         }

@@ -2765,9 +2765,9 @@ mod experiments {
             let mut proto = false;
             // `rot=DEG`: train on the shape turned by DEG about the goal, score turned back.
             let mut rot = 0.0f64;
-            // `corr=H`: fit a local correction of bandwidth H mm after training
-            // (`fade=K`, `cstride=N`).
-            let (mut corr, mut fade, mut cstride) = (0.0f64, 0.5f64, 4usize);
+            // `corr=H`: the local correction at a bandwidth of H mm (per shape, over its
+            // normalisation), where `lc=` gives it in normalised units.
+            let mut corr = 0.0f64;
             for kv in item.split(',') {
                 let (k, v) = kv.split_once('=').unwrap();
                 match k {
@@ -2806,8 +2806,6 @@ mod experiments {
                     "proto" => proto = v == "1",
                     "rot" => rot = v.parse::<f64>().unwrap().to_radians(),
                     "corr" => corr = v.parse().unwrap(),
-                    "fade" => fade = v.parse().unwrap(),
-                    "cstride" => cstride = v.parse().unwrap(),
                     other => panic!("{other}"),
                 }
             }
@@ -2902,7 +2900,11 @@ mod experiments {
                     .unwrap_or(0);
                 let mut sum = 0.0;
                 let mut curve = Vec::new();
-                let (mut model, rep) = train(&demos, &c, |step, l| {
+                let mut c = c.clone();
+                if corr > 0.0 {
+                    c.local_correction = corr / demos.scale;
+                }
+                let (model, rep) = train(&demos, &c, |step, l| {
                     sum += l;
                     if window > 0 && (step + 1).is_multiple_of(window) {
                         curve.push(format!("{:.2e}", sum / window as f64));
@@ -2912,15 +2914,6 @@ mod experiments {
                 .unwrap();
                 if window > 0 {
                     println!("  curve {item} {name}: {}", curve.join(" "));
-                }
-                if corr > 0.0 {
-                    model.meta.correction = Some(super::super::correction::LocalCorrection::fit(
-                        &model.flow,
-                        &demos.pos,
-                        corr / model.meta.scale,
-                        fade,
-                        cstride,
-                    ));
                 }
                 let s = t.elapsed().as_secs_f64();
                 secs += s;
